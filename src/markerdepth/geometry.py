@@ -1,0 +1,130 @@
+"""NumPy geometry of a planar rectangular marker (torch-free; the differentiable twin is
+``markerdepth.models.geometry``).
+
+Frames
+------
+* Camera: x right, y down, z forward along the optical axis (OpenCV).
+* Marker (right-handed): origin at the marker centre, x along its width to the right, y down
+  along its height, z into its face (so a face-on marker has R = I). Issue-facing outputs that
+  want "z out of the face towards the camera" flip the sign of z (see ``trajectory``).
+
+Corners are ``(..., 4, 2)`` in template order TL, TR, BR, BL.
+Angles: ``tilt`` = rotation about the camera x axis, ``pan`` = about the camera y axis,
+``roll`` = in-plane, applied as ``R = Rx(tilt) @ Ry(pan) @ Rz(roll)``; the marker normal is
+``n = R[:, 2]`` and ``tilt = atan2(-n_y, n_z)``, ``pan = atan2(n_x, hypot(n_y, n_z))``.
+``view_angle`` = angle between the normal and the line of sight to the centre.
+"""
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+
+from .errors import InputError
+
+
+def check_corners(corners, name: str = "corners") -> np.ndarray:
+    """Return ``corners`` as float64 ``(..., 4, 2)`` or raise naming the shape."""
+    c = np.asarray(corners, dtype=np.float64)
+    if c.ndim < 2 or c.shape[-2:] != (4, 2):
+        raise InputError(f"{name}: expected shape (..., 4, 2), got {tuple(c.shape)}")
+    if not np.all(np.isfinite(c)):
+        raise InputError(f"{name}: contains NaN or infinite values")
+    return c
+
+
+def marker_object_points(width_m: float, height_m: float) -> np.ndarray:
+    """The marker's corners TL, TR, BR, BL in the marker frame, ``(4, 3)`` metres."""
+    w, h = width_m / 2.0, height_m / 2.0
+    return np.array([[-w, -h, 0.0], [w, -h, 0.0], [w, h, 0.0], [-w, h, 0.0]])
+
+
+def shoelace_area(corners) -> np.ndarray:
+    """Signed-free polygon area of ``(..., 4, 2)`` quads, ``(...)`` px^2."""
+    c = check_corners(corners)
+    x, y = c[..., 0], c[..., 1]
+    s = x * np.roll(y, -1, axis=-1) - np.roll(x, -1, axis=-1) * y
+    return 0.5 * np.abs(s.sum(-1))
+
+
+def thesis_box_area(corners) -> np.ndarray:
+    """The thesis' area: ``(x_TR - x_TL) * (y_BL - y_TL)`` (an axis-aligned box)."""
+    c = check_corners(corners)
+    return np.abs((c[..., 1, 0] - c[..., 0, 0]) * (c[..., 3, 1] - c[..., 0, 1]))
+
+
+def bbox_area(corners) -> np.ndarray:
+    """Area of the axis-aligned bounding box of the quad."""
+    c = check_corners(corners)
+    return (c[..., 0].max(-1) - c[..., 0].min(-1)) * (c[..., 1].max(-1) - c[..., 1].min(-1))
+
+
+def edge_lengths(corners) -> np.ndarray:
+    """Lengths of edges TL-TR, TR-BR, BR-BL, BL-TL, ``(..., 4)`` px."""
+    c = check_corners(corners)
+    return np.linalg.norm(np.roll(c, -1, axis=-2) - c, axis=-1)
+
+
+def is_convex(corners) -> bool:
+    c = check_corners(corners).reshape(4, 2)
+    d = np.roll(c, -1, axis=0) - c
+    cross = d[:, 0] * np.roll(d[:, 1], -1) - d[:, 1] * np.roll(d[:, 0], -1)
+    return bool(np.all(cross > 0) or np.all(cross < 0))
+
+
+def rotation_from_angles(tilt_deg: float, pan_deg: float, roll_deg: float) -> np.ndarray:
+    """``R = Rx(tilt) @ Ry(pan) @ Rz(roll)`` (marker to camera)."""
+    t, p, r = (math.radians(v) for v in (tilt_deg, pan_deg, roll_deg))
+    rx = np.array([[1, 0, 0], [0, math.cos(t), -math.sin(t)], [0, math.sin(t), math.cos(t)]])
+    ry = np.array([[math.cos(p), 0, math.sin(p)], [0, 1, 0], [-math.sin(p), 0, math.cos(p)]])
+    rz = np.array([[math.cos(r), -math.sin(r), 0], [math.sin(r), math.cos(r), 0], [0, 0, 1]])
+    return rx @ ry @ rz
+
+
+def angles_from_pose(R: np.ndarray, t: np.ndarray) -> dict:
+    """Range, depth and angles (degrees) of a marker at pose ``(R, t)`` (marker to camera)."""
+    R = np.asarray(R, dtype=np.float64)
+    t = np.asarray(t, dtype=np.float64).reshape(3)
+    n = R[:, 2]
+    rng = float(np.linalg.norm(t))
+    cosv = abs(float(n @ t)) / max(rng, 1e-12)
+    tilt = math.degrees(math.atan2(-n[1], n[2]))
+    pan = math.degrees(math.atan2(n[0], math.hypot(n[1], n[2])))
+    # roll: in-plane angle of the marker x axis after undoing tilt and pan.
+    rtp = rotation_from_angles(tilt, pan, 0.0)
+    rz = rtp.T @ R
+    roll = math.degrees(math.atan2(rz[1, 0], rz[0, 0]))
+    return {
+        "range_m": rng,
+        "depth_m": float(t[2]),
+        "view_angle_deg": math.degrees(math.acos(min(1.0, cosv))),
+        "tilt_deg": tilt,
+        "pan_deg": pan,
+        "roll_deg": roll,
+    }
+
+
+def project_points(points_3d: np.ndarray, R: np.ndarray, t: np.ndarray, intr) -> np.ndarray:
+    """Pinhole projection of ``(N, 3)`` marker-frame points, ``(N, 2)`` px."""
+    fx, fy, cx, cy = (float(v) for v in intr)
+    pc = np.asarray(points_3d) @ np.asarray(R).T + np.asarray(t).reshape(1, 3)
+    if np.any(pc[:, 2] <= 0):
+        raise InputError("project_points: a point is behind the camera")
+    return np.stack([fx * pc[:, 0] / pc[:, 2] + cx, fy * pc[:, 1] / pc[:, 2] + cy], axis=1)
+
+
+def pose_ippe(corners, intr, width_m: float, height_m: float):
+    """Calibrated reference pose: ``cv2.solvePnP`` with IPPE on the four corners.
+
+    Returns ``(R, t)`` (marker to camera) or raises ``InputError`` when no pose exists.
+    """
+    c = check_corners(corners).reshape(4, 1, 2)
+    from .camera import K_matrix
+
+    obj = marker_object_points(width_m, height_m).reshape(4, 1, 3)
+    ok, rvec, tvec = cv2.solvePnP(obj, c, K_matrix(intr), None, flags=cv2.SOLVEPNP_IPPE)
+    if not ok or tvec[2, 0] <= 0:
+        raise InputError("pose_ippe: no valid pose for these corners")
+    R, _ = cv2.Rodrigues(rvec)
+    return R, tvec.reshape(3)

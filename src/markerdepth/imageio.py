@@ -1,0 +1,64 @@
+"""Robust image reading: every failure names the file and the problem."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from .errors import ImageReadError
+
+MAX_PIXELS = 100_000_000  # refuse images above 100 megapixels
+MIN_SIDE = 16
+
+
+def to_gray_u8(img: np.ndarray, name: str = "image") -> np.ndarray:
+    """Any decoded image (grey, BGR, BGRA; uint8, uint16 or float) to grey uint8."""
+    if not isinstance(img, np.ndarray) or img.size == 0:
+        raise ImageReadError(f"{name}: empty image")
+    if img.ndim == 3 and img.shape[2] == 1:
+        img = img[:, :, 0]
+    if img.ndim not in (2, 3) or (img.ndim == 3 and img.shape[2] not in (3, 4)):
+        raise ImageReadError(f"{name}: unsupported image shape {img.shape}")
+    h, w = img.shape[:2]
+    if min(h, w) < MIN_SIDE:
+        raise ImageReadError(f"{name}: image is {w}x{h} px, too small (at least {MIN_SIDE} px a side)")
+    if img.dtype == np.uint16:
+        img = (img >> 8).astype(np.uint8)
+    elif img.dtype in (np.float32, np.float64):
+        img = np.clip(img * (255.0 if img.max() <= 1.0 else 1.0), 0, 255).astype(np.uint8)
+    elif img.dtype != np.uint8:
+        raise ImageReadError(f"{name}: unsupported pixel type {img.dtype}")
+    if img.ndim == 3:
+        code = cv2.COLOR_BGRA2GRAY if img.shape[2] == 4 else cv2.COLOR_BGR2GRAY
+        img = cv2.cvtColor(img, code)
+    return np.ascontiguousarray(img)
+
+
+def to_bgr_u8(img: np.ndarray, name: str = "image") -> np.ndarray:
+    g = img
+    if img.dtype == np.uint16:
+        g = (img >> 8).astype(np.uint8)
+    if g.ndim == 2:
+        return cv2.cvtColor(g, cv2.COLOR_GRAY2BGR)
+    if g.shape[2] == 4:
+        return cv2.cvtColor(g, cv2.COLOR_BGRA2BGR)
+    return g
+
+
+def read_image(path, gray: bool = True) -> np.ndarray:
+    """Read an image file (grey uint8 by default); raise ``ImageReadError`` saying why not."""
+    p = Path(path)
+    try:
+        data = np.fromfile(str(p), dtype=np.uint8)
+    except OSError as e:
+        raise ImageReadError(f"{p}: cannot read file ({e.strerror})") from None
+    if data.size == 0:
+        raise ImageReadError(f"{p}: file is empty")
+    # Check the header's pixel count before decoding a possibly enormous image.
+    img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED | cv2.IMREAD_ANYDEPTH)
+    if img is None:
+        raise ImageReadError(f"{p}: not a readable image (unknown format, truncated or corrupt)")
+    if img.shape[0] * img.shape[1] > MAX_PIXELS:
+        raise ImageReadError(f"{p}: image is {img.shape[1]}x{img.shape[0]} px, above the {MAX_PIXELS // 1_000_000} MP limit")
+    return to_gray_u8(img, str(p)) if gray else to_bgr_u8(img, str(p))

@@ -1,0 +1,192 @@
+"""Readers and writers for the project's data formats (see README "Data formats").
+
+* ``labels.jsonl``: one JSON object per line, image paths relative to the file.
+* ``marker.json``: ``{"name", "width_m", "height_m"}``.
+* area tables: CSV with ``area_px`` and one ``distance_<unit>`` column (ft, m, cm, in).
+"""
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from .errors import InputError
+
+UNIT_TO_M = {"m": 1.0, "cm": 0.01, "ft": 0.3048, "in": 0.0254, "mm": 0.001}
+# Units the conventions name for area tables.
+TABLE_UNITS = ("ft", "m", "cm", "in")
+
+
+@dataclass
+class LabelRecord:
+    """One line of a ``labels.jsonl`` file."""
+
+    image: Path  # absolute path
+    absent: bool = False
+    range_m: float | None = None
+    extra: dict = field(default_factory=dict)  # every other key of the line, unchanged
+    line: int = 0
+
+    def get(self, key, default=None):
+        return self.extra.get(key, default)
+
+
+def read_labels(path, require_range: bool = True) -> list[LabelRecord]:
+    """Read a ``labels.jsonl`` file.
+
+    Lines marked ``"absent": true`` need no range. With ``require_range`` every other line
+    must carry a positive finite ``range_m``; a line that does not raises ``InputError``
+    naming the file and the line.
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise InputError(f"{p}: labels file not found")
+    base = p.parent
+    out: list[LabelRecord] = []
+    with p.open("r", encoding="utf-8") as fh:
+        for i, raw in enumerate(fh, 1):
+            raw = raw.strip()
+            if not raw:
+                continue
+            try:
+                obj = json.loads(raw)
+            except json.JSONDecodeError as e:
+                raise InputError(f"{p}:{i}: not valid JSON ({e.msg})") from None
+            if not isinstance(obj, dict) or "image" not in obj:
+                raise InputError(f"{p}:{i}: each line must be an object with an 'image' key")
+            absent = bool(obj.get("absent", False))
+            rng = obj.get("range_m")
+            if rng is not None:
+                try:
+                    rng = float(rng)
+                except (TypeError, ValueError):
+                    raise InputError(f"{p}:{i}: range_m {obj.get('range_m')!r} is not a number") from None
+                if not math.isfinite(rng) or rng <= 0:
+                    raise InputError(f"{p}:{i}: range_m must be positive, got {obj.get('range_m')!r}")
+            elif require_range and not absent:
+                raise InputError(f"{p}:{i}: missing range_m for image {obj['image']!r}")
+            extra = {k: v for k, v in obj.items() if k not in ("image", "absent", "range_m")}
+            out.append(LabelRecord(image=(base / str(obj["image"])).resolve(), absent=absent,
+                                   range_m=rng, extra=extra, line=i))
+    if not out:
+        raise InputError(f"{p}: no labelled images")
+    return out
+
+
+def write_jsonl(path, rows) -> None:
+    """Write rows as JSON lines atomically."""
+    from .atomic import atomic_write
+
+    with atomic_write(path, "w") as fh:
+        for r in rows:
+            fh.write(json.dumps(r, allow_nan=False) + "\n")
+
+
+@dataclass
+class MarkerSpec:
+    name: str
+    width_m: float
+    height_m: float
+
+    def to_json(self) -> dict:
+        return {"name": self.name, "width_m": self.width_m, "height_m": self.height_m}
+
+
+def make_marker_spec(name: str, width_m, height_m) -> MarkerSpec:
+    from .camera import check_positive
+
+    return MarkerSpec(str(name), check_positive(width_m, "--width-m"), check_positive(height_m, "--height-m"))
+
+
+def read_marker_json(path) -> MarkerSpec:
+    p = Path(path)
+    try:
+        obj = json.loads(p.read_text(encoding="utf-8"))
+    except (OSError, json.JSONDecodeError) as e:
+        raise InputError(f"{p}: cannot read marker description ({e})") from None
+    for k in ("width_m", "height_m"):
+        if k not in obj:
+            raise InputError(f"{p}: missing {k!r}")
+    return make_marker_spec(obj.get("name", p.parent.name), obj["width_m"], obj["height_m"])
+
+
+@dataclass
+class AreaTable:
+    area_px: list[float]
+    distance: list[float]  # in ``unit``
+    unit: str
+    path: Path
+
+    @property
+    def distance_m(self) -> list[float]:
+        return [d * UNIT_TO_M[self.unit] for d in self.distance]
+
+
+def read_area_table(path) -> AreaTable:
+    """Read a thesis-style CSV area table (``area_px``, ``distance_<unit>``)."""
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except OSError as e:
+        raise InputError(f"{p}: cannot read area table ({e.strerror})") from None
+    rows = list(csv.reader(text.splitlines()))
+    if not rows:
+        raise InputError(f"{p}: empty area table")
+    header = [h.strip() for h in rows[0]]
+    if "area_px" not in header:
+        raise InputError(f"{p}: header must contain 'area_px', got {header}")
+    dist_cols = [h for h in header if h.startswith("distance_")]
+    if len(dist_cols) != 1:
+        raise InputError(f"{p}: need exactly one distance_<unit> column, got {dist_cols or 'none'}")
+    unit = dist_cols[0][len("distance_"):]
+    if unit not in TABLE_UNITS:
+        raise InputError(f"{p}: unit {unit!r} of column {dist_cols[0]!r} is not one of {', '.join(TABLE_UNITS)}")
+    ia, idist = header.index("area_px"), header.index(dist_cols[0])
+    areas, dists = [], []
+    for lineno, r in enumerate(rows[1:], 2):
+        if not r or all(not c.strip() for c in r):
+            continue
+        try:
+            a, d = float(r[ia]), float(r[idist])
+        except (ValueError, IndexError):
+            raise InputError(f"{p}:{lineno}: not numbers: {r}") from None
+        if not (math.isfinite(a) and a > 0):
+            raise InputError(f"{p}:{lineno}: area_px must be positive, got {r[ia]!r}")
+        if not (math.isfinite(d) and d > 0):
+            raise InputError(f"{p}:{lineno}: {dist_cols[0]} must be positive, got {r[idist]!r}")
+        areas.append(a)
+        dists.append(d)
+    if not areas:
+        raise InputError(f"{p}: no data rows")
+    return AreaTable(areas, dists, unit, p)
+
+
+IMAGE_EXTS = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp", ".pgm", ".ppm"}
+
+
+def expand_image_inputs(inputs) -> list[Path]:
+    """Files and folders (searched non-recursively, sorted) to a list of image paths.
+
+    Files are kept whatever their extension (so a broken file is reported, not skipped);
+    folders contribute files with image extensions. A missing path raises ``InputError``.
+    """
+    out: list[Path] = []
+    for item in inputs:
+        p = Path(item)
+        if p.is_dir():
+            out.extend(sorted(q for q in p.iterdir() if q.is_file() and q.suffix.lower() in IMAGE_EXTS))
+        elif p.exists():
+            out.append(p)
+        else:
+            raise InputError(f"{p}: no such file or folder")
+    return out
+
+
+def relpath(p, start) -> str:
+    try:
+        return os.path.relpath(p, start)
+    except ValueError:
+        return str(p)
