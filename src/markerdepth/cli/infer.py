@@ -1,0 +1,78 @@
+"""``markerdepth infer``: range images with an exported model (torch-free)."""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+HELP = """Find the marker in each image, measure its quadrilateral and range it with the
+ONNX model. Writes one JSON line per image (fields: image, found, range_m, depth_m,
+view_angle_deg, tilt_deg, pan_deg, corners_px, score, range_sigma_m, position_m, rotation).
+An image that cannot be read gets an "error" field and the run goes on.
+Needs only numpy, opencv and onnxruntime."""
+
+
+def register(sub) -> None:
+    p = sub.add_parser("infer", help="range images with RUN/marker.onnx",
+                       description=HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("inputs", nargs="+", metavar="IMAGES_OR_FOLDERS", help="image files and/or folders of images")
+    p.add_argument("--model", required=True, help="markerdepth ONNX file (from `markerdepth train`)")
+    p.add_argument("--hfov", type=float, help="camera horizontal angle of view, degrees (default: the model's camera)")
+    p.add_argument("--out", help="results file (JSON lines; default: standard output)")
+    p.add_argument("--annotate", metavar="DIR", help="also write annotated copies of the images here")
+    p.add_argument("--threads", type=int, default=1, help="CPU threads (default 1)")
+    p.set_defaults(func=run)
+
+
+def annotate(image_path, result: dict, out_dir: Path) -> None:
+    import cv2
+    import numpy as np
+
+    from ..atomic import atomic_write_bytes
+    from ..imageio import read_image
+
+    img = read_image(image_path, gray=False).copy()
+    if result.get("found"):
+        c = np.asarray(result["corners_px"], np.float64)
+        cv2.polylines(img, [np.round(c * 4).astype(np.int32)], True, (0, 255, 0), 2, cv2.LINE_AA, shift=2)
+        cv2.circle(img, tuple(np.round(c[0]).astype(int)), 4, (0, 0, 255), -1)
+        text = f"{result['range_m']:.3f} m +- {result['range_sigma_m']:.3f}  view {result['view_angle_deg']:.0f} deg"
+        org = (int(c[:, 0].min()), max(15, int(c[:, 1].min()) - 8))
+    else:
+        text, org = "marker not found", (10, 25)
+    cv2.putText(img, text, org, cv2.FONT_HERSHEY_SIMPLEX, 0.6, (0, 0, 0), 3, cv2.LINE_AA)
+    cv2.putText(img, text, org, cv2.FONT_HERSHEY_SIMPLEX, 0.6, (255, 255, 255), 1, cv2.LINE_AA)
+    ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 90])
+    atomic_write_bytes(out_dir / (Path(image_path).stem + "_annotated.jpg"), buf.tobytes())
+
+
+def run(args) -> int:
+    from ..labels import expand_image_inputs
+    from ..runtime import Ranger
+    from ._progress import Progress
+
+    ranger = Ranger(args.model, hfov_deg=args.hfov, threads=args.threads)
+    paths = expand_image_inputs(args.inputs)
+    ann = Path(args.annotate) if args.annotate else None
+    if ann:
+        ann.mkdir(parents=True, exist_ok=True)
+    out = open(args.out, "w", encoding="utf-8") if args.out else sys.stdout
+    n_found = n_err = 0
+    try:
+        with Progress(len(paths), "infer", enabled=None if args.out else False) as bar:
+            for path, res in zip(paths, ranger.range_many(paths)):
+                out.write(json.dumps(res) + "\n")
+                out.flush()
+                n_found += bool(res.get("found"))
+                if res.get("error"):
+                    n_err += 1
+                    print(f"markerdepth infer: {res['error']}", file=sys.stderr)
+                elif ann:
+                    annotate(path, res, ann)
+                bar.update()
+    finally:
+        if out is not sys.stdout:
+            out.close()
+    print(f"markerdepth infer: {len(paths)} images, marker found in {n_found}, {n_err} unreadable", file=sys.stderr)
+    return 0

@@ -1,0 +1,79 @@
+"""``markerdepth train``: learn a marker from its template and export ``RUN/marker.onnx``."""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from ..errors import InputError
+
+HELP = """Render synthetic scenes of the marker, run the real detector on them, train the range
+regressor (physics-started MLP with uncertainty), validate on held-out scenes beside the
+thesis' power fit, and export one self-contained ONNX file with a training report.
+
+The camera must be known one way or the other:
+  --hfov DEG                 horizontal angle of view of the whole image, or
+  --captured LABELS.jsonl    3+ real photos at known ranges (labels.jsonl); their ranges fix
+                             the camera's scale (the thesis' situation, no angle of view).
+
+Writes RUN/marker.onnx, RUN/report.md and RUN/report.json.
+"""
+
+
+def register(sub) -> None:
+    p = sub.add_parser("train", help="train a marker and export RUN/marker.onnx",
+                       description=HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--template", required=True, help="template image of the marker (a photo or scan, fronto-parallel)")
+    p.add_argument("--width-m", type=float, required=True, help="physical width of the marker, metres")
+    p.add_argument("--height-m", type=float, required=True, help="physical height of the marker, metres")
+    p.add_argument("--out", required=True, help="run folder to write (created)")
+    p.add_argument("--name", help="marker name (default: the template's file name)")
+    p.add_argument("--hfov", type=float, help="camera horizontal angle of view, degrees (1-179)")
+    p.add_argument("--image-size", default="640x480", help="camera image size WxH (default 640x480)")
+    p.add_argument("--captured", action="append", default=[], metavar="LABELS.jsonl",
+                   help="labels.jsonl of real photos at known ranges (repeatable)")
+    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--n-train", type=int, default=2000, help="synthetic training scenes (default 2000)")
+    p.add_argument("--n-val", type=int, default=400, help="synthetic validation scenes (default 400)")
+    p.add_argument("--range-m", type=float, nargs=2, default=(0.3, 10.0), metavar=("MIN", "MAX"),
+                   help="range span of the synthetic scenes, metres (default 0.3 10)")
+    p.add_argument("--max-view-angle", type=float, default=60.0, help="largest view angle rendered, degrees (default 60)")
+    p.add_argument("--backgrounds", help="folder of background photos to use besides procedural ones")
+    p.add_argument("--epochs", type=int, default=300, help="training epochs (early stopping; default 300)")
+    p.add_argument("--workers", type=int, default=2, help="render/detect worker processes (default 2)")
+    p.set_defaults(func=run)
+
+
+def tqdm_progress(desc, total):
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=desc, unit="it", file=sys.stderr, dynamic_ncols=True, leave=False)
+
+
+def run(args) -> int:
+    from ..camera import check_hfov, parse_image_size
+    from ..imageio import read_image
+    from ..labels import make_marker_spec
+
+    template = read_image(args.template, gray=False)
+    marker = make_marker_spec(args.name or Path(args.template).stem, args.width_m, args.height_m)
+    if args.hfov is not None:
+        check_hfov(args.hfov)
+    size = parse_image_size(args.image_size)
+    if args.n_train < 100 or args.n_val < 40:
+        raise InputError("--n-train must be at least 100 and --n-val at least 40")
+    lo, hi = args.range_m
+    if not (0 < lo < hi):
+        raise InputError(f"--range-m: need 0 < MIN < MAX, got {lo} {hi}")
+    try:
+        from markerdepth.training.pipeline import TrainOptions, run_training
+    except ImportError as e:
+        raise InputError(f"training needs the 'train' extra (pip install 'markerdepth[train]'): {e}") from None
+    opt = TrainOptions(template_bgr=template, marker=marker, out_dir=Path(args.out), hfov_deg=args.hfov,
+                       image_size=size, captured=args.captured, seed=args.seed, n_train=args.n_train,
+                       n_val=args.n_val, range_m=(lo, hi), max_view_angle_deg=args.max_view_angle,
+                       background_dir=args.backgrounds, workers=max(1, args.workers), epochs=args.epochs)
+    report = run_training(opt, progress_factory=tqdm_progress)
+    print(Path(args.out) / "report.md")
+    print((Path(args.out) / "report.md").read_text(encoding="utf-8"))
+    return 0

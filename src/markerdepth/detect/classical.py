@@ -1,0 +1,282 @@
+"""Classical template detector: SIFT keypoints, ratio-test matching, a MAGSAC homography,
+a quality gate, and a photometric (ECC) sub-pixel refinement of the homography.
+
+The template's physical outline is its outer pixel boundary: template pixel coordinates
+(-0.5, -0.5) .. (w - 0.5, h - 0.5) (origin at the top-left pixel's centre, as OpenCV). The
+detected corners are that outline mapped into the frame, TL, TR, BR, BL.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass, field
+
+import cv2
+import numpy as np
+
+from ..errors import InputError, TrainingError
+from ..imageio import to_gray_u8
+
+
+@dataclass
+class DetectorConfig:
+    """Tunable detector settings (stored in the model file's metadata)."""
+
+    max_template_side: int = 480  # template is resized so its longer side is at most this
+    max_features: int = 3000  # SIFT features kept in a frame
+    ratio: float = 0.8  # Lowe's ratio test
+    ransac_px: float = 4.0  # MAGSAC threshold, pixels
+    min_inliers: int = 6
+    min_inlier_frac: float = 0.15  # inliers / ratio-test matches
+    min_side_px: float = 8.0
+    refine: bool = True  # ECC photometric refinement
+    ecc_iters: int = 40
+    min_ecc: float = 0.55  # minimum ECC correlation coefficient for a detection
+    max_refine_shift_px: float = 6.0  # a refinement moving a corner further than this (relative to size) is refused
+    equalize: bool = False  # histogram-equalise frames (strong lighting changes)
+    contrast_threshold: float = 0.02  # SIFT contrast threshold (OpenCV default 0.04): more features on small markers
+    template_levels: int = 4  # template pyramid levels described by SIFT
+
+    @classmethod
+    def from_dict(cls, d: dict | None) -> "DetectorConfig":
+        d = dict(d or {})
+        known = {f for f in cls.__dataclass_fields__}
+        return cls(**{k: v for k, v in d.items() if k in known})
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass
+class Detection:
+    """Result of one detection. ``corners`` is ``(4, 2)`` float64 px (TL, TR, BR, BL) or None."""
+
+    found: bool
+    corners: np.ndarray | None = None
+    score: float = 0.0
+    inliers: int = 0
+    matches: int = 0
+    ecc: float | None = None
+    ms: float = 0.0
+    reason: str = ""
+    extra: dict = field(default_factory=dict)
+
+
+def _outline(w: float, h: float) -> np.ndarray:
+    return np.array([[-0.5, -0.5], [w - 0.5, -0.5], [w - 0.5, h - 0.5], [-0.5, h - 0.5]], np.float64)
+
+
+def _apply_h(H: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    p = np.concatenate([pts, np.ones((len(pts), 1))], 1) @ H.T
+    return p[:, :2] / p[:, 2:3]
+
+
+def quad_ok(corners: np.ndarray, image_size: tuple[int, int], min_side: float) -> str:
+    """'' when the quad is plausible, else the reason it is not."""
+    if not np.all(np.isfinite(corners)):
+        return "non-finite corners"
+    d = np.roll(corners, -1, axis=0) - corners
+    cross = d[:, 0] * np.roll(d[:, 1], -1) - d[:, 1] * np.roll(d[:, 0], -1)
+    if not np.all(cross > 0):  # TL,TR,BR,BL is clockwise on screen (y down): all crosses positive
+        return "quad not convex or mirrored"
+    sides = np.linalg.norm(d, axis=1)
+    if sides.min() < min_side:
+        return f"quad too small (shortest side {sides.min():.1f} px)"
+    if sides[0] / sides[2] > 4 or sides[2] / sides[0] > 4 or sides[1] / sides[3] > 4 or sides[3] / sides[1] > 4:
+        return "quad too foreshortened"
+    w, h = image_size
+    if np.any(np.abs(corners[:, 0] - w / 2) > 2.5 * w) or np.any(np.abs(corners[:, 1] - h / 2) > 2.5 * h):
+        return "quad far outside the frame"
+    return ""
+
+
+class TemplateDetector:
+    """Finds one planar marker, given its template image, in grey frames.
+
+    Raises ``TrainingError`` when the template has too little texture for keypoints.
+    """
+
+    def __init__(self, template, config: DetectorConfig | None = None, name: str = "template"):
+        self.config = config or DetectorConfig()
+        gray = to_gray_u8(np.asarray(template), name)
+        h0, w0 = gray.shape
+        s = min(1.0, self.config.max_template_side / max(h0, w0))
+        if s < 1.0:
+            gray = cv2.resize(gray, (round(w0 * s), round(h0 * s)), interpolation=cv2.INTER_AREA)
+        self.template = gray
+        self.th, self.tw = gray.shape
+        self.original_size = (w0, h0)
+        self._sift = cv2.SIFT_create(nfeatures=self.config.max_features, contrastThreshold=self.config.contrast_threshold)
+        pts, descs = self._template_features(gray)
+        if len(pts) < 20:
+            raise TrainingError(
+                f"{name}: the template has too little texture ({len(pts)} keypoints, need 20); "
+                "use a photo of a textured object or a printed tag")
+        self.t_pts = pts
+        self.t_desc = descs
+        # matches closer than this in the template are "the same point" for the ratio test
+        self._same_point_px = 0.03 * max(self.tw, self.th)
+        self._matcher = cv2.BFMatcher(cv2.NORM_L2)
+        self._matcher.add([descs])
+        self._matcher.train()
+        self.outline = _outline(self.tw, self.th)
+        self._ecc_cache: dict[int, tuple[np.ndarray, float, float]] = {}
+
+    def _template_features(self, gray: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """SIFT features of the template at several scales (1, 1/2, 1/4, 1/8), in template
+        pixel coordinates: a far marker shows only the coarse structure, which the
+        downscaled copies describe as it appears in the frame."""
+        pts, descs = [], []
+        h, w = gray.shape
+        for level in range(self.config.template_levels):
+            s = 0.5 ** level
+            if min(w, h) * s < 24:
+                break
+            img = gray if level == 0 else cv2.resize(gray, (round(w * s), round(h * s)), interpolation=cv2.INTER_AREA)
+            sx, sy = img.shape[1] / w, img.shape[0] / h
+            kp, desc = self._sift.detectAndCompute(img, None)
+            if desc is None or not kp:
+                continue
+            p = np.float32([k.pt for k in kp])
+            p[:, 0] = (p[:, 0] + 0.5) / sx - 0.5
+            p[:, 1] = (p[:, 1] + 0.5) / sy - 0.5
+            pts.append(p)
+            descs.append(desc)
+        if not pts:
+            return np.zeros((0, 2), np.float32), np.zeros((0, 128), np.float32)
+        return np.concatenate(pts), np.concatenate(descs)
+
+    # ------------------------------------------------------------------ public
+    def detect(self, image, roi: tuple[int, int, int, int] | None = None) -> Detection:
+        """Detect the marker in ``image`` (grey or colour array). ``roi`` = (x0, y0, x1, y1) limits
+        the keypoint search (tracking); corners are in full-frame pixels."""
+        t0 = time.perf_counter()
+        gray = to_gray_u8(np.asarray(image))
+        det = self._detect(gray, roi)
+        det.ms = (time.perf_counter() - t0) * 1000.0
+        return det
+
+    # ----------------------------------------------------------------- private
+    def _detect(self, gray: np.ndarray, roi) -> Detection:
+        cfg = self.config
+        H_img, W_img = gray.shape
+        if roi is not None:
+            x0, y0, x1, y1 = (int(v) for v in roi)
+            x0, y0 = max(0, x0), max(0, y0)
+            x1, y1 = min(W_img, x1), min(H_img, y1)
+            if x1 - x0 < 16 or y1 - y0 < 16:
+                return Detection(False, reason="empty search region")
+            search = gray[y0:y1, x0:x1]
+            offset = np.array([x0, y0], np.float32)
+        else:
+            search, offset = gray, np.zeros(2, np.float32)
+        if cfg.equalize:
+            search = cv2.equalizeHist(search)
+        kp, desc = self._sift.detectAndCompute(search, None)
+        if desc is None or len(kp) < cfg.min_inliers:
+            return Detection(False, reason="too few keypoints in frame")
+        knn = self._matcher.knnMatch(desc, k=4)
+        src, dst = [], []
+        tp = self.t_pts
+        same = self._same_point_px
+        for m in knn:
+            if not m:
+                continue
+            best = m[0]
+            p0 = tp[best.trainIdx]
+            # ratio test against the nearest neighbour at another template location (the
+            # same point seen at another template scale is no competitor)
+            second = None
+            for cand in m[1:]:
+                q = tp[cand.trainIdx]
+                if abs(q[0] - p0[0]) + abs(q[1] - p0[1]) > same:
+                    second = cand
+                    break
+            if second is None or best.distance < cfg.ratio * second.distance:
+                src.append(p0)
+                dst.append(kp[best.queryIdx].pt)
+        n_match = len(src)
+        if n_match < cfg.min_inliers:
+            return Detection(False, matches=n_match, reason=f"too few matches ({n_match})")
+        src = np.float32(src)
+        dst = np.float32(dst) + offset
+        H, mask = cv2.findHomography(src, dst, cv2.USAC_MAGSAC, cfg.ransac_px, maxIters=2000, confidence=0.999)
+        if H is None or mask is None:
+            return Detection(False, matches=n_match, reason="no homography")
+        inl = mask.ravel().astype(bool)
+        n_inl = int(inl.sum())
+        if n_inl < cfg.min_inliers or n_inl < cfg.min_inlier_frac * n_match:
+            return Detection(False, matches=n_match, inliers=n_inl, reason=f"too few inliers ({n_inl}/{n_match})")
+        # least-squares polish on the inliers
+        H2, _ = cv2.findHomography(src[inl], dst[inl], 0)
+        if H2 is not None:
+            H = H2
+        corners = _apply_h(H, self.outline)
+        why = quad_ok(corners, (W_img, H_img), cfg.min_side_px)
+        if why:
+            return Detection(False, matches=n_match, inliers=n_inl, reason=why)
+        ecc = None
+        if cfg.refine:
+            refined, ecc = self._refine(gray, H, corners)
+            if refined is not None:
+                corners = refined
+            if ecc is None or ecc < cfg.min_ecc:
+                return Detection(False, matches=n_match, inliers=n_inl, ecc=ecc,
+                                 reason=f"photometric check failed (ecc {ecc if ecc is None else round(ecc, 3)})")
+        score = (1.0 - math.exp(-n_inl / 20.0)) * (1.0 if ecc is None else float(np.clip((ecc - 0.3) / 0.6, 0, 1)))
+        return Detection(True, corners=corners.astype(np.float64), score=float(score), inliers=n_inl,
+                         matches=n_match, ecc=ecc)
+
+    def _scaled_template(self, scale: float) -> tuple[np.ndarray, float, float]:
+        """Template resized to about ``scale`` (<= 1), cached by size; returns (img, sx, sy)."""
+        tw = max(16, int(round(self.tw * scale)))
+        if tw not in self._ecc_cache:
+            th = max(16, int(round(self.th * tw / self.tw)))
+            img = self.template if tw >= self.tw else cv2.resize(self.template, (tw, th), interpolation=cv2.INTER_AREA)
+            self._ecc_cache[tw] = (img, img.shape[1] / self.tw, img.shape[0] / self.th)
+        return self._ecc_cache[tw]
+
+    def _refine(self, gray: np.ndarray, H: np.ndarray, corners: np.ndarray):
+        """ECC homography refinement; returns (corners or None, correlation or None)."""
+        cfg = self.config
+        sides = np.linalg.norm(np.roll(corners, -1, axis=0) - corners, axis=1)
+        scale = float(np.clip(max(sides[0], sides[2]) / self.tw, 0.05, 1.0))
+        # never refine on a template bigger than needed; cap work at ~160 px wide
+        scale = min(scale, 160.0 / self.tw) if self.tw > 160 else scale
+        tpl, sx, sy = self._scaled_template(scale)
+        # template-pixel coords -> scaled-template coords: x_s = (x + 0.5) * sx - 0.5
+        S = np.array([[sx, 0, 0.5 * sx - 0.5], [0, sy, 0.5 * sy - 0.5], [0, 0, 1.0]])
+        W0 = (H @ np.linalg.inv(S)).astype(np.float32)
+        W0 /= W0[2, 2]
+        crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, cfg.ecc_iters, 1e-4)
+        try:
+            ecc, W = cv2.findTransformECC(tpl, gray, W0.copy(), cv2.MOTION_HOMOGRAPHY, crit, None, 3)
+        except cv2.error:
+            # ECC did not converge (e.g. a flat or heavily occluded region): score the
+            # unrefined homography by its correlation instead.
+            return None, self._correlation(gray, W0, tpl)
+        outline_s = _outline(tpl.shape[1], tpl.shape[0])
+        new = _apply_h(W.astype(np.float64), outline_s)
+        shift = np.abs(new - corners).max()
+        if not np.all(np.isfinite(new)) or shift > max(cfg.max_refine_shift_px, 0.05 * sides.min()):
+            return None, self._correlation(gray, W0, tpl)
+        if quad_ok(new, (gray.shape[1], gray.shape[0]), cfg.min_side_px):
+            return None, self._correlation(gray, W0, tpl)
+        return new, float(ecc)
+
+    @staticmethod
+    def _correlation(gray: np.ndarray, W: np.ndarray, tpl: np.ndarray) -> float:
+        """Zero-mean normalised correlation between the template and the frame warped back."""
+        back = cv2.warpPerspective(gray, W.astype(np.float64), (tpl.shape[1], tpl.shape[0]),
+                                   flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
+        a = tpl.astype(np.float32).ravel() - tpl.mean()
+        b = back.astype(np.float32).ravel() - back.mean()
+        den = float(np.linalg.norm(a) * np.linalg.norm(b))
+        return float(a @ b / den) if den > 0 else 0.0
+
+
+def check_image_for_detection(image, name: str = "image") -> np.ndarray:
+    """Grey uint8 view of ``image`` or an ``InputError`` naming it."""
+    if image is None:
+        raise InputError(f"{name}: no image")
+    return to_gray_u8(np.asarray(image), name)

@@ -1,0 +1,125 @@
+"""The model file contract: one ONNX file whose metadata (key ``markerdepth``, JSON) carries
+everything the runtime needs. Torch-free; validated on load, schema version first.
+
+Metadata schema, version 1::
+
+    {
+      "schema_version": 1,
+      "format": "markerdepth-range-model",
+      "package_version": "0.1.0",
+      "created_utc": "...",
+      "marker": {"name": str, "width_m": float, "height_m": float},
+      "template": {"png_base64": str, "width": int, "height": int},   # grey PNG the detector uses
+      "detector": {"kind": "sift-magsac-ecc", "config": {...DetectorConfig}},
+      "camera": {"mode": "hfov" | "calibrated", "image_size": [W, H],
+                 "hfov_deg": float | null, "intrinsics": [fx, fy, cx, cy] | null},
+      "io": {"inputs": {"corners": "(B, 4, 2) float32 px", "intrinsics": "(B, 4) float32 fx,fy,cx,cy"},
+             "outputs": [names...]},
+      "power_fit": {"a", "b", "c", "area": "box", "unit": "m", "n": int} | null,
+      "training": {...summary: sizes, seconds, validation errors}
+    }
+"""
+from __future__ import annotations
+
+import base64
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from .errors import ModelFileError
+
+METADATA_KEY = "markerdepth"
+SCHEMA_VERSION = 1
+FORMAT = "markerdepth-range-model"
+REQUIRED = ("marker", "template", "detector", "camera", "io")
+
+
+def encode_template(gray: np.ndarray) -> dict:
+    ok, buf = cv2.imencode(".png", gray)
+    if not ok:
+        raise ModelFileError("cannot encode the template as PNG")
+    return {"png_base64": base64.b64encode(buf.tobytes()).decode("ascii"),
+            "width": int(gray.shape[1]), "height": int(gray.shape[0])}
+
+
+def decode_template(entry: dict, source: str) -> np.ndarray:
+    try:
+        raw = base64.b64decode(entry["png_base64"], validate=True)
+    except (KeyError, TypeError, ValueError) as e:
+        raise ModelFileError(f"{source}: template in metadata is not base64 PNG ({e})") from None
+    img = cv2.imdecode(np.frombuffer(raw, np.uint8), cv2.IMREAD_GRAYSCALE)
+    if img is None:
+        raise ModelFileError(f"{source}: template in metadata does not decode")
+    return img
+
+
+def validate_metadata(meta, source: str = "model") -> dict:
+    """Check a metadata dict; schema version first. Returns it or raises ``ModelFileError``."""
+    if not isinstance(meta, dict):
+        raise ModelFileError(f"{source}: metadata is not a JSON object")
+    version = meta.get("schema_version")
+    if not isinstance(version, int):
+        raise ModelFileError(f"{source}: metadata has no integer schema_version")
+    if version > SCHEMA_VERSION:
+        raise ModelFileError(
+            f"{source}: schema version {version} is newer than this markerdepth understands "
+            f"({SCHEMA_VERSION}); upgrade markerdepth")
+    if version < 1:
+        raise ModelFileError(f"{source}: unknown schema version {version}")
+    if meta.get("format") != FORMAT:
+        raise ModelFileError(f"{source}: metadata format is {meta.get('format')!r}, not {FORMAT!r}")
+    missing = [k for k in REQUIRED if k not in meta]
+    if missing:
+        raise ModelFileError(f"{source}: metadata lacks {', '.join(missing)}")
+    m = meta["marker"]
+    try:
+        if not (float(m["width_m"]) > 0 and float(m["height_m"]) > 0):
+            raise ModelFileError(f"{source}: marker size must be positive, got {m}")
+    except (KeyError, TypeError, ValueError):
+        raise ModelFileError(f"{source}: marker entry malformed: {m!r}") from None
+    cam = meta["camera"]
+    if cam.get("mode") not in ("hfov", "calibrated"):
+        raise ModelFileError(f"{source}: camera mode {cam.get('mode')!r} is not 'hfov' or 'calibrated'")
+    size = cam.get("image_size")
+    if not (isinstance(size, list) and len(size) == 2 and all(isinstance(v, int) and v > 0 for v in size)):
+        raise ModelFileError(f"{source}: camera image_size malformed: {size!r}")
+    return meta
+
+
+def load_session_and_metadata(path, threads: int = 1):
+    """Open a markerdepth ONNX file: ``(onnxruntime.InferenceSession, metadata dict)``.
+
+    The session is set up for small CPUs: ``threads`` intra-op threads, one inter-op
+    thread, sequential execution and no spinning thread pools.
+    """
+    import onnxruntime as ort
+
+    p = Path(path)
+    if not p.is_file():
+        raise ModelFileError(f"{p}: model file not found")
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = max(1, int(threads))
+    so.inter_op_num_threads = 1
+    so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    so.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    so.add_session_config_entry("session.inter_op.allow_spinning", "0")
+    so.log_severity_level = 3
+    try:
+        sess = ort.InferenceSession(str(p), sess_options=so, providers=["CPUExecutionProvider"])
+    except Exception as e:  # ORT raises its own pybind exception types; report them as ours
+        raise ModelFileError(f"{p}: not a loadable ONNX model ({str(e).splitlines()[0][:200]})") from None
+    custom = sess.get_modelmeta().custom_metadata_map
+    if METADATA_KEY not in custom:
+        raise ModelFileError(f"{p}: an ONNX file, but not a markerdepth model (no '{METADATA_KEY}' metadata)")
+    try:
+        meta = json.loads(custom[METADATA_KEY])
+    except json.JSONDecodeError as e:
+        raise ModelFileError(f"{p}: markerdepth metadata is not valid JSON ({e.msg})") from None
+    validate_metadata(meta, str(p))
+    names = [o.name for o in sess.get_outputs()]
+    missing = [n for n in meta["io"].get("outputs", []) if n not in names]
+    if missing:
+        raise ModelFileError(f"{p}: outputs {missing} named in metadata are missing from the graph")
+    return sess, meta

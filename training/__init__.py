@@ -1,0 +1,1 @@
+"""markerdepth.training (installed under the markerdepth import name)."""

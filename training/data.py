@@ -1,0 +1,207 @@
+"""Training data: synthetic scenes run through the real detector, and captured photos.
+
+Rendering and detection run in worker processes (``workers``), each scene deterministic
+by ``(seed, index)``, so a dataset is reproducible whatever the number of workers.
+"""
+from __future__ import annotations
+
+import multiprocessing as mp
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from markerdepth.detect import DetectorConfig, TemplateDetector
+from markerdepth.errors import InputError, MarkerDepthError
+from markerdepth.imageio import read_image
+from markerdepth.labels import read_labels
+
+
+@dataclass
+class DetectionSet:
+    """Detected corners with ground truth. corners: (N, 4, 2); intrinsics: (N, 4); range_m: (N,)."""
+
+    corners: np.ndarray
+    intrinsics: np.ndarray
+    range_m: np.ndarray
+    labels: list = field(default_factory=list)  # per row: the label dict
+    n_scenes: int = 0  # scenes tried (found or not)
+    n_absent: int = 0
+    false_alarms: int = 0
+    misses: list = field(default_factory=list)  # labels of present-but-missed scenes
+
+    @property
+    def n(self) -> int:
+        return len(self.range_m)
+
+    def subset(self, mask) -> "DetectionSet":
+        idx = np.flatnonzero(mask)
+        return DetectionSet(self.corners[idx], self.intrinsics[idx], self.range_m[idx],
+                            [self.labels[i] for i in idx], len(idx))
+
+    @staticmethod
+    def concat(sets: list["DetectionSet"]) -> "DetectionSet":
+        sets = [s for s in sets if s is not None and s.n]
+        if not sets:
+            return DetectionSet(np.zeros((0, 4, 2)), np.zeros((0, 4)), np.zeros(0))
+        return DetectionSet(np.concatenate([s.corners for s in sets]), np.concatenate([s.intrinsics for s in sets]),
+                            np.concatenate([s.range_m for s in sets]), sum((s.labels for s in sets), []),
+                            sum(s.n_scenes for s in sets))
+
+
+# ----------------------------------------------------------------- workers
+_STATE: dict = {}
+
+
+def _init_worker(template_bgr, width_m, height_m, config, seed, det_cfg):
+    import cv2
+    import torch
+
+    torch.set_num_threads(1)
+    cv2.setNumThreads(1)
+    from markerdepth.data_gen.render import SceneRenderer
+
+    _STATE["renderer"] = SceneRenderer(template_bgr, width_m, height_m, config, seed)
+    _STATE["detector"] = TemplateDetector(template_bgr, det_cfg)
+
+
+def _render_detect(index: int) -> tuple[dict, np.ndarray | None]:
+    import cv2
+
+    img, label = _STATE["renderer"].render_index(index)
+    det = _STATE["detector"].detect(cv2.cvtColor(img, cv2.COLOR_BGR2GRAY))
+    return label, (det.corners if det.found else None)
+
+
+def synthetic_detections(template_bgr: np.ndarray, width_m: float, height_m: float, config, n: int, seed: int,
+                         det_cfg: DetectorConfig, workers: int = 2, progress=None) -> DetectionSet:
+    """Render ``n`` scenes (``SceneRenderer.render_index(i)``), detect, collect found ones."""
+    args = (template_bgr, width_m, height_m, config, seed, det_cfg)
+    results = []
+    if workers <= 1:
+        _init_worker(*args)
+        for i in range(n):
+            results.append(_render_detect(i))
+            if progress:
+                progress(1)
+    else:
+        ctx = mp.get_context("spawn")
+        with ctx.Pool(workers, initializer=_init_worker, initargs=args) as pool:
+            for r in pool.imap(_render_detect, range(n), chunksize=8):
+                results.append(r)
+                if progress:
+                    progress(1)
+    return _collect(results)
+
+
+def _collect(results) -> DetectionSet:
+    corners, intr, rng, labels, misses = [], [], [], [], []
+    n_absent = false_alarms = 0
+    for label, c in results:
+        if label.get("absent"):
+            n_absent += 1
+            false_alarms += c is not None
+            continue
+        if c is None:
+            misses.append(label)
+            continue
+        corners.append(c)
+        intr.append([label["fx"], label["fy"], label["cx"], label["cy"]])
+        rng.append(label["range_m"])
+        labels.append(label)
+    ds = DetectionSet(np.asarray(corners, np.float64).reshape(-1, 4, 2), np.asarray(intr, np.float64).reshape(-1, 4),
+                      np.asarray(rng, np.float64), labels, len(results), n_absent, false_alarms, misses)
+    return ds
+
+
+# ---------------------------------------------------------------- captured
+@dataclass
+class CapturedSet:
+    """Captured photos with known ranges: corners (N, 4, 2), range_m (N,), image sizes (N, 2)."""
+
+    corners: np.ndarray
+    range_m: np.ndarray
+    sizes: np.ndarray
+    paths: list
+    errors: list  # (path, reason) of frames that could not be used
+
+
+def captured_detections(label_files, detector: TemplateDetector, progress=None) -> CapturedSet:
+    """Detect the marker in every captured photo of the given ``labels.jsonl`` files.
+
+    A photo that cannot be read or where the marker is not found is reported in ``errors``;
+    the others are used.
+    """
+    corners, ranges, sizes, paths, errors = [], [], [], [], []
+    for lf in label_files:
+        for rec in read_labels(lf, require_range=True):
+            if rec.absent:
+                continue
+            try:
+                gray = read_image(rec.image)
+            except MarkerDepthError as e:
+                errors.append((str(rec.image), str(e)))
+                continue
+            det = detector.detect(gray)
+            if progress:
+                progress(1)
+            if not det.found:
+                errors.append((str(rec.image), f"marker not found ({det.reason})"))
+                continue
+            corners.append(det.corners)
+            ranges.append(rec.range_m)
+            sizes.append((gray.shape[1], gray.shape[0]))
+            paths.append(str(rec.image))
+    return CapturedSet(np.asarray(corners, np.float64).reshape(-1, 4, 2), np.asarray(ranges, np.float64),
+                       np.asarray(sizes, np.int64).reshape(-1, 2), paths, errors)
+
+
+def calibrate_focal(captured: CapturedSet, width_m: float, height_m: float) -> float:
+    """Focal length (px) that best explains captured ranges: 1-D robust fit of the closed-form
+    pose range to the known ranges (the thesis' situation: no angle of view, known distances).
+
+    Needs three or more frames of one image size.
+    """
+    from markerdepth.geometry import pose_ippe
+
+    if captured.corners.shape[0] < 3:
+        raise InputError(f"need at least 3 captured frames with the marker found to fix the camera's scale, "
+                         f"got {captured.corners.shape[0]}")
+    if len({tuple(s) for s in captured.sizes.tolist()}) != 1:
+        raise InputError("captured frames must all have the same image size to calibrate one camera")
+    w, h = captured.sizes[0]
+
+    def cost(f):
+        intr = (f, f, (w - 1) / 2, (h - 1) / 2)
+        res = []
+        for c, r in zip(captured.corners, captured.range_m):
+            _, t = pose_ippe(c, intr, width_m, height_m)
+            res.append(np.log(np.linalg.norm(t) / r))
+        return float(np.median(np.abs(res))), float(np.median(res))
+
+    # range is (to first order) proportional to f: one multiplicative update, then golden search
+    f = float(w)
+    for _ in range(3):
+        _, med = cost(f)
+        f = f * np.exp(-med)
+    lo, hi = f * 0.8, f * 1.25
+    g = (np.sqrt(5) - 1) / 2
+    a, b = hi - g * (hi - lo), lo + g * (hi - lo)
+    for _ in range(40):
+        if cost(a)[0] < cost(b)[0]:
+            hi, b = b, a
+            a = hi - g * (hi - lo)
+        else:
+            lo, a = a, b
+            b = lo + g * (hi - lo)
+    return float((lo + hi) / 2)
+
+
+def check_captured_files(files) -> list[Path]:
+    out = []
+    for f in files or []:
+        p = Path(f)
+        if not p.is_file():
+            raise InputError(f"--captured {p}: labels file not found")
+        out.append(p)
+    return out

@@ -1,0 +1,233 @@
+"""``markerdepth train``: render, detect, calibrate, fit, validate, export, report.
+
+Library code: no printing. Progress is reported through ``progress_factory(desc, total)``,
+which returns an object with ``update(k)`` and ``close()`` (the CLI passes tqdm).
+"""
+from __future__ import annotations
+
+import json
+import platform
+import time
+from dataclasses import asdict, dataclass, field
+from datetime import datetime, timezone
+from pathlib import Path
+
+import numpy as np
+
+from markerdepth import __version__
+from markerdepth.atomic import atomic_write_text
+from markerdepth.camera import check_hfov, hfov_from_focal, intrinsics_from_hfov
+from markerdepth.detect import DetectorConfig, TemplateDetector
+from markerdepth.errors import InputError, TrainingError
+from markerdepth.labels import MarkerSpec
+from markerdepth.model_file import FORMAT, SCHEMA_VERSION, encode_template
+
+from .data import DetectionSet, calibrate_focal, captured_detections, check_captured_files, synthetic_detections
+from .trainer import FitConfig, fit, keep_correction_if_better, predict, rel_errors, sigma_coverage
+
+
+@dataclass
+class TrainOptions:
+    template_bgr: np.ndarray
+    marker: MarkerSpec
+    out_dir: Path
+    hfov_deg: float | None = None
+    image_size: tuple[int, int] = (640, 480)
+    captured: list = field(default_factory=list)  # labels.jsonl files of real photos
+    seed: int = 0
+    n_train: int = 2000
+    n_val: int = 400
+    n_captures: int = 40  # synthetic face-on "captures" the power-fit baseline is fitted on
+    range_m: tuple[float, float] = (0.3, 10.0)
+    max_view_angle_deg: float = 60.0
+    background_dir: str | None = None
+    workers: int = 2
+    epochs: int = 300
+    captured_weight: float = 5.0
+
+
+def _noop_progress(desc, total):
+    class _P:
+        def update(self, k=1):
+            pass
+
+        def close(self):
+            pass
+
+    return _P()
+
+
+def run_training(opt: TrainOptions, progress_factory=_noop_progress) -> dict:
+    """Train a marker end to end; writes ``marker.onnx``, ``report.md`` and ``report.json``
+    into ``opt.out_dir``. Returns the report dict."""
+    import torch
+
+    from markerdepth.baselines import FitError, fit_power, marker_area
+    from markerdepth.data_gen.render import SceneConfig
+    from markerdepth.export.onnx_export import export_onnx
+    from markerdepth.models.regressor import RangeRegressor
+
+    t_start = time.perf_counter()
+    torch.manual_seed(opt.seed)
+    captured_files = check_captured_files(opt.captured)
+    if opt.hfov_deg is None and not captured_files:
+        raise InputError(
+            "the camera is unknown: pass --hfov DEG (the horizontal angle of view), or --captured LABELS.jsonl "
+            "with 3+ photos at known ranges so the camera's scale can be calibrated")
+    if opt.hfov_deg is not None:
+        check_hfov(opt.hfov_deg)
+    det_cfg = DetectorConfig()
+    detector = TemplateDetector(opt.template_bgr, det_cfg, name="template")  # raises on a textureless template
+    W, H = opt.image_size
+
+    # 1. camera: told, or calibrated from captured frames at known ranges
+    captured = None
+    if captured_files:
+        n_cap = sum(1 for f in captured_files for line in open(f, encoding="utf-8") if line.strip())
+        bar = progress_factory("detect captured", n_cap)
+        captured = captured_detections(captured_files, detector, progress=bar.update)
+        bar.close()
+        if captured.corners.shape[0] == 0:
+            raise TrainingError(f"the marker was found in none of the captured photos ({len(captured.errors)} tried): "
+                                + "; ".join(f"{p}: {e}" for p, e in captured.errors[:3]))
+    if opt.hfov_deg is not None:
+        camera = {"mode": "hfov", "hfov_deg": float(opt.hfov_deg), "image_size": [W, H],
+                  "intrinsics": intrinsics_from_hfov(opt.hfov_deg, W, H).tolist()}
+        hfov = float(opt.hfov_deg)
+    else:
+        cw, ch = (int(v) for v in captured.sizes[0])
+        f = calibrate_focal(captured, opt.marker.width_m, opt.marker.height_m)
+        W, H = cw, ch
+        hfov = hfov_from_focal(f, W)
+        camera = {"mode": "calibrated", "hfov_deg": None, "image_size": [W, H],
+                  "intrinsics": [f, f, (W - 1) / 2, (H - 1) / 2], "calibrated_hfov_deg": hfov,
+                  "calibrated_from": len(captured.range_m)}
+
+    # 2. synthetic scenes through the real detector
+    base = dict(image_size=(W, H), hfov_deg=(hfov, hfov), range_m=tuple(opt.range_m),
+                max_view_angle_deg=opt.max_view_angle_deg, background_dir=opt.background_dir)
+    sets = {}
+    for split, n, seed, extra in (("train", opt.n_train, opt.seed, {}),
+                                  ("val", opt.n_val, opt.seed + 1_000_003, {}),
+                                  ("captures", opt.n_captures, opt.seed + 2_000_003,
+                                   {"face_on": True, "max_view_angle_deg": 0.0, "max_roll_deg": 0.0})):
+        cfg = SceneConfig(**{**base, **extra})
+        bar = progress_factory(f"render+detect {split}", n)
+        sets[split] = synthetic_detections(opt.template_bgr, opt.marker.width_m, opt.marker.height_m, cfg, n, seed,
+                                           det_cfg, workers=opt.workers, progress=bar.update)
+        bar.close()
+    train, val, caps = sets["train"], sets["val"], sets["captures"]
+    if train.n < 50 or val.n < 20:
+        raise TrainingError(f"the detector found the marker in only {train.n}/{opt.n_train} training and "
+                            f"{val.n}/{opt.n_val} validation scenes; the template may be too plain or too small")
+    weights = np.ones(train.n)
+    if captured is not None and captured.corners.shape[0]:
+        ck = np.tile(np.asarray(camera["intrinsics"], float), (captured.corners.shape[0], 1))
+        cap_set = DetectionSet(captured.corners, ck, captured.range_m, [{} for _ in captured.paths], len(captured.paths))
+        train = DetectionSet.concat([train, cap_set])
+        weights = np.concatenate([weights, np.full(cap_set.n, opt.captured_weight)])
+
+    # 3. fit
+    model = RangeRegressor(opt.marker.width_m, opt.marker.height_m)
+    bar = progress_factory("train", opt.epochs)
+    hist = fit(model, train, val, FitConfig(epochs=opt.epochs, seed=opt.seed), sample_weight=weights,
+               progress=lambda *a: bar.update(1))
+    bar.close()
+    decision = keep_correction_if_better(model, val)
+    coverage = sigma_coverage(model, val)
+
+    # 4. power-fit baseline, fitted the thesis' way on face-on captures (box area)
+    power = None
+    power_val = None
+    if caps.n >= 3:
+        try:
+            pf = fit_power(marker_area(caps.corners, "box"), caps.range_m, unit="m")
+            power = {**pf.to_json(), "area": "box", "fitted_on": f"{caps.n} synthetic face-on captures"}
+            power_val = rel_errors(pf.predict(marker_area(val.corners, "box")), val.range_m)
+        except FitError as e:
+            power = {"failed": str(e)}
+    final = rel_errors(predict(model, val.corners, val.intrinsics)["range_m"], val.range_m)
+
+    seconds = time.perf_counter() - t_start
+    report = {
+        "marker": opt.marker.to_json(),
+        "camera": camera,
+        "data": {"train_scenes": opt.n_train, "train_detected": sets["train"].n, "val_scenes": opt.n_val,
+                 "val_detected": val.n, "val_detect_rate": val.n / max(opt.n_val, 1),
+                 "face_on_captures": caps.n,
+                 "captured_used": 0 if captured is None else int(captured.corners.shape[0]),
+                 "captured_errors": [] if captured is None else [f"{p}: {e}" for p, e in captured.errors]},
+        "validation": {"learned": final, "analytic_pose": decision["analytic"], "power_fit": power_val,
+                       "correction_kept": decision["correction_kept"], "sigma": coverage},
+        "power_fit": power,
+        "fit": {"epochs": hist["epochs"], "best_val_nll": hist["best_val_nll"]},
+        "seconds": round(seconds, 1),
+        "seed": opt.seed,
+        "host": {"python": platform.python_version(), "torch": torch.__version__, "workers": opt.workers},
+    }
+    metadata = {
+        "schema_version": SCHEMA_VERSION, "format": FORMAT, "package_version": __version__,
+        "created_utc": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "marker": opt.marker.to_json(),
+        "template": encode_template(detector.template),
+        "detector": {"kind": "sift-magsac-ecc", "config": det_cfg.to_dict()},
+        "camera": camera,
+        "power_fit": power if power and "failed" not in power else None,
+        "training": {k: report[k] for k in ("data", "validation", "seconds", "seed")},
+    }
+    out = Path(opt.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    verify = export_onnx(model, metadata, out / "marker.onnx")
+    report["export"] = verify
+    report["seconds"] = round(time.perf_counter() - t_start, 1)
+    atomic_write_text(out / "report.json", json.dumps(report, indent=2, allow_nan=False))
+    atomic_write_text(out / "report.md", render_report_md(report))
+    return report
+
+
+def _pct(v) -> str:
+    return "n/a" if v is None else f"{100 * v:.2f} %"
+
+
+def render_report_md(r: dict) -> str:
+    v = r["validation"]
+    rows = [("learned (ONNX model)", v["learned"]), ("analytic pose (closed form)", v["analytic_pose"])]
+    if v.get("power_fit"):
+        rows.append(("power fit a*area^b+c (thesis)", v["power_fit"]))
+    d = r["data"]
+    lines = [
+        f"# Training report: {r['marker']['name']}",
+        "",
+        f"Marker {r['marker']['width_m']} m x {r['marker']['height_m']} m; camera {r['camera']['mode']} "
+        f"({'hfov %.2f deg' % r['camera']['hfov_deg'] if r['camera'].get('hfov_deg') else 'f = %.1f px' % r['camera']['intrinsics'][0]}), "
+        f"image {r['camera']['image_size'][0]}x{r['camera']['image_size'][1]}. Trained in {r['seconds']} s.",
+        "",
+        "## Data",
+        "",
+        f"- synthetic training scenes: {d['train_scenes']} rendered, marker detected in {d['train_detected']}",
+        f"- synthetic validation scenes: {d['val_scenes']} rendered, detected in {d['val_detected']} "
+        f"({100 * d['val_detect_rate']:.1f} %)",
+        f"- face-on captures for the power fit: {d['face_on_captures']}",
+        f"- captured photos used: {d['captured_used']}" + (f" ({len(d['captured_errors'])} unusable)" if d["captured_errors"] else ""),
+        "",
+        "## Validation (held-out synthetic scenes, same detections for every method)",
+        "",
+        "| method | n | median rel. error | p90 rel. error | max rel. error |",
+        "| --- | --- | --- | --- | --- |",
+    ]
+    for name, m in rows:
+        lines.append(f"| {name} | {m['n']} | {_pct(m['median_rel_err'])} | {_pct(m['p90_rel_err'])} | {_pct(m['max_rel_err'])} |")
+    s = v["sigma"]
+    lines += [
+        "",
+        f"Learned correction kept: {v['correction_kept']} (it is dropped when it does not beat the analytic pose).",
+        f"Uncertainty: {100 * s['within_1_sigma']:.1f} % of estimates within 1 sigma (ideal 68.3 %), "
+        f"{100 * s['within_2_sigma']:.1f} % within 2 sigma (ideal 95.4 %); median sigma {100 * s['median_sigma_rel']:.2f} % of range.",
+    ]
+    if r.get("power_fit") and "a" in r["power_fit"]:
+        p = r["power_fit"]
+        lines.append(f"Power fit: distance_m = {p['a']:.5g} * area^{p['b']:.4f} + {p['c']:.4f} ({p['fitted_on']}).")
+    if r.get("export"):
+        lines.append(f"ONNX export verified against torch: max relative difference {r['export']['max_rel_diff']:.2e} "
+                     f"at batch sizes {r['export']['checked_batches']}; {r['export']['bytes']} bytes.")
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,122 @@
+"""Fitting the range regressor: Gaussian NLL on log range, early stopping on validation
+data, and a final check that the learned correction beats the analytic range it starts from."""
+from __future__ import annotations
+
+import copy
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from markerdepth.models.regressor import RangeRegressor, gaussian_nll_log_range
+
+
+@dataclass
+class FitConfig:
+    epochs: int = 300
+    batch_size: int = 256
+    lr: float = 3e-3
+    weight_decay: float = 1e-4
+    patience: int = 60
+    seed: int = 0
+
+
+def rel_errors(pred: np.ndarray, true: np.ndarray) -> dict:
+    """Relative-error summary of range predictions (N,) against truth (N,)."""
+    e = np.abs(np.asarray(pred) - np.asarray(true)) / np.asarray(true)
+    if e.size == 0:
+        return {"n": 0, "median_rel_err": None, "p90_rel_err": None, "max_rel_err": None}
+    return {"n": int(e.size), "median_rel_err": float(np.median(e)), "p90_rel_err": float(np.percentile(e, 90)),
+            "max_rel_err": float(e.max()), "mae_m": float(np.mean(np.abs(np.asarray(pred) - true)))}
+
+
+def _tensors(corners, intr, rng):
+    return (torch.as_tensor(corners, dtype=torch.float32), torch.as_tensor(intr, dtype=torch.float32),
+            torch.log(torch.as_tensor(rng, dtype=torch.float32)))
+
+
+@torch.no_grad()
+def predict(model: RangeRegressor, corners, intr) -> dict:
+    """Range, sigma and analytic range of (N, 4, 2) corners, as NumPy arrays."""
+    model.eval()
+    c, k, _ = _tensors(corners, intr, np.ones(len(corners)))
+    out = model(c, k)
+    pose, _, _, _ = model.raw(c, k)
+    return {"range_m": out[0].numpy().astype(np.float64), "range_sigma_m": out[5].numpy().astype(np.float64),
+            "analytic_range_m": pose["range"].numpy().astype(np.float64)}
+
+
+def fit(model: RangeRegressor, train, val, cfg: FitConfig = FitConfig(), sample_weight=None, progress=None) -> dict:
+    """Train ``model`` in place on ``train`` (DetectionSet-like: corners, intrinsics, range_m),
+    early-stopping on ``val``. ``progress(epoch, train_loss, val_loss)`` is called each epoch."""
+    torch.manual_seed(cfg.seed)
+    c, k, y = _tensors(train.corners, train.intrinsics, train.range_m)
+    vc, vk, vy = _tensors(val.corners, val.intrinsics, val.range_m)
+    w = torch.ones(len(y)) if sample_weight is None else torch.as_tensor(sample_weight, dtype=torch.float32)
+    with torch.no_grad():
+        pose = model.raw(c, k)[0]
+        from markerdepth.models.regressor import geometry_features
+
+        model.set_feature_stats(geometry_features(c, k, pose, model.width_m, model.height_m))
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=cfg.epochs)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    best, best_loss, since = copy.deepcopy(model.state_dict()), math.inf, 0
+    history = []
+    for epoch in range(cfg.epochs):
+        model.train()
+        perm = torch.randperm(len(y), generator=gen)
+        tot = 0.0
+        for i in range(0, len(y), cfg.batch_size):
+            idx = perm[i:i + cfg.batch_size]
+            pose, _, corr, log_sigma = model.raw(c[idx], k[idx])
+            log_pred = torch.log(pose["range"].clamp_min(1e-9)) + corr
+            nll = 0.5 * ((y[idx] - log_pred) * torch.exp(-log_sigma)) ** 2 + log_sigma
+            loss = (nll * w[idx]).sum() / w[idx].sum()
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            tot += float(loss) * len(idx)
+        sched.step()
+        vloss = _val_loss(model, vc, vk, vy)
+        history.append((epoch, tot / len(y), vloss))
+        if progress:
+            progress(epoch, tot / len(y), vloss)
+        if vloss < best_loss - 1e-5:
+            best_loss, best, since = vloss, copy.deepcopy(model.state_dict()), 0
+        else:
+            since += 1
+            if since > cfg.patience:
+                break
+    model.load_state_dict(best)
+    return {"epochs": len(history), "best_val_nll": best_loss, "history": history}
+
+
+@torch.no_grad()
+def _val_loss(model, vc, vk, vy) -> float:
+    model.eval()
+    pose, _, corr, log_sigma = model.raw(vc, vk)
+    log_pred = torch.log(pose["range"].clamp_min(1e-9)) + corr
+    return float(gaussian_nll_log_range(log_pred, log_sigma, vy))
+
+
+def keep_correction_if_better(model: RangeRegressor, val) -> dict:
+    """Disable the learned correction when it does not beat the analytic range on ``val``
+    (median and 90th percentile relative error). Returns both summaries and the decision."""
+    pred = predict(model, val.corners, val.intrinsics)
+    learned = rel_errors(pred["range_m"], val.range_m)
+    analytic = rel_errors(pred["analytic_range_m"], val.range_m)
+    keep = learned["n"] > 0 and (learned["median_rel_err"] <= analytic["median_rel_err"] * 1.001
+                                 and learned["p90_rel_err"] <= analytic["p90_rel_err"] * 1.02)
+    if not keep:
+        model.use_correction.fill_(0.0)
+    return {"learned": learned, "analytic": analytic, "correction_kept": bool(keep)}
+
+
+def sigma_coverage(model: RangeRegressor, val) -> dict:
+    """Share of validation estimates within 1 and 2 sigma of the truth (ideal 0.683, 0.954)."""
+    pred = predict(model, val.corners, val.intrinsics)
+    z = np.abs(pred["range_m"] - val.range_m) / np.maximum(pred["range_sigma_m"], 1e-12)
+    return {"within_1_sigma": float(np.mean(z <= 1)), "within_2_sigma": float(np.mean(z <= 2)),
+            "median_sigma_rel": float(np.median(pred["range_sigma_m"] / pred["range_m"]))}
