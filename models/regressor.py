@@ -34,7 +34,7 @@ def geometry_features(corners: torch.Tensor, intrinsics: torch.Tensor, pose: dic
     edges = edge_lengths(corners).clamp_min(eps)  # (B, 4) px
     log_r = torch.log(pose["range"].clamp_min(eps))
     log_r_area = torch.log(area_range(corners, intrinsics, width_m, height_m).clamp_min(eps))
-    va = torch.deg2rad(pose["view_angle_deg"])
+    va = pose["view_angle_deg"] * (math.pi / 180.0)
     f = intrinsics[:, 0:1].clamp_min(eps)
     centre = corners.mean(dim=1)  # (B, 2)
     off = (centre - intrinsics[:, 2:4]) / f  # normalised offset of the centre from the axis
@@ -43,8 +43,8 @@ def geometry_features(corners: torch.Tensor, intrinsics: torch.Tensor, pose: dic
         log_r_area - log_r,
         torch.cos(va),
         torch.sin(va),
-        torch.deg2rad(pose["tilt_deg"]),
-        torch.deg2rad(pose["pan_deg"]),
+        pose["tilt_deg"] * (math.pi / 180.0),
+        pose["pan_deg"] * (math.pi / 180.0),
         torch.log(edges.min(dim=1).values),  # detector precision depends on pixel size
         torch.log(edges.max(dim=1).values),
         torch.log(edges[:, 0] / edges[:, 2]),  # foreshortening, top vs bottom

@@ -77,7 +77,7 @@ def fit(model: RangeRegressor, train, val, cfg: FitConfig = FitConfig(), sample_
             opt.zero_grad()
             loss.backward()
             opt.step()
-            tot += float(loss) * len(idx)
+            tot += loss.item() * len(idx)
         sched.step()
         vloss = _val_loss(model, vc, vk, vy)
         history.append((epoch, tot / len(y), vloss))

@@ -23,19 +23,20 @@ class DetectorConfig:
     """Tunable detector settings (stored in the model file's metadata)."""
 
     max_template_side: int = 480  # template is resized so its longer side is at most this
-    max_features: int = 3000  # SIFT features kept in a frame
+    max_features: int = 2000  # SIFT features kept in a frame
     ratio: float = 0.8  # Lowe's ratio test
     ransac_px: float = 4.0  # MAGSAC threshold, pixels
     min_inliers: int = 6
-    min_inlier_frac: float = 0.15  # inliers / ratio-test matches
+    min_inlier_frac: float = 0.03  # inliers / ratio-test matches
     min_side_px: float = 8.0
     refine: bool = True  # ECC photometric refinement
     ecc_iters: int = 40
     min_ecc: float = 0.55  # minimum ECC correlation coefficient for a detection
     max_refine_shift_px: float = 6.0  # a refinement moving a corner further than this (relative to size) is refused
     equalize: bool = False  # histogram-equalise frames (strong lighting changes)
-    contrast_threshold: float = 0.02  # SIFT contrast threshold (OpenCV default 0.04): more features on small markers
-    template_levels: int = 4  # template pyramid levels described by SIFT
+    contrast_threshold: float = 0.03  # SIFT contrast threshold (OpenCV default 0.04): more features on small markers
+    template_levels: int = 4
+    view_foreshortening: float = 0.45  # simulated oblique template views (0 disables)  # template pyramid levels described by SIFT
 
     @classmethod
     def from_dict(cls, d: dict | None) -> "DetectorConfig":
@@ -123,9 +124,12 @@ class TemplateDetector:
         self._ecc_cache: dict[int, tuple[np.ndarray, float, float]] = {}
 
     def _template_features(self, gray: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """SIFT features of the template at several scales (1, 1/2, 1/4, 1/8), in template
-        pixel coordinates: a far marker shows only the coarse structure, which the
-        downscaled copies describe as it appears in the frame."""
+        """SIFT features of the template at several scales (1, 1/2, 1/4, 1/8) and, at each,
+        under simulated foreshortening (ASIFT-style views), in template pixel coordinates.
+
+        A far marker shows only the coarse structure, which the downscaled copies describe as
+        it appears in the frame; a steeply viewed one is matched by the foreshortened views.
+        """
         pts, descs = [], []
         h, w = gray.shape
         for level in range(self.config.template_levels):
@@ -134,17 +138,48 @@ class TemplateDetector:
                 break
             img = gray if level == 0 else cv2.resize(gray, (round(w * s), round(h * s)), interpolation=cv2.INTER_AREA)
             sx, sy = img.shape[1] / w, img.shape[0] / h
-            kp, desc = self._sift.detectAndCompute(img, None)
-            if desc is None or not kp:
-                continue
-            p = np.float32([k.pt for k in kp])
-            p[:, 0] = (p[:, 0] + 0.5) / sx - 0.5
-            p[:, 1] = (p[:, 1] + 0.5) / sy - 0.5
-            pts.append(p)
-            descs.append(desc)
+            # template px -> level px
+            S = np.array([[sx, 0, 0.5 * sx - 0.5], [0, sy, 0.5 * sy - 0.5], [0, 0, 1.0]])
+            for V in self._views(img.shape[1], img.shape[0]):
+                view = img if V is None else cv2.warpPerspective(img, V, (img.shape[1], img.shape[0]),
+                                                                 flags=cv2.INTER_AREA, borderValue=0)
+                kp, desc = self._sift.detectAndCompute(view, None)
+                if desc is None or not kp:
+                    continue
+                p = np.float64([k.pt for k in kp])
+                M = np.linalg.inv(S) if V is None else np.linalg.inv(V @ S)
+                p = _apply_h(M, p)
+                keep = (p[:, 0] > -0.5) & (p[:, 0] < w - 0.5) & (p[:, 1] > -0.5) & (p[:, 1] < h - 0.5)
+                pts.append(p[keep].astype(np.float32))
+                descs.append(desc[keep])
         if not pts:
             return np.zeros((0, 2), np.float32), np.zeros((0, 128), np.float32)
         return np.concatenate(pts), np.concatenate(descs)
+
+    def _views(self, w: int, h: int) -> list:
+        """Homographies of simulated oblique views of a ``w`` x ``h`` image (None = as is):
+        the far edge shrunk to ``1 - k`` of its length, left/right/top/bottom."""
+        out = [None]
+        k = self.config.view_foreshortening
+        if k <= 0:
+            return out
+        src = np.float32([[0, 0], [w - 1, 0], [w - 1, h - 1], [0, h - 1]])
+        dx, dy = 0.5 * k * (w - 1), 0.5 * k * (h - 1)
+        sq = 1.0 - 0.5 * k  # the foreshortened direction also compresses
+        for far in ("left", "right", "top", "bottom"):
+            d = src.copy()
+            if far in ("left", "right"):
+                d[:, 0] = (d[:, 0] - (w - 1) / 2) * sq + (w - 1) / 2
+                i = (0, 3) if far == "left" else (1, 2)
+                d[i[0], 1] += dy
+                d[i[1], 1] -= dy
+            else:
+                d[:, 1] = (d[:, 1] - (h - 1) / 2) * sq + (h - 1) / 2
+                i = (0, 1) if far == "top" else (3, 2)
+                d[i[0], 0] += dx
+                d[i[1], 0] -= dx
+            out.append(cv2.getPerspectiveTransform(src, d).astype(np.float64))
+        return out
 
     # ------------------------------------------------------------------ public
     def detect(self, image, roi: tuple[int, int, int, int] | None = None) -> Detection:
