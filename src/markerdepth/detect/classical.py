@@ -142,7 +142,7 @@ class TemplateDetector:
             S = np.array([[sx, 0, 0.5 * sx - 0.5], [0, sy, 0.5 * sy - 0.5], [0, 0, 1.0]])
             for V in self._views(img.shape[1], img.shape[0]):
                 view = img if V is None else cv2.warpPerspective(img, V, (img.shape[1], img.shape[0]),
-                                                                 flags=cv2.INTER_AREA, borderValue=0)
+                                                                 flags=cv2.INTER_AREA, borderMode=cv2.BORDER_REPLICATE)
                 kp, desc = self._sift.detectAndCompute(view, None)
                 if desc is None or not kp:
                     continue
