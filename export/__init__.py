@@ -1,0 +1,1 @@
+"""markerdepth.export (installed under the markerdepth import name)."""

@@ -1,0 +1,1 @@
+"""markerdepth.models (installed under the markerdepth import name)."""

@@ -1,0 +1,73 @@
+"""``markerdepth evaluate``: the learned model against the thesis' baselines, one report."""
+from __future__ import annotations
+
+import argparse
+
+from ..errors import InputError
+
+HELP = """\
+Image mode: detect the marker once in every labelled image, range the SAME detections with
+every method the inputs allow (learned ONNX model, the thesis' power fit and other curves,
+its pinhole formula, the GFV thin-lens estimate, calibrated PnP) and write into REPORT:
+  metrics.json      all numbers (schema: docs/evaluate.md)
+  report.md         comparison table, errors by range and view angle, detection table
+  per_image.csv     every image, every method
+  *.png             estimated vs actual, relative error vs range / view angle, histogram
+Lines of labels.jsonl marked "absent": true count false alarms.
+The power fit comes from --fit-baseline (face-on captures with range_m, and corners_px or
+images) or else from the fit stored in the model at training time.
+
+Area-table mode (--tables): leave-one-out comparison of the power fit and the area-only
+learned model on captured area tables (needs torch).
+
+examples:
+  markerdepth evaluate --model run/marker.onnx --labels test/labels.jsonl \\
+      --fit-baseline captures/labels.jsonl --hfov 62 --out report
+  markerdepth evaluate --tables shared/data/thesis_tables/*.csv --out report_tables
+"""
+
+
+def register(sub) -> None:
+    p = sub.add_parser("evaluate", help="compare the model with the power-fit baseline and classical estimates",
+                       description=HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--model", help="RUN/marker.onnx")
+    p.add_argument("--labels", help="TEST/labels.jsonl with range_m per image (and view_angle_deg, corners_px if known)")
+    p.add_argument("--fit-baseline", metavar="CAPTURES", help="labels.jsonl of face-on captures to fit the curves on")
+    p.add_argument("--hfov", type=float, metavar="DEG", help="horizontal angle of view of the test camera")
+    p.add_argument("--area", default="box", choices=("box", "quad"),
+                   help="area for the curves: the thesis' box (default) or the true quad")
+    p.add_argument("--tables", nargs="+", metavar="TABLE.csv", help="area-table mode: captured area tables")
+    p.add_argument("--lam", type=float, default=None, help="area-table mode: the area model's regularisation")
+    p.add_argument("--out", required=True, metavar="REPORT", help="output folder")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from .. import report
+
+    if args.tables:
+        if args.model or args.labels:
+            raise InputError("--tables (area-table mode) cannot be combined with --model/--labels")
+        from ..evaluate_tables import evaluate_tables
+
+        metrics = evaluate_tables(args.tables, args.out, args.lam)
+    else:
+        if not args.model or not args.labels:
+            raise InputError("give --model RUN/marker.onnx and --labels TEST/labels.jsonl (or --tables CSV...)")
+        if args.hfov is not None:
+            from ..camera import check_hfov
+
+            check_hfov(args.hfov)
+        from ..evaluate import evaluate_images
+        from ._progress import Progress
+
+        metrics = evaluate_images(args.model, args.labels, args.out, fit_baseline=args.fit_baseline,
+                                  hfov_deg=args.hfov, area=args.area,
+                                  progress_factory=lambda n, desc: Progress(n, desc))
+        d = metrics["detection"]
+        print(f"detected {d['detected']}/{d['n_present']} marker images, "
+              f"{d['false_alarms']} false alarm(s) in {d['n_absent']} without; "
+              f"{d['n_unreadable']} unreadable")
+    print(report.format_comparison_table(metrics))
+    print(f"report written to {args.out}/report.md")
+    return 0

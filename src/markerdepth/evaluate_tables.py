@@ -1,0 +1,184 @@
+"""Area-table mode of ``markerdepth evaluate``: the thesis' power fit against the area-only
+learned model (``markerdepth.models.area_model``) on captured area tables, by leave-one-out.
+
+For each table and each row ``i``: fit both on the other rows, predict row ``i``. The same
+rows, the same folds for both. ``metrics.json`` (``"mode": "tables"``)::
+
+    {"schema", "mode": "tables", "lam": float,
+     "tables": {name: {"path", "unit", "n", "power_fit": CurveFit.to_json() (all rows),
+                       "area_model": {log_k, b, beta, c, log_area_mean} (all rows),
+                       "loo": {"power_fit" | "area_model": LOO metrics},
+                       "rows": [{"area_px", "distance", "power_fit", "area_model"}]}},
+     "methods": {"power_fit" | "area_model": LOO metrics pooled over all tables},
+     "verdict": {"<table or 'pooled'>": {"mean_rel_err": bool, "median_rel_err": bool}}}
+
+LOO metrics: ``n``, ``failed`` (folds whose fit failed), ``median_rel_err``, ``mean_rel_err``,
+``p90_rel_err``, ``max_rel_err`` (fractions), ``mae`` (table unit; null when pooled),
+``thesis_accuracy_pct``. ``verdict`` is true where the area model is not worse than the
+power fit. Needs torch (the ``train`` extra), imported lazily.
+"""
+from __future__ import annotations
+
+import csv
+import io
+import json
+from pathlib import Path
+
+import numpy as np
+
+from .atomic import atomic_write_text
+from .baselines import fit_power
+from .errors import InputError
+from .labels import read_area_table
+
+SCHEMA = "markerdepth-evaluate/1"
+
+
+def _f(v):
+    return float(v) if v is not None and np.isfinite(v) else None
+
+
+def loo_metrics(est, actual, with_mae: bool = True) -> dict:
+    """Metrics of leave-one-out predictions ``est, actual: (N,)`` (NaN = failed fold)."""
+    est = np.asarray(est, dtype=np.float64)
+    act = np.asarray(actual, dtype=np.float64)
+    ok = np.isfinite(est)
+    rel = np.abs(est[ok] - act[ok]) / act[ok]
+    if rel.size == 0:
+        return {"n": 0, "failed": int((~ok).sum()), "median_rel_err": None, "mean_rel_err": None,
+                "p90_rel_err": None, "max_rel_err": None, "mae": None, "thesis_accuracy_pct": None}
+    return {"n": int(ok.sum()), "failed": int((~ok).sum()), "median_rel_err": _f(np.median(rel)),
+            "mean_rel_err": _f(rel.mean()), "p90_rel_err": _f(np.percentile(rel, 90)),
+            "max_rel_err": _f(rel.max()),
+            "mae": _f(np.mean(np.abs(est[ok] - act[ok]))) if with_mae else None,
+            "thesis_accuracy_pct": _f(np.mean(100.0 * (1.0 - rel)))}
+
+
+def loo_predict(area: np.ndarray, dist: np.ndarray, fit_predict) -> np.ndarray:
+    """``fit_predict(train_area, train_dist, test_area) -> (1,)`` over every held-out row;
+    ``(N,)``, NaN where the fold's fit failed (an ``InputError``)."""
+    out = np.full(area.size, np.nan)
+    for i in range(area.size):
+        keep = np.arange(area.size) != i
+        try:
+            out[i] = float(fit_predict(area[keep], dist[keep], area[i:i + 1])[0])
+        except InputError:
+            continue
+    return out
+
+
+def _power_fp(a, d, x):
+    fit = fit_power(a, d)
+    return fit.predict(x)  # raises FitError (an InputError) when the fold did not converge
+
+
+def evaluate_tables(paths, out_dir=None, lam: float | None = None) -> dict:
+    """Compare the power fit and the area-only model on each table; write the report."""
+    try:
+        import torch
+
+        from .models.area_model import DEFAULT_LAM, describe, fit_area_model, predict_area_model
+    except ImportError as e:
+        raise InputError(f"area-table mode needs the 'train' extra (torch): {e}") from None
+    torch.set_num_threads(1)
+    lam = DEFAULT_LAM if lam is None else float(lam)
+    if not paths:
+        raise InputError("--tables: give at least one area table (CSV)")
+
+    def area_fp(a, d, x):
+        return predict_area_model(fit_area_model(a, d, lam), x)
+
+    tables, pooled = {}, {"power_fit": ([], []), "area_model": ([], [])}
+    for p in paths:
+        t = read_area_table(p)
+        a, d = np.asarray(t.area_px, float), np.asarray(t.distance, float)
+        name = Path(p).stem
+        if name in tables:
+            name = str(p)
+        if a.size < 4:
+            raise InputError(f"{p}: leave-one-out needs at least 4 rows (3 to fit the power curve), got {a.size}")
+        full = fit_power(a, d, t.unit)
+        preds = {"power_fit": loo_predict(a, d, _power_fp), "area_model": loo_predict(a, d, area_fp)}
+        tables[name] = {
+            "path": str(p), "unit": t.unit, "n": int(a.size), "power_fit": full.to_json(),
+            "area_model": describe(fit_area_model(a, d, lam)),
+            "loo": {m: loo_metrics(v, d) for m, v in preds.items()},
+            "rows": [{"area_px": float(a[i]), "distance": float(d[i]),
+                      **{m: _f(v[i]) for m, v in preds.items()}} for i in range(a.size)],
+        }
+        for m, v in preds.items():
+            pooled[m][0].append(v)
+            pooled[m][1].append(d)
+    methods = {m: loo_metrics(np.concatenate(e), np.concatenate(d), with_mae=False) for m, (e, d) in pooled.items()}
+    verdict = {}
+    for name, loo in [(k, v["loo"]) for k, v in tables.items()] + [("pooled", methods)]:
+        verdict[name] = {k: bool(loo["area_model"][k] is not None and loo["power_fit"][k] is not None
+                                 and loo["area_model"][k] <= loo["power_fit"][k])
+                         for k in ("mean_rel_err", "median_rel_err")}
+    metrics = {"schema": SCHEMA, "mode": "tables", "lam": lam, "tables": tables, "methods": methods,
+               "verdict": verdict}
+    if out_dir is not None:
+        write_tables_report(out_dir, metrics)
+    return metrics
+
+
+def render_tables_report(metrics: dict) -> str:
+    from .report import format_comparison_table
+
+    lines = ["# Area tables: power fit against the area-only learned model (leave-one-out)\n",
+             "Each row of each table is predicted by both methods fitted on the table's other rows "
+             "(same folds). Relative error is |estimated − actual| / actual; the thesis' accuracy is "
+             "100 × (1 − relative error), averaged.\n",
+             format_comparison_table(metrics), "",
+             "Area-only model: log d = log k + (β − 0.5)(log A − m) exponentiated, plus an offset c; β and c "
+             f"are learned with an L2 pull towards the physics (λ = {metrics['lam']:g}).\n",
+             "## Fits on all rows\n",
+             "| table | unit | n | power a | power b | power c | power rmse | model b | model c |",
+             "|---|---|---:|---:|---:|---:|---:|---:|---:|"]
+    for name, t in metrics["tables"].items():
+        pf, am = t["power_fit"], t["area_model"]
+        lines.append(f"| {name} | {t['unit']} | {t['n']} | {pf['a']:.5g} | {pf['b']:.4f} | {pf['c']:.4g} | "
+                     f"{pf['rmse']:.3g} | {am['b']:.4f} | {am['c']:.4g} |")
+    lines += ["", "## Verdict: is the area model not worse than the power fit?\n",
+              "| table | by mean rel. err | by median rel. err |", "|---|---|---|"]
+    for name, v in metrics["verdict"].items():
+        lines.append(f"| {name} | {'yes' if v['mean_rel_err'] else 'NO'} | {'yes' if v['median_rel_err'] else 'NO'} |")
+    lines += ["", "![leave-one-out predictions](loo_est_vs_actual.png)\n",
+              "Per-row predictions: `loo_rows.csv`; all numbers: `metrics.json`.\n"]
+    return "\n".join(lines)
+
+
+def write_tables_report(out_dir, metrics: dict) -> None:
+    """metrics.json, report.md, loo_rows.csv and loo_est_vs_actual.png into ``out_dir``."""
+    from .report import METHOD_LABELS, _pyplot, _save
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(out / "metrics.json", json.dumps(metrics, indent=2, allow_nan=False) + "\n")
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(["table", "unit", "area_px", "distance", "power_fit_loo", "area_model_loo"])
+    for name, t in metrics["tables"].items():
+        for r in t["rows"]:
+            w.writerow([name, t["unit"], r["area_px"], r["distance"], r["power_fit"], r["area_model"]])
+    atomic_write_text(out / "loo_rows.csv", buf.getvalue())
+    atomic_write_text(out / "report.md", render_tables_report(metrics))
+    plt = _pyplot()
+    n = len(metrics["tables"])
+    fig, axes = plt.subplots(1, n, figsize=(4.6 * n, 4.4), squeeze=False)
+    for ax, (name, t) in zip(axes[0], metrics["tables"].items()):
+        d = np.array([r["distance"] for r in t["rows"]])
+        hi = 1.15 * d.max()
+        ax.plot([0, hi], [0, hi], "k--", lw=1, label="ideal")
+        for m, mk in (("power_fit", "o"), ("area_model", "s")):
+            e = np.array([np.nan if r[m] is None else r[m] for r in t["rows"]])
+            ax.scatter(d, e, marker=mk, s=26, alpha=0.8, label=METHOD_LABELS.get(m, m))
+        ax.set_xlim(0, hi)
+        ax.set_ylim(0, hi)
+        ax.set_xlabel(f"actual distance ({t['unit']})")
+        ax.set_ylabel(f"leave-one-out estimate ({t['unit']})")
+        ax.set_title(name)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8, loc="upper left")
+    _save(fig, out / "loo_est_vs_actual.png")
+    plt.close(fig)

@@ -1,0 +1,85 @@
+"""The model file describes itself; anything else is refused with a clear error."""
+import json
+
+import numpy as np
+import pytest
+
+from markerdepth.errors import ModelFileError
+from markerdepth.model_file import (FORMAT, METADATA_KEY, SCHEMA_VERSION, decode_template, encode_template,
+                                    load_session_and_metadata, validate_metadata)
+
+
+def _meta(**over):
+    m = {"schema_version": SCHEMA_VERSION, "format": FORMAT, "marker": {"name": "m", "width_m": 0.4, "height_m": 0.3},
+         "template": {}, "detector": {}, "camera": {"mode": "hfov", "hfov_deg": 62.0, "image_size": [640, 480]},
+         "io": {"outputs": []}}
+    m.update(over)
+    return m
+
+
+def test_valid_metadata_passes():
+    assert validate_metadata(_meta())["schema_version"] == SCHEMA_VERSION
+
+
+@pytest.mark.parametrize("over,msg", [
+    ({"schema_version": SCHEMA_VERSION + 1}, "newer"),
+    ({"schema_version": "1"}, "schema_version"),
+    ({"format": "yolo"}, "format"),
+    ({"marker": {"name": "m", "width_m": -1, "height_m": 0.3}}, "positive"),
+    ({"camera": {"mode": "magic", "image_size": [640, 480]}}, "camera mode"),
+    ({"camera": {"mode": "hfov", "image_size": [640]}}, "image_size"),
+])
+def test_bad_metadata_is_refused(over, msg):
+    with pytest.raises(ModelFileError, match=msg):
+        validate_metadata(_meta(**over))
+
+
+def test_schema_version_is_checked_first():
+    with pytest.raises(ModelFileError, match="newer"):
+        validate_metadata({"schema_version": 99})
+
+
+def test_template_round_trip():
+    g = (np.random.default_rng(0).random((30, 40)) * 255).astype(np.uint8)
+    assert np.array_equal(decode_template(encode_template(g), "x"), g)
+
+
+def test_not_onnx_and_missing_files(tmp_path):
+    bad = tmp_path / "model.onnx"
+    bad.write_bytes(b"this is not a protobuf")
+    with pytest.raises(ModelFileError, match="not a loadable ONNX model"):
+        load_session_and_metadata(bad)
+    with pytest.raises(ModelFileError, match="not found"):
+        load_session_and_metadata(tmp_path / "nope.onnx")
+
+
+def _plain_onnx(path, meta=None):
+    import onnx
+    from onnx import TensorProto, helper
+
+    node = helper.make_node("Identity", ["x"], ["y"])
+    g = helper.make_graph([node], "g", [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1])],
+                          [helper.make_tensor_value_info("y", TensorProto.FLOAT, [1])])
+    model = helper.make_model(g, opset_imports=[helper.make_opsetid("", 17)])
+    model.ir_version = 8
+    if meta is not None:
+        e = model.metadata_props.add()
+        e.key, e.value = METADATA_KEY, meta
+    onnx.save(model, str(path))
+
+
+def test_onnx_that_is_not_ours(tmp_path):
+    p = tmp_path / "other.onnx"
+    _plain_onnx(p)
+    with pytest.raises(ModelFileError, match="not a markerdepth model"):
+        load_session_and_metadata(p)
+
+
+def test_onnx_of_unknown_schema(tmp_path):
+    p = tmp_path / "future.onnx"
+    _plain_onnx(p, json.dumps({"schema_version": 7}))
+    with pytest.raises(ModelFileError, match="schema version 7"):
+        load_session_and_metadata(p)
+    _plain_onnx(p, "{not json")
+    with pytest.raises(ModelFileError, match="not valid JSON"):
+        load_session_and_metadata(p)
