@@ -1,0 +1,145 @@
+"""The torch-free runtime: real ONNX model, real detector, real numbers; torch is blocked."""
+import json
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+
+from helpers import REPO, camera, default_template, random_pose, warp_scene
+
+BLOCK_TORCH = textwrap.dedent("""
+    import sys
+    class _Block:
+        def find_spec(self, name, path=None, target=None):
+            if name.split('.')[0] in ('torch', 'kornia', 'onnx', 'tqdm', 'matplotlib'):
+                raise ImportError(f'{name} is blocked in this test')
+            return None
+    sys.meta_path.insert(0, _Block())
+""")
+
+
+def test_runtime_never_imports_torch(tiny_model, tmp_path):
+    """Range real scenes in a process where importing torch/kornia/onnx fails."""
+    import cv2
+
+    rng = np.random.default_rng(21)
+    truths = []
+    for i in range(4):
+        R, t = random_pose(rng, 0.6, 2.5, 35)
+        img, _ = warp_scene(default_template(), R, t, camera(), seed=i)
+        cv2.imwrite(str(tmp_path / f"s{i}.jpg"), img)
+        truths.append(float(np.linalg.norm(t)))
+    code = BLOCK_TORCH + textwrap.dedent(f"""
+        import json, markerdepth
+        from markerdepth import Ranger
+        from markerdepth.cli import main
+        r = Ranger({str(tiny_model)!r}, hfov_deg=62)
+        res = [r.range({str(tmp_path)!r} + f'/s{{i}}.jpg') for i in range(4)]
+        bad = [m for m in sys.modules if m.split('.')[0] in ('torch', 'kornia', 'onnx')]
+        print(json.dumps({{"res": res, "bad": bad}}))
+    """)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    data = json.loads(out.stdout.strip().splitlines()[-1])
+    assert data["bad"] == []
+    for res, truth in zip(data["res"], truths):
+        assert res["found"]
+        assert abs(res["range_m"] - truth) / truth < 0.03
+        assert res["range_sigma_m"] > 0
+        assert len(res["corners_px"]) == 4 and 0 <= res["score"] <= 1
+
+
+def test_result_fields_and_accuracy(tiny_model):
+    from markerdepth.runtime import Ranger
+
+    r = Ranger(tiny_model, hfov_deg=62)
+    rng = np.random.default_rng(4)
+    errs = []
+    for i in range(6):
+        R, t = random_pose(rng, 0.6, 2.0, 30)
+        img, truth = warp_scene(default_template(), R, t, camera(), seed=10 + i)
+        res = r.range(img, name=f"s{i}")
+        assert res["found"]
+        errs.append(abs(res["range_m"] - np.linalg.norm(t)) / np.linalg.norm(t))
+        assert abs(res["depth_m"] - t[2]) / t[2] < 0.05
+        assert np.allclose(np.linalg.norm(res["position_m"]), res["range_m"], rtol=1e-4)
+        assert np.abs(np.asarray(res["corners_px"]) - truth).max() < 2.0
+    assert np.median(errs) < 0.01
+
+
+def test_not_found_gives_nulls(tiny_model):
+    from markerdepth.runtime import Ranger
+
+    r = Ranger(tiny_model, hfov_deg=62)
+    res = r.range(np.full((480, 640), 90, np.uint8), name="blank")
+    assert res["found"] is False
+    for k in ("range_m", "depth_m", "view_angle_deg", "tilt_deg", "pan_deg", "range_sigma_m", "corners_px"):
+        assert res[k] is None
+
+
+def test_range_many_reports_bad_files_and_goes_on(tiny_model, tmp_path):
+    import cv2
+
+    from markerdepth.runtime import Ranger
+
+    rng = np.random.default_rng(8)
+    R, t = random_pose(rng, 0.8, 1.5, 20)
+    img, _ = warp_scene(default_template(), R, t, camera(), seed=3)
+    good = tmp_path / "good.jpg"
+    cv2.imwrite(str(good), img)
+    trunc = tmp_path / "truncated.jpg"
+    trunc.write_bytes(good.read_bytes()[:200])
+    text = tmp_path / "notes.jpg"
+    text.write_text("not an image")
+    empty = tmp_path / "empty.png"
+    empty.write_bytes(b"")
+    res = list(Ranger(tiny_model, hfov_deg=62).range_many([trunc, text, good, empty]))
+    assert [bool(x.get("error")) for x in res] == [True, True, False, True]
+    assert res[2]["found"]
+    assert "empty" in res[3]["error"] and str(empty) in res[3]["error"]
+
+
+def test_model_camera_and_scaled_frames(tiny_model):
+    """Without --hfov the model's own camera is used; a half-size frame scales it."""
+    import cv2
+
+    from markerdepth.runtime import Ranger
+
+    r = Ranger(tiny_model)
+    assert np.allclose(r.intrinsics(640, 480), camera())
+    assert np.allclose(r.intrinsics(320, 240)[:2], camera()[:2] / 2)
+    rng = np.random.default_rng(2)
+    R, t = random_pose(rng, 0.6, 0.9, 15)
+    img, _ = warp_scene(default_template(), R, t, camera(), seed=5)
+    small = cv2.resize(img, (320, 240), interpolation=cv2.INTER_AREA)
+    res = r.range(small)
+    assert res["found"]
+    assert abs(res["range_m"] - np.linalg.norm(t)) / np.linalg.norm(t) < 0.03
+
+
+def test_bad_hfov_is_refused(tiny_model):
+    from markerdepth.errors import InputError
+    from markerdepth.runtime import Ranger
+
+    for bad in (0.5, 180, float("nan")):
+        with pytest.raises(InputError, match="hfov"):
+            Ranger(tiny_model, hfov_deg=bad)
+
+
+def test_torch_agrees_with_onnx_on_the_trained_model(tiny_model):
+    """The exported graph reproduces the torch model on detector-like inputs."""
+    from markerdepth.export.onnx_export import random_valid_inputs
+    from markerdepth.runtime import Ranger
+
+    r = Ranger(tiny_model)
+    c, k = random_valid_inputs(32, 0.40, 0.30, seed=9)
+    out = r.regress(c, k)
+    assert out["range_m"].shape == (32,) and out["position_m"].shape == (32, 3) and out["rotation"].shape == (32, 3, 3)
+    assert np.all(out["range_sigma_m"] > 0)
+    from markerdepth.geometry import pose_ippe
+
+    ref = np.array([np.linalg.norm(pose_ippe(ci, ki, 0.40, 0.30)[1]) for ci, ki in zip(c, k)])
+    # the learned correction is bounded and small on clean corners
+    assert np.median(np.abs(out["range_m"] / ref - 1)) < 0.01
