@@ -1,0 +1,1 @@
+"""markerdepth.data_gen (installed under the markerdepth import name)."""

@@ -1,0 +1,127 @@
+"""``markerdepth synth``: render labelled synthetic scenes of a marker (needs the train extra)."""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+
+from ..camera import check_hfov, parse_image_size
+from ..errors import InputError
+
+ASSETS = Path(__file__).resolve().parent.parent / "assets"
+
+EPILOG = """\
+examples:
+  markerdepth synth --template clock.png --width-m 0.30 --height-m 0.30 --out synth/clock --n 5000
+  markerdepth synth --out synth/default --n 100            # the bundled 0.40 x 0.30 m picture
+  markerdepth synth --template tag.png --width-m 0.2 --height-m 0.2 --out synth/tag \\
+      --hfov 70 --range-m 0.5 4 --backgrounds ~/photos/rooms --absent-fraction 0.1
+
+The output folder gets scene_00000.jpg ..., labels.jsonl (one JSON object per image: range_m,
+depth_m, view/tilt/pan/roll angles, corners_px TL TR BR BL, intrinsics, jpeg_quality ...),
+template.png and marker.json. Scene k depends only on (--seed, k).
+"""
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "synth", help="render labelled synthetic scenes of a marker",
+        description="Render photo-like 'camera images' of a planar marker in cluttered rooms with "
+                    "exact labels (range, angles, corners), for training and testing.",
+        epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--template", metavar="IMAGE",
+                   help="the marker's template image (its outer boundary is the marker's outline); "
+                        "default: the bundled 0.40 x 0.30 m picture")
+    p.add_argument("--width-m", type=float, metavar="W", help="physical width of the marker, metres")
+    p.add_argument("--height-m", type=float, metavar="H", help="physical height of the marker, metres")
+    p.add_argument("--out", required=True, metavar="DIR", help="output folder (created if needed)")
+    p.add_argument("--n", type=int, default=100, help="number of scenes (default 100)")
+    p.add_argument("--hfov", type=float, default=62.0, metavar="DEG",
+                   help="horizontal angle of view of the camera, degrees (default 62)")
+    p.add_argument("--image-size", default="640x480", metavar="WxH", help="image size (default 640x480)")
+    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--range-m", type=float, nargs=2, default=(0.3, 10.0), metavar=("MIN", "MAX"),
+                   help="camera-to-marker range, metres, sampled log-uniformly (default 0.3 10)")
+    p.add_argument("--max-view-angle", type=float, default=60.0, metavar="DEG",
+                   help="largest angle between the marker's normal and the line of sight (default 60)")
+    p.add_argument("--max-roll", type=float, default=180.0, metavar="DEG",
+                   help="largest in-plane rotation, degrees (default 180: any)")
+    p.add_argument("--face-on", action="store_true",
+                   help="marker parallel to the image plane near the frame centre (thesis-like captures)")
+    p.add_argument("--allow-cut", action="store_true", help="allow markers partly outside the frame")
+    p.add_argument("--absent-fraction", type=float, default=0.0, metavar="F",
+                   help="share of scenes without the marker, 0-1 (default 0)")
+    p.add_argument("--backgrounds", metavar="DIR", help="folder of your own photos (jpg/png) used as backgrounds")
+    p.add_argument("--name", help="marker name for marker.json (default: the template's file stem)")
+    p.set_defaults(func=run)
+
+
+def _marker_inputs(args):
+    """Template path and (name, width, height), falling back to the bundled default marker."""
+    from ..labels import make_marker_spec
+
+    if args.template is None:
+        meta = json.loads((ASSETS / "default_marker.json").read_text(encoding="utf-8"))
+        path = ASSETS / "default_marker.png"
+        width = meta["width_m"] if args.width_m is None else args.width_m
+        height = meta["height_m"] if args.height_m is None else args.height_m
+        name = args.name or meta.get("name", "default_marker")
+    else:
+        if args.width_m is None or args.height_m is None:
+            raise InputError("--width-m and --height-m are required with --template")
+        path = Path(args.template)
+        width, height = args.width_m, args.height_m
+        name = args.name or path.stem
+    return path, make_marker_spec(name, width, height)
+
+
+def build_config(args):
+    """A ``SceneConfig`` from the parsed arguments (raises ``InputError`` on bad values)."""
+    from markerdepth.data_gen.render import SceneConfig, check_config
+
+    hfov = check_hfov(args.hfov)
+    lo, hi = (float(v) for v in args.range_m)
+    if not (math.isfinite(lo) and math.isfinite(hi)) or lo <= 0 or hi < lo:
+        raise InputError(f"--range-m: {lo} {hi} must be positive with MIN <= MAX")
+    if not 0 <= args.max_view_angle < 90:
+        raise InputError(f"--max-view-angle: {args.max_view_angle} must be in [0, 90)")
+    if not 0 <= args.max_roll <= 180:
+        raise InputError(f"--max-roll: {args.max_roll} must be in [0, 180]")
+    if not 0 <= args.absent_fraction <= 1:
+        raise InputError(f"--absent-fraction: {args.absent_fraction} must be between 0 and 1")
+    if args.backgrounds is not None and not Path(args.backgrounds).is_dir():
+        raise InputError(f"--backgrounds: {args.backgrounds} is not a folder")
+    cfg = SceneConfig(image_size=parse_image_size(args.image_size), hfov_deg=(hfov, hfov), range_m=(lo, hi),
+                      max_view_angle_deg=float(args.max_view_angle), max_roll_deg=float(args.max_roll),
+                      face_on=bool(args.face_on), allow_cut=bool(args.allow_cut),
+                      absent_fraction=float(args.absent_fraction), background_dir=args.backgrounds)
+    return check_config(cfg)
+
+
+def run(args) -> int:
+    if args.n < 1:
+        raise InputError(f"--n: {args.n} must be at least 1")
+    path, marker = _marker_inputs(args)
+    from ..imageio import read_image
+
+    template = read_image(path, gray=False)
+    cfg = build_config(args)
+    import torch  # the train extra; imported here so the CLI itself stays torch-free
+
+    from markerdepth.data_gen.dataset import write_synth_dataset
+    from markerdepth.data_gen.render import SceneRenderer
+
+    from ._progress import Progress
+
+    torch.set_num_threads(1)
+    renderer = SceneRenderer(template, marker.width_m, marker.height_m, cfg, seed=args.seed)
+    if renderer.photos is not None:
+        for f, why in renderer.photos.skipped:
+            print(f"markerdepth synth: warning: skipping background {why}", file=sys.stderr)
+    with Progress(args.n, "synth") as bar:
+        labels = write_synth_dataset(args.out, template, marker, args.n, cfg, args.seed,
+                                     progress=bar.update, renderer=renderer)
+    print(f"wrote {args.n} scenes of {marker.name!r} ({marker.width_m} x {marker.height_m} m) to {labels}")
+    return 0
