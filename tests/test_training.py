@@ -62,7 +62,7 @@ def test_untrained_model_is_the_physics():
 
 def test_fit_learns_sigma_and_is_never_worse_than_physics():
     from markerdepth.models.regressor import RangeRegressor
-    from markerdepth.training.trainer import FitConfig, fit, sigma_coverage
+    from markerdepth.training.trainer import FitConfig, calibrate_sigma, fit, sigma_coverage
 
     torch.manual_seed(0)
     train, val = _noisy_set(400, 1), _noisy_set(150, 2)
@@ -75,7 +75,10 @@ def test_fit_learns_sigma_and_is_never_worse_than_physics():
     assert np.median(e) <= dec["analytic"]["median_rel_err"] * 1.001
     cov = sigma_coverage(m, val)
     # sigma was learned from data: roughly calibrated, not the initial 2 %
-    assert 0.45 < cov["within_1_sigma"] < 0.9
+    assert 0.45 < cov["within_1_sigma"] < 0.95
+    calibrate_sigma(m, val)
+    cov = sigma_coverage(m, val)
+    assert abs(cov["within_1_sigma"] - 0.683) < 0.02
     assert cov["within_2_sigma"] > 0.85
 
 

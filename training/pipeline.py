@@ -23,7 +23,7 @@ from markerdepth.labels import MarkerSpec
 from markerdepth.model_file import FORMAT, SCHEMA_VERSION, encode_template
 
 from .data import DetectionSet, calibrate_focal, captured_detections, check_captured_files, synthetic_detections
-from .trainer import FitConfig, fit, keep_correction_if_better, predict, rel_errors, sigma_coverage
+from .trainer import FitConfig, calibrate_sigma, fit, keep_correction_if_better, predict, rel_errors, sigma_coverage
 
 
 @dataclass
@@ -134,7 +134,9 @@ def run_training(opt: TrainOptions, progress_factory=_noop_progress) -> dict:
                progress=lambda *a: bar.update(1))
     bar.close()
     decision = keep_correction_if_better(model, val)
+    sigma_factor = calibrate_sigma(model, val)
     coverage = sigma_coverage(model, val)
+    coverage["calibration_factor"] = sigma_factor
 
     # 4. power-fit baseline, fitted the thesis' way on face-on captures (box area)
     power = None
@@ -222,7 +224,10 @@ def render_report_md(r: dict) -> str:
         "",
         f"Learned correction kept: {v['correction_kept']} (it is dropped when it does not beat the analytic pose).",
         f"Uncertainty: {100 * s['within_1_sigma']:.1f} % of estimates within 1 sigma (ideal 68.3 %), "
-        f"{100 * s['within_2_sigma']:.1f} % within 2 sigma (ideal 95.4 %); median sigma {100 * s['median_sigma_rel']:.2f} % of range.",
+        f"{100 * s['within_2_sigma']:.1f} % within 2 sigma (ideal 95.4 %); median sigma {100 * s['median_sigma_rel']:.2f} % of range "
+        f"(sigmas rescaled by {s.get('calibration_factor', 1.0):.3f} on validation data).",
+        "The validation scenes span the whole training distribution (any roll, up to the largest view angle), "
+        "where the thesis' axis-aligned box area degenerates; `markerdepth evaluate` compares all methods on a test set.",
     ]
     if r.get("power_fit") and "a" in r["power_fit"]:
         p = r["power_fit"]

@@ -120,3 +120,23 @@ def sigma_coverage(model: RangeRegressor, val) -> dict:
     z = np.abs(pred["range_m"] - val.range_m) / np.maximum(pred["range_sigma_m"], 1e-12)
     return {"within_1_sigma": float(np.mean(z <= 1)), "within_2_sigma": float(np.mean(z <= 2)),
             "median_sigma_rel": float(np.median(pred["range_sigma_m"] / pred["range_m"]))}
+
+
+@torch.no_grad()
+def calibrate_sigma(model: RangeRegressor, val) -> float:
+    """Rescale the predicted sigmas so that 68.3 % of validation errors fall within 1 sigma.
+
+    Gaussian NLL on heavy-tailed detector errors (a few bad corner sets) inflates every sigma;
+    one scale factor, folded into the sigma head's bias, restores the 1-sigma meaning.
+    Returns the factor applied.
+    """
+    model.eval()
+    c, k, y = _tensors(val.corners, val.intrinsics, val.range_m)
+    pose, _, corr, log_sigma = model.raw(c, k)
+    z = (torch.abs(y - (torch.log(pose["range"].clamp_min(1e-9)) + corr)) * torch.exp(-log_sigma)).numpy()
+    if z.size < 10:
+        return 1.0
+    factor = float(np.quantile(z, 0.6827))
+    factor = float(np.clip(factor, 1e-3, 1e3))
+    model.mlp[-1].bias[1] += math.log(factor)
+    return factor
