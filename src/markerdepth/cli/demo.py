@@ -25,8 +25,8 @@ def register(sub) -> None:
                        description=HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", default="demo_run", help="output folder (default ./demo_run)")
     p.add_argument("--n-train", type=int, default=2000, help="synthetic training scenes (default 2000)")
-    p.add_argument("--n-test", type=int, default=200, help="held-out test scenes with the marker (default 200)")
-    p.add_argument("--n-absent", type=int, default=50, help="held-out scenes without the marker (default 50)")
+    p.add_argument("--n-test", type=int, default=200, help="held-out test scenes, about this many with the marker (default 200)")
+    p.add_argument("--n-absent", type=int, default=50, help="about this many more without it (default 50)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p.add_argument("--workers", type=int, default=2, help="worker processes (default 2)")
     p.set_defaults(func=run)
@@ -92,8 +92,9 @@ def run(args) -> int:
     metrics = evaluate_images(out / "model" / "marker.onnx", out / "test" / "labels.jsonl", out / "report",
                               fit_baseline=out / "captures" / "labels.jsonl", hfov_deg=hfov)
     print()
-    print(f"markerdepth demo: held-out scenes ({args.n_test} with the marker, {args.n_absent} without), "
-          f"62 deg camera, 0.40 m picture at 0.6-6 m")
+    d = metrics["detection"]
+    print(f"markerdepth demo: {d['n_images']} held-out scenes ({d['n_present']} with the marker, {d['n_absent']} "
+          f"without), 62 deg camera, {marker.width_m} m picture at 0.6-6 m, view angle up to 55 deg")
     print(format_comparison_table(metrics))
     print(f"\nReport: {out / 'report' / 'report.md'}   total time {time.perf_counter() - t0:.0f} s")
     return 0
