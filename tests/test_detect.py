@@ -78,3 +78,44 @@ def test_roi_search_returns_full_frame_corners(detector):
 def test_config_round_trip():
     cfg = DetectorConfig(ratio=0.7)
     assert DetectorConfig.from_dict({**cfg.to_dict(), "unknown": 1}) == cfg
+
+
+def test_large_frames_are_searched_downscaled_and_refined(detector):
+    import cv2
+
+    rng = np.random.default_rng(13)
+    R, t = random_pose(rng, 0.8, 1.6, 30)
+    K = camera(62, (2560, 1920))
+    img, truth = warp_scene(default_template(), R, t, K, size=(2560, 1920), seed=4)
+    det = detector.detect(img)
+    assert det.found and det.extra.get("downscaled") == 0.5
+    side = np.linalg.norm(truth[1] - truth[0])
+    assert np.sqrt(((det.corners - truth) ** 2).sum(1).mean()) < 0.005 * side  # of a ~530 px wide marker
+
+
+def test_huge_image_files_are_refused_before_decoding(tmp_path):
+    import cv2
+
+    from markerdepth.imageio import read_image
+
+    p = tmp_path / "huge.png"
+    ok, buf = cv2.imencode(".png", np.zeros((16, 16), np.uint8))
+    b = bytearray(buf.tobytes())
+    b[16:20] = (20000).to_bytes(4, "big")  # claim 20000 x 20000 in the header
+    b[20:24] = (20000).to_bytes(4, "big")
+    p.write_bytes(bytes(b))
+    with pytest.raises(ImageReadError, match="above the 100 MP limit"):
+        read_image(p)
+
+
+def test_dark_and_saturated_frames_give_a_clear_result(detector):
+    rng = np.random.default_rng(17)
+    R, t = random_pose(rng, 0.8, 1.5, 20)
+    img, _ = warp_scene(default_template(), R, t, camera(), seed=6)
+    dark = (img * 0.25).astype(np.uint8)
+    assert detector.detect(dark).found  # SIFT and ECC are contrast invariant
+    black = np.zeros_like(img)
+    white = np.full_like(img, 255)
+    for frame in (black, white):
+        det = detector.detect(frame)
+        assert not det.found and det.reason

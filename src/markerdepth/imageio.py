@@ -46,6 +46,27 @@ def to_bgr_u8(img: np.ndarray, name: str = "image") -> np.ndarray:
     return g
 
 
+def header_size(data: np.ndarray) -> tuple[int, int] | None:
+    """(width, height) from a PNG or JPEG header without decoding, or None if unknown."""
+    b = data[:65536].tobytes()
+    if b[:8] == b"\x89PNG\r\n\x1a\n" and len(b) >= 24:
+        return int.from_bytes(b[16:20], "big"), int.from_bytes(b[20:24], "big")
+    if b[:2] == b"\xff\xd8":
+        i = 2
+        while i + 9 < len(b):
+            if b[i] != 0xFF:
+                i += 1
+                continue
+            marker = b[i + 1]
+            if marker in (0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF):
+                return int.from_bytes(b[i + 7:i + 9], "big"), int.from_bytes(b[i + 5:i + 7], "big")
+            if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:
+                i += 2
+                continue
+            i += 2 + int.from_bytes(b[i + 2:i + 4], "big")
+    return None
+
+
 def read_image(path, gray: bool = True) -> np.ndarray:
     """Read an image file (grey uint8 by default); raise ``ImageReadError`` saying why not."""
     p = Path(path)
@@ -56,6 +77,9 @@ def read_image(path, gray: bool = True) -> np.ndarray:
     if data.size == 0:
         raise ImageReadError(f"{p}: file is empty")
     # Check the header's pixel count before decoding a possibly enormous image.
+    size = header_size(data)
+    if size is not None and size[0] * size[1] > MAX_PIXELS:
+        raise ImageReadError(f"{p}: image is {size[0]}x{size[1]} px, above the {MAX_PIXELS // 1_000_000} MP limit")
     img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED | cv2.IMREAD_ANYDEPTH)
     if img is None:
         raise ImageReadError(f"{p}: not a readable image (unknown format, truncated or corrupt)")

@@ -34,6 +34,7 @@ class DetectorConfig:
     min_ecc: float = 0.55  # minimum ECC correlation coefficient for a detection
     max_refine_shift_px: float = 6.0  # a refinement moving a corner further than this (relative to size) is refused
     equalize: bool = False  # histogram-equalise frames (strong lighting changes)
+    max_frame_side: int = 1280  # larger frames are searched downscaled, refined at full size
     contrast_threshold: float = 0.03  # SIFT contrast threshold (OpenCV default 0.04): more features on small markers
     template_levels: int = 4
     view_foreshortening: float = 0.45  # simulated oblique template views (0 disables)  # template pyramid levels described by SIFT
@@ -184,10 +185,31 @@ class TemplateDetector:
     # ------------------------------------------------------------------ public
     def detect(self, image, roi: tuple[int, int, int, int] | None = None) -> Detection:
         """Detect the marker in ``image`` (grey or colour array). ``roi`` = (x0, y0, x1, y1) limits
-        the keypoint search (tracking); corners are in full-frame pixels."""
+        the keypoint search (tracking); corners are in full-frame pixels.
+
+        Frames whose longer side exceeds ``config.max_frame_side`` are searched on a
+        downscaled copy; the homography is then refined (ECC) on the full-resolution frame.
+        """
         t0 = time.perf_counter()
         gray = to_gray_u8(np.asarray(image))
-        det = self._detect(gray, roi)
+        h, w = gray.shape
+        s = self.config.max_frame_side / max(h, w)
+        if s < 1.0:
+            small = cv2.resize(gray, (max(16, round(w * s)), max(16, round(h * s))), interpolation=cv2.INTER_AREA)
+            sx, sy = small.shape[1] / w, small.shape[0] / h
+            sroi = None if roi is None else (roi[0] * sx, roi[1] * sy, roi[2] * sx, roi[3] * sy)
+            det = self._detect(small, sroi)
+            if det.found:
+                c = det.corners.copy()
+                c[:, 0] = (c[:, 0] + 0.5) / sx - 0.5
+                c[:, 1] = (c[:, 1] + 0.5) / sy - 0.5
+                H = cv2.getPerspectiveTransform(self.outline.astype(np.float32), c.astype(np.float32))
+                refined, ecc = self._refine(gray, H, c) if self.config.refine else (None, det.ecc)
+                det.corners = c if refined is None else refined
+                det.ecc = det.ecc if ecc is None else ecc
+                det.extra["downscaled"] = float(s)
+        else:
+            det = self._detect(gray, roi)
         det.ms = (time.perf_counter() - t0) * 1000.0
         return det
 
