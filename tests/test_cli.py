@@ -96,3 +96,15 @@ def test_infer_with_a_model_that_is_not_ours(tmp_path, capsys):
     cv2.imwrite(str(img), np.zeros((64, 64), np.uint8))
     assert main(["infer", "--model", str(bad), str(img)]) == 2
     assert "not a loadable ONNX model" in capsys.readouterr().err
+
+
+def test_infer_several_models_one_line_each(tiny_model, tmp_path):
+    rng = np.random.default_rng(14)
+    R, t = random_pose(rng, 0.7, 1.2, 20)
+    img, _ = warp_scene(default_template(), R, t, camera(), seed=7)
+    p = tmp_path / "a.jpg"
+    cv2.imwrite(str(p), img)
+    out = tmp_path / "r.jsonl"
+    assert main(["infer", "--model", str(tiny_model), "--model", str(tiny_model), "--out", str(out), str(p)]) == 0
+    rows = [json.loads(x) for x in out.read_text().splitlines()]
+    assert len(rows) == 2 and all(r["found"] and r["marker"] == "default" for r in rows)

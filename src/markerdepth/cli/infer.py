@@ -17,7 +17,9 @@ def register(sub) -> None:
     p = sub.add_parser("infer", help="range images with RUN/marker.onnx",
                        description=HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("inputs", nargs="+", metavar="IMAGES_OR_FOLDERS", help="image files and/or folders of images")
-    p.add_argument("--model", required=True, help="markerdepth ONNX file (from `markerdepth train`)")
+    p.add_argument("--model", required=True, action="append",
+                   help="markerdepth ONNX file (from `markerdepth train`); repeat it to range several markers in "
+                        "each image: one result line per image and marker, with a 'marker' field")
     p.add_argument("--hfov", type=float, help="camera horizontal angle of view, degrees (default: the model's camera)")
     p.add_argument("--out", help="results file (JSON lines; default: standard output)")
     p.add_argument("--annotate", metavar="DIR", help="also write annotated copies of the images here")
@@ -25,7 +27,8 @@ def register(sub) -> None:
     p.set_defaults(func=run)
 
 
-def annotate(image_path, result: dict, out_dir: Path) -> None:
+def annotate(image_path, results: list[dict], out_dir: Path) -> None:
+    """Draw each found quadrilateral (TL corner in red) with its range and sigma."""
     import cv2
     import numpy as np
 
@@ -33,16 +36,20 @@ def annotate(image_path, result: dict, out_dir: Path) -> None:
     from ..imageio import read_image
 
     img = read_image(image_path, gray=False).copy()
-    if result.get("found"):
-        c = np.asarray(result["corners_px"], np.float64)
-        cv2.polylines(img, [np.round(c * 4).astype(np.int32)], True, (0, 255, 0), 2, cv2.LINE_AA, shift=2)
-        cv2.circle(img, tuple(np.round(c[0]).astype(int)), 4, (0, 0, 255), -1)
-        text = f"{result['range_m']:.3f} m +- {result['range_sigma_m']:.3f}  view {result['view_angle_deg']:.0f} deg"
-        org = (int(c[:, 0].min()), max(15, int(c[:, 1].min()) - 8))
-    else:
-        text, org = "marker not found", (10, 25)
-    cv2.putText(img, text, org, cv2.FONT_HERSHEY_SIMPLEX, 0.6, (0, 0, 0), 3, cv2.LINE_AA)
-    cv2.putText(img, text, org, cv2.FONT_HERSHEY_SIMPLEX, 0.6, (255, 255, 255), 1, cv2.LINE_AA)
+    texts = []
+    for result in results:
+        name = f"{result['marker']}: " if result.get("marker") else ""
+        if result.get("found"):
+            c = np.asarray(result["corners_px"], np.float64)
+            cv2.polylines(img, [np.round(c * 4).astype(np.int32)], True, (0, 255, 0), 2, cv2.LINE_AA, shift=2)
+            cv2.circle(img, tuple(np.round(c[0]).astype(int)), 4, (0, 0, 255), -1)
+            text = f"{name}{result['range_m']:.3f} m +- {result['range_sigma_m']:.3f}  view {result['view_angle_deg']:.0f} deg"
+            texts.append((text, (int(c[:, 0].min()), max(15, int(c[:, 1].min()) - 8))))
+        else:
+            texts.append((f"{name}marker not found", (10, 25 + 22 * len(texts))))
+    for text, org in texts:
+        cv2.putText(img, text, org, cv2.FONT_HERSHEY_SIMPLEX, 0.6, (0, 0, 0), 3, cv2.LINE_AA)
+        cv2.putText(img, text, org, cv2.FONT_HERSHEY_SIMPLEX, 0.6, (255, 255, 255), 1, cv2.LINE_AA)
     ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 90])
     atomic_write_bytes(out_dir / (Path(image_path).stem + "_annotated.jpg"), buf.tobytes())
 
@@ -52,7 +59,7 @@ def run(args) -> int:
     from ..runtime import Ranger
     from ._progress import Progress
 
-    ranger = Ranger(args.model, hfov_deg=args.hfov, threads=args.threads)
+    rangers = [Ranger(m, hfov_deg=args.hfov, threads=args.threads) for m in args.model]
     paths = expand_image_inputs(args.inputs)
     ann = Path(args.annotate) if args.annotate else None
     if ann:
@@ -61,15 +68,19 @@ def run(args) -> int:
     n_found = n_err = 0
     try:
         with Progress(len(paths), "infer", enabled=None if args.out else False) as bar:
-            for path, res in zip(paths, ranger.range_many(paths)):
-                out.write(json.dumps(res) + "\n")
+            for path in paths:
+                results = [next(r.range_many([path])) for r in rangers]
+                for r, res in zip(rangers, results):
+                    if len(rangers) > 1:
+                        res["marker"] = r.marker.name
+                    out.write(json.dumps(res) + "\n")
                 out.flush()
-                n_found += bool(res.get("found"))
-                if res.get("error"):
+                n_found += any(res.get("found") for res in results)
+                if results[0].get("error"):
                     n_err += 1
-                    print(f"markerdepth infer: {res['error']}", file=sys.stderr)
+                    print(f"markerdepth infer: {results[0]['error']}", file=sys.stderr)
                 elif ann:
-                    annotate(path, res, ann)
+                    annotate(path, results, ann)
                 bar.update()
     finally:
         if out is not sys.stdout:
