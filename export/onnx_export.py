@@ -114,3 +114,42 @@ def verify_against_torch(model: RangeRegressor, onnx_bytes: bytes) -> dict:
                 raise RuntimeError(f"ONNX output {name} differs from torch by up to {np.abs(a - b).max():.3g} (batch {n})")
             worst = max(worst, float((np.abs(a - b) / (np.abs(a) + ATOL)).max()))
     return {"checked_batches": [1, 64], "max_rel_diff": worst, "rtol": RTOL, "atol": ATOL}
+
+
+def build_metadata(template_gray: np.ndarray, marker: dict, camera: dict, detector_config: dict,
+                   power_fit: dict | None = None, training: dict | None = None) -> dict:
+    """The metadata dict of a model file (schema in ``markerdepth.model_file``)."""
+    from datetime import datetime, timezone
+
+    from markerdepth import __version__
+    from markerdepth.model_file import FORMAT, SCHEMA_VERSION, encode_template
+
+    return {
+        "schema_version": SCHEMA_VERSION, "format": FORMAT, "package_version": __version__,
+        "created_utc": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "marker": dict(marker),
+        "template": encode_template(template_gray),
+        "detector": {"kind": "sift-magsac-ecc", "config": dict(detector_config)},
+        "camera": dict(camera),
+        "power_fit": power_fit,
+        "training": dict(training or {}),
+    }
+
+
+def export_physics_model(template_bgr: np.ndarray, name: str, width_m: float, height_m: float, path,
+                         hfov_deg: float = 62.0, image_size=(640, 480)) -> Path:
+    """Export an untrained model: the closed-form pose range with the default 2 % sigma.
+
+    No rendering or training (a second or two): for tests, benchmarks of the runtime path,
+    and as the physics reference a trained model must beat.
+    """
+    from markerdepth.camera import intrinsics_from_hfov
+    from markerdepth.detect import DetectorConfig, TemplateDetector
+
+    det = TemplateDetector(template_bgr, DetectorConfig(), name=name)
+    camera = {"mode": "hfov", "hfov_deg": float(hfov_deg), "image_size": list(image_size),
+              "intrinsics": intrinsics_from_hfov(hfov_deg, *image_size).tolist()}
+    meta = build_metadata(det.template, {"name": name, "width_m": width_m, "height_m": height_m}, camera,
+                          DetectorConfig().to_dict(), training={"untrained": True})
+    export_onnx(RangeRegressor(width_m, height_m), meta, path)
+    return Path(path)

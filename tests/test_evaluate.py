@@ -57,26 +57,6 @@ def test_binned_errors_by_range():
     assert b["rows"][2]["median_rel_err"]["x"] is None
 
 
-@pytest.fixture(scope="module")
-def tiny_model(tmp_path_factory):
-    """A real exported ONNX file: the regressor at its physics start (no training)."""
-    torch = pytest.importorskip("torch")
-    torch.set_num_threads(1)
-    from markerdepth.detect import DetectorConfig, TemplateDetector
-    from markerdepth.export.onnx_export import export_onnx
-    from markerdepth.model_file import FORMAT, SCHEMA_VERSION, encode_template
-    from markerdepth.models.regressor import RangeRegressor
-
-    det = TemplateDetector(default_template())
-    meta = {"schema_version": SCHEMA_VERSION, "format": FORMAT, "package_version": "0.1.0",
-            "marker": {"name": "default", "width_m": W_M, "height_m": H_M},
-            "template": encode_template(det.template),
-            "detector": {"kind": "sift-magsac-ecc", "config": DetectorConfig().to_dict()},
-            "camera": {"mode": "hfov", "image_size": [640, 480], "hfov_deg": 62.0, "intrinsics": None},
-            "power_fit": None, "training": {}}
-    path = tmp_path_factory.mktemp("model") / "marker.onnx"
-    export_onnx(RangeRegressor(W_M, H_M), meta, path)
-    return path
 
 
 def _write_set(folder: Path, poses, absent=0, broken=False, face_on=False):
@@ -142,10 +122,13 @@ def test_image_mode_end_to_end(tmp_path, tiny_model, capsys):
     assert "## Detection (the thesis' table)" in md and "by view angle" in md
 
 
-def test_image_mode_without_power_fit_marks_it_failed(tmp_path, tiny_model):
+def test_image_mode_without_power_fit_marks_it_failed(tmp_path):
     pytest.importorskip("matplotlib")
     from markerdepth.evaluate import evaluate_images
+    from markerdepth.export.onnx_export import export_physics_model
 
+    # an untrained model file carries no power fit; without --fit-baseline there is none
+    tiny_model = export_physics_model(default_template(), "default", W_M, H_M, tmp_path / "m.onnx")
     labels = _write_set(tmp_path / "t", [(np.eye(3), np.array([0.0, 0.0, 1.3]))])
     m = evaluate_images(tiny_model, labels, tmp_path / "r", hfov_deg=62.0)
     assert m["methods"]["power_fit"]["status"] == "failed"

@@ -9,18 +9,15 @@ import json
 import platform
 import time
 from dataclasses import asdict, dataclass, field
-from datetime import datetime, timezone
 from pathlib import Path
 
 import numpy as np
 
-from markerdepth import __version__
 from markerdepth.atomic import atomic_write_text
 from markerdepth.camera import check_hfov, hfov_from_focal, intrinsics_from_hfov
 from markerdepth.detect import DetectorConfig, TemplateDetector
 from markerdepth.errors import InputError, TrainingError
 from markerdepth.labels import MarkerSpec
-from markerdepth.model_file import FORMAT, SCHEMA_VERSION, encode_template
 
 from .data import DetectionSet, calibrate_focal, captured_detections, check_captured_files, synthetic_detections
 from .trainer import FitConfig, calibrate_sigma, fit, keep_correction_if_better, predict, rel_errors, sigma_coverage
@@ -64,7 +61,7 @@ def run_training(opt: TrainOptions, progress_factory=_noop_progress) -> dict:
 
     from markerdepth.baselines import FitError, fit_power, marker_area
     from markerdepth.data_gen.render import SceneConfig
-    from markerdepth.export.onnx_export import export_onnx
+    from markerdepth.export.onnx_export import build_metadata, export_onnx
     from markerdepth.models.regressor import RangeRegressor
 
     t_start = time.perf_counter()
@@ -167,16 +164,9 @@ def run_training(opt: TrainOptions, progress_factory=_noop_progress) -> dict:
         "seed": opt.seed,
         "host": {"python": platform.python_version(), "torch": torch.__version__, "workers": opt.workers},
     }
-    metadata = {
-        "schema_version": SCHEMA_VERSION, "format": FORMAT, "package_version": __version__,
-        "created_utc": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-        "marker": opt.marker.to_json(),
-        "template": encode_template(detector.template),
-        "detector": {"kind": "sift-magsac-ecc", "config": det_cfg.to_dict()},
-        "camera": camera,
-        "power_fit": power if power and "failed" not in power else None,
-        "training": {k: report[k] for k in ("data", "validation", "seconds", "seed")},
-    }
+    metadata = build_metadata(detector.template, opt.marker.to_json(), camera, det_cfg.to_dict(),
+                              power_fit=power if power and "failed" not in power else None,
+                              training={k: report[k] for k in ("data", "validation", "seconds", "seed")})
     out = Path(opt.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     verify = export_onnx(model, metadata, out / "marker.onnx")

@@ -1,0 +1,195 @@
+"""``markerdepth track``: follow the marker through a video or a folder of frames."""
+from __future__ import annotations
+
+import argparse
+import csv
+import io
+import json
+import math
+import sys
+from pathlib import Path
+
+HELP = """Range the marker in every frame of a video (OpenCV) or a folder of frames, then
+clean the path with the GFV paper's adaptive sigma gate and smooth it.
+
+Writes into DIR:
+  frames.jsonl     one result per frame (infer's fields plus "frame"; unreadable frames
+                   get "error"), written as the frames come
+  trajectory.csv   frame, found, inlier, x_m, y_m, z_m, xs_m, ys_m, zs_m
+                   --mode camera: the camera in the marker's frame (origin at its centre,
+                   x right along its width, y down its height, z out of its face towards
+                   the camera); --mode object: the marker's centre in the camera's frame.
+                   xs/ys/zs are the smoothed path (empty where undefined)
+  trajectory_gfv.csv  the GFV paper's pan-only formulas on the same frames (baseline;
+                   camera mode only)
+  trajectory.png   top view (x against z): raw, rejected and smoothed points
+  summary.json     chosen gate, rejection rate per gate, smoothing (orders, R^2), counts
+Memory stays constant over long videos (frames are read one at a time)."""
+
+
+def register(sub) -> None:
+    p = sub.add_parser("track", help="trajectory of the camera (or the marker) through a video",
+                       description=HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("input", metavar="VIDEO_OR_FRAME_FOLDER")
+    p.add_argument("--model", required=True, help="markerdepth ONNX file")
+    p.add_argument("--hfov", type=float, help="camera horizontal angle of view, degrees (default: the model's)")
+    p.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    p.add_argument("--mode", choices=("camera", "object"), default="camera",
+                   help="camera: camera moving, marker fixed (default); object: camera fixed, marker moving")
+    p.add_argument("--smooth", default="ma:3", help="ma:N (moving average of N frames), poly, or none (default ma:3)")
+    p.add_argument("--gates", default="3,4,5,6", help="sigma gates to try, tightest first (default 3,4,5,6)")
+    p.add_argument("--max-reject", type=float, default=0.07,
+                   help="largest acceptable rejection rate of a gate (default 0.07)")
+    p.add_argument("--window", type=int, default=15, help="frames in the running fit of the gate (default 15)")
+    p.add_argument("--max-frames", type=int, help="stop after this many frames")
+    p.add_argument("--threads", type=int, default=1, help="CPU threads (default 1)")
+    p.add_argument("--no-plot", action="store_true", help="skip trajectory.png")
+    p.set_defaults(func=run)
+
+
+def json_safe(obj):
+    """NaN and infinities to None (JSON has no NaN), recursively; NumPy scalars to Python."""
+    if isinstance(obj, dict):
+        return {str(k): json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [json_safe(v) for v in obj]
+    if hasattr(obj, "item") and not isinstance(obj, (str, bytes)):
+        obj = obj.item()
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj
+
+
+def _fmt(v) -> str:
+    return "" if v is None or not math.isfinite(v) else f"{v:.6f}"
+
+
+def write_csv(path: Path, frames, found, inlier, raw, smooth) -> None:
+    from ..atomic import atomic_write_text
+
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(["frame", "found", "inlier", "x_m", "y_m", "z_m", "xs_m", "ys_m", "zs_m"])
+    for i in range(len(frames)):
+        w.writerow([int(frames[i]), int(bool(found[i])), int(bool(inlier[i]))]
+                   + [_fmt(float(v)) for v in raw[i]] + [_fmt(float(v)) for v in smooth[i]])
+    atomic_write_text(path, buf.getvalue())
+
+
+def plot_top_view(path: Path, raw, inlier, rejected, smooth, mode: str) -> None:
+    """Top view (x against z) of the raw, rejected and smoothed points (matplotlib Agg)."""
+    import matplotlib
+    import numpy as np
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from ..atomic import atomic_write_bytes
+
+    fig, ax = plt.subplots(figsize=(6.4, 5.2), dpi=100)
+    ax.scatter(raw[inlier, 0], raw[inlier, 2], s=6, c="tab:blue", alpha=0.6, label=f"kept ({int(inlier.sum())})")
+    ax.scatter(raw[rejected, 0], raw[rejected, 2], s=22, marker="x", c="tab:red", label=f"rejected ({int(rejected.sum())})")
+    ok = np.all(np.isfinite(smooth), axis=1)
+    if ok.any():
+        ax.plot(smooth[ok, 0], smooth[ok, 2], "-", c="k", lw=1.5, label="smoothed")
+    if mode == "camera":
+        ax.plot([0], [0], "s", c="tab:green", ms=8, label="marker")
+        ax.set_title("camera in the marker's frame (top view)")
+        ax.set_ylabel("z (m, out of the marker's face)")
+    else:
+        ax.plot([0], [0], "^", c="tab:green", ms=8, label="camera")
+        ax.set_title("marker in the camera's frame (top view)")
+        ax.set_ylabel("z (m, along the optical axis)")
+    ax.set_xlabel("x (m)")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.grid(True, alpha=0.3)
+    ax.legend(loc="best", fontsize=8)
+    buf = io.BytesIO()
+    fig.tight_layout()
+    fig.savefig(buf, format="png")
+    plt.close(fig)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def run(args) -> int:
+    import numpy as np
+
+    from ..atomic import atomic_write, atomic_write_text
+    from ..errors import InputError, MarkerDepthError
+    from ..runtime import Ranger, empty_result
+    from ..trajectory import (camera_in_marker, clean_trajectory, gfv_camera_path, gfv_object_points,
+                              gfv_pan_angle, parse_gates, parse_smooth)
+    from ..video import open_frames
+    from ._progress import Progress
+
+    gates = parse_gates(args.gates)
+    parse_smooth(args.smooth)
+    if not 0.0 <= args.max_reject <= 1.0:
+        raise InputError(f"--max-reject: {args.max_reject} must be between 0 and 1")
+    if args.window < 3:
+        raise InputError(f"--window: {args.window} must be at least 3 frames")
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise InputError(f"--out: {out} exists and is not a folder")
+    src = open_frames(args.input, max_frames=args.max_frames)
+    ranger = Ranger(args.model, hfov_deg=args.hfov, threads=args.threads)
+    out.mkdir(parents=True, exist_ok=True)
+    frames, pos, corners, ranges, n_err = [], [], [], [], 0
+    cxcy = None
+    with atomic_write(out / "frames.jsonl", "w") as fh, Progress(len(src), "track") as bar:
+        for fr in src:
+            if fr.image is None:
+                res = empty_result(fr.name, error=fr.error)
+                n_err += 1
+                print(f"markerdepth track: {fr.error}", file=sys.stderr)
+            else:
+                try:
+                    res = ranger.range(fr.image, name=fr.name)
+                except MarkerDepthError as e:
+                    res = empty_result(fr.name, error=str(e))
+                    n_err += 1
+                if cxcy is None:
+                    h, w = fr.image.shape[:2]
+                    cxcy = ranger.intrinsics(w, h)[2:]
+            res["frame"] = fr.index
+            found = bool(res.get("found")) and res.get("rotation") is not None
+            ranger.set_track_hint(res["corners_px"] if found else None)
+            p = [math.nan] * 3
+            if found:
+                R = np.asarray(res["rotation"], float)
+                t = np.asarray(res["position_m"], float)
+                p = (camera_in_marker(R, t)[0] if args.mode == "camera" else t).tolist()
+            frames.append(fr.index)
+            pos.append(p)
+            corners.append(res["corners_px"] if found else [[math.nan] * 2] * 4)
+            ranges.append(res["range_m"] if found else math.nan)
+            fh.write(json.dumps(res) + "\n")
+            bar.update()
+    if not frames:
+        raise InputError(f"{args.input}: no frames could be read")
+    f = np.asarray(frames, float)
+    raw = np.asarray(pos, float)
+    traj = clean_trajectory(f, raw, gates=gates, max_reject=args.max_reject, smooth=args.smooth, window=args.window)
+    found = np.all(np.isfinite(raw), axis=1)
+    write_csv(out / "trajectory.csv", f, found, traj.gate.inlier, raw, traj.smoothed)
+    if args.mode == "camera" and found.any() and cxcy is not None:
+        c = np.asarray(corners, float)[found]
+        pts = gfv_object_points(c, np.asarray(ranges, float)[found], ranger.marker.width_m,
+                                ranger.marker.height_m, float(cxcy[0]), float(cxcy[1]))
+        gfv = np.full_like(raw, np.nan)
+        gfv[found] = gfv_camera_path(pts, gfv_pan_angle(c))
+        write_csv(out / "trajectory_gfv.csv", f, found, found, gfv, np.full_like(raw, np.nan))
+    if not args.no_plot:
+        plot_top_view(out / "trajectory.png", raw, traj.gate.inlier, traj.gate.rejected, traj.smoothed, args.mode)
+    summary = traj.summary()
+    summary.update(mode=args.mode, model=str(args.model), input=str(args.input), source=src.kind,
+                   frames_expected=src.expected, frames_read=src.n_read, ended_early=src.ended_early,
+                   n_errors=n_err)
+    atomic_write_text(out / "summary.json", json.dumps(json_safe(summary), indent=2, allow_nan=False) + "\n")
+    g = traj.gate
+    msg = (f"markerdepth track: {src.n_read} frames, marker found in {int(found.sum())}, gate {g.chosen_gate:g} sigma "
+           f"rejected {int(g.rejected.sum())} ({100 * g.rates[g.chosen_gate]:.1f} %), {n_err} unreadable")
+    if src.ended_early:
+        msg += f"; the video ended early ({src.n_read} of {src.expected} announced frames)"
+    print(msg, file=sys.stderr)
+    return 0
