@@ -14,7 +14,7 @@ python3 -m venv "$tmp/rt"
 if "$tmp/rt/bin/python" -c "import torch" 2>/dev/null; then
     echo "check_runtime_install: torch is importable in the runtime-only venv" >&2; exit 1
 fi
-"$tmp/rt/bin/markerdepth" infer --model "$tmp/run/marker.onnx" --hfov 62 --out "$tmp/results.jsonl" "$tmp/scenes"
+"$tmp/rt/bin/markerdepth" infer --model "$tmp/run/marker.onnx" --hfov 62 --out "$tmp/results.jsonl" "$tmp"/scenes/scene_*.jpg
 "$tmp/rt/bin/python" - "$tmp/results.jsonl" "$tmp/scenes/labels.jsonl" <<'PY'
 import json, sys
 res = [json.loads(l) for l in open(sys.argv[1])]

@@ -34,7 +34,10 @@ class DetectorConfig:
     min_ecc: float = 0.55  # minimum ECC correlation coefficient for a detection
     max_refine_shift_px: float = 6.0  # a refinement moving a corner further than this (relative to size) is refused
     equalize: bool = False  # histogram-equalise frames (strong lighting changes)
-    max_frame_side: int = 1280  # larger frames are searched downscaled, refined at full size
+    max_frame_side: int = 1280
+    affine_fallback: bool = True  # try an affine model + ECC when the homography fails
+    min_inliers_affine: int = 5
+    min_ecc_fallback: float = 0.75  # larger frames are searched downscaled, refined at full size
     contrast_threshold: float = 0.03  # SIFT contrast threshold (OpenCV default 0.04): more features on small markers
     template_levels: int = 4
     view_foreshortening: float = 0.45  # simulated oblique template views (0 disables)  # template pyramid levels described by SIFT
@@ -257,32 +260,62 @@ class TemplateDetector:
             return Detection(False, matches=n_match, reason=f"too few matches ({n_match})")
         src = np.float32(src)
         dst = np.float32(dst) + offset
-        H, mask = cv2.findHomography(src, dst, cv2.USAC_MAGSAC, cfg.ransac_px, maxIters=2000, confidence=0.999)
-        if H is None or mask is None:
-            return Detection(False, matches=n_match, reason="no homography")
-        inl = mask.ravel().astype(bool)
-        n_inl = int(inl.sum())
-        if n_inl < cfg.min_inliers or n_inl < cfg.min_inlier_frac * n_match:
-            return Detection(False, matches=n_match, inliers=n_inl, reason=f"too few inliers ({n_inl}/{n_match})")
-        # least-squares polish on the inliers
-        H2, _ = cv2.findHomography(src[inl], dst[inl], 0)
-        if H2 is not None:
-            H = H2
-        corners = _apply_h(H, self.outline)
-        why = quad_ok(corners, (W_img, H_img), cfg.min_side_px)
+        H, n_inl, why = self._fit_homography(src, dst, n_match, (W_img, H_img))
+        fallback = False
+        if why and cfg.affine_fallback:
+            # few or degenerate matches (small, distant markers): an affine model needs fewer
+            # and is stable where perspective is weak; ECC then restores the perspective and
+            # must succeed with a higher correlation than usual.
+            Ha, n_aff, why_a = self._fit_affine(src, dst, (W_img, H_img))
+            if not why_a:
+                H, n_inl, why, fallback = Ha, n_aff, "", True
         if why:
             return Detection(False, matches=n_match, inliers=n_inl, reason=why)
+        corners = _apply_h(H, self.outline)
         ecc = None
         if cfg.refine:
             refined, ecc = self._refine(gray, H, corners)
             if refined is not None:
                 corners = refined
-            if ecc is None or ecc < cfg.min_ecc:
+            need = cfg.min_ecc_fallback if fallback else cfg.min_ecc
+            if ecc is None or ecc < need or (fallback and refined is None):
                 return Detection(False, matches=n_match, inliers=n_inl, ecc=ecc,
                                  reason=f"photometric check failed (ecc {ecc if ecc is None else round(ecc, 3)})")
+        elif fallback:
+            return Detection(False, matches=n_match, inliers=n_inl, reason="affine fallback needs refinement")
         score = (1.0 - math.exp(-n_inl / 20.0)) * (1.0 if ecc is None else float(np.clip((ecc - 0.3) / 0.6, 0, 1)))
         return Detection(True, corners=corners.astype(np.float64), score=float(score), inliers=n_inl,
-                         matches=n_match, ecc=ecc)
+                         matches=n_match, ecc=ecc, extra={"model": "affine+ecc" if fallback else "homography"})
+
+    def _fit_homography(self, src, dst, n_match, size):
+        """MAGSAC homography + least-squares polish; (H, inliers, '' or why not)."""
+        cfg = self.config
+        H, mask = cv2.findHomography(src, dst, cv2.USAC_MAGSAC, cfg.ransac_px, maxIters=2000, confidence=0.999)
+        if H is None or mask is None:
+            return None, 0, "no homography"
+        inl = mask.ravel().astype(bool)
+        n_inl = int(inl.sum())
+        if n_inl < cfg.min_inliers or n_inl < cfg.min_inlier_frac * n_match:
+            return None, n_inl, f"too few inliers ({n_inl}/{n_match})"
+        H2, _ = cv2.findHomography(src[inl], dst[inl], 0)
+        if H2 is not None:
+            H = H2
+        why = quad_ok(_apply_h(H, self.outline), size, cfg.min_side_px)
+        return (None if why else H), n_inl, why
+
+    def _fit_affine(self, src, dst, size):
+        """RANSAC affine model as a homography; (H, inliers, '' or why not)."""
+        cfg = self.config
+        A, mask = cv2.estimateAffine2D(src, dst, method=cv2.RANSAC, ransacReprojThreshold=cfg.ransac_px,
+                                       maxIters=2000, confidence=0.999)
+        if A is None or mask is None:
+            return None, 0, "no affine model"
+        n_inl = int(mask.sum())
+        if n_inl < cfg.min_inliers_affine:
+            return None, n_inl, f"too few affine inliers ({n_inl})"
+        H = np.vstack([A, [0.0, 0.0, 1.0]])
+        why = quad_ok(_apply_h(H, self.outline), size, cfg.min_side_px)
+        return (None if why else H), n_inl, why
 
     def _scaled_template(self, scale: float) -> tuple[np.ndarray, float, float]:
         """Template resized to about ``scale`` (<= 1), cached by size; returns (img, sx, sy)."""
