@@ -128,3 +128,38 @@ def pose_ippe(corners, intr, width_m: float, height_m: float):
         raise InputError("pose_ippe: no valid pose for these corners")
     R, _ = cv2.Rodrigues(rvec)
     return R, tvec.reshape(3)
+
+
+def pose_ippe_candidates(corners, intr, width_m: float, height_m: float) -> list[tuple[np.ndarray, np.ndarray, float]]:
+    """Both IPPE solutions of the planar pose ambiguity, best first: ``[(R, t, rms_px), ...]``.
+
+    A small or nearly face-on marker has two poses that explain its corners almost equally
+    well (mirror tilts); a sequence can pick the one consistent with its neighbours.
+    """
+    from .camera import K_matrix
+
+    c = check_corners(corners).reshape(4, 1, 2)
+    obj = marker_object_points(width_m, height_m).reshape(4, 1, 3)
+    n, rvecs, tvecs, errs = cv2.solvePnPGeneric(obj, c, K_matrix(intr), None, flags=cv2.SOLVEPNP_IPPE)
+    out = []
+    for i in range(int(n)):
+        t = np.asarray(tvecs[i], np.float64).reshape(3)
+        if t[2] <= 0 or not np.all(np.isfinite(t)):
+            continue
+        R, _ = cv2.Rodrigues(np.asarray(rvecs[i], np.float64))
+        out.append((R, t, float(np.asarray(errs).ravel()[i]) if errs is not None else math.nan))
+    return sorted(out, key=lambda x: x[2])
+
+
+def choose_consistent_rotation(candidates, previous_R: np.ndarray | None, max_err_ratio: float = 4.0):
+    """Of ``pose_ippe_candidates``, the rotation closest to ``previous_R`` among those whose
+    reprojection error is within ``max_err_ratio`` of the best (plus 0.5 px); the best one
+    when there is no previous rotation. Returns ``(R, t)`` or None."""
+    if not candidates:
+        return None
+    if previous_R is None or len(candidates) == 1:
+        return candidates[0][:2]
+    best = candidates[0][2]
+    ok = [c for c in candidates if c[2] <= max_err_ratio * best + 0.5]
+    angle = lambda R: math.acos(max(-1.0, min(1.0, (np.trace(previous_R.T @ R) - 1) / 2)))
+    return min(ok, key=lambda c: angle(c[0]))[:2]

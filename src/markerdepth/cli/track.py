@@ -117,6 +117,7 @@ def run(args) -> int:
     from ..atomic import atomic_write, atomic_write_text
     from ..errors import InputError, MarkerDepthError
     from ..runtime import Ranger, empty_result
+    from ..geometry import choose_consistent_rotation, pose_ippe_candidates
     from ..trajectory import (camera_in_marker, clean_trajectory, gfv_camera_path, gfv_object_points,
                               gfv_pan_angle, parse_gates, parse_smooth)
     from ..video import open_frames
@@ -137,6 +138,7 @@ def run(args) -> int:
     frames, pos, corners, ranges, n_err = [], [], [], [], 0
     cxcy = None
     with atomic_write(out / "frames.jsonl", "w") as fh, Progress(len(src), "track") as bar:
+        prev_R = None
         for fr in src:
             if fr.image is None:
                 res = empty_result(fr.name, error=fr.error)
@@ -158,6 +160,17 @@ def run(args) -> int:
             if found:
                 R = np.asarray(res["rotation"], float)
                 t = np.asarray(res["position_m"], float)
+                if cxcy is not None:
+                    # planar pose ambiguity: keep the IPPE solution consistent with the last frame
+                    h, w = fr.image.shape[:2]
+                    cands = pose_ippe_candidates(res["corners_px"], ranger.intrinsics(w, h),
+                                                 ranger.marker.width_m, ranger.marker.height_m)
+                    pick = choose_consistent_rotation(cands, prev_R)
+                    if pick is not None and not np.allclose(pick[0], R, atol=1e-3):
+                        R = pick[0]
+                        res["rotation"] = np.round(R, 6).tolist()
+                        res["pose_branch"] = "temporal"
+                    prev_R = R
                 p = (camera_in_marker(R, t)[0] if args.mode == "camera" else t).tolist()
             frames.append(fr.index)
             pos.append(p)

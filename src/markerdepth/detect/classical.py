@@ -35,6 +35,8 @@ class DetectorConfig:
     max_refine_shift_px: float = 6.0  # a refinement moving a corner further than this (relative to size) is refused
     equalize: bool = False  # histogram-equalise frames (strong lighting changes)
     max_frame_side: int = 1280
+    matcher: str = "flann"  # approximate kd-tree matching ("bf": exact brute force, ~5x slower)
+    flann_checks: int = 128
     affine_fallback: bool = True  # try an affine model + ECC when the homography fails
     min_inliers_affine: int = 5
     min_ecc_fallback: float = 0.75  # larger frames are searched downscaled, refined at full size
@@ -121,7 +123,12 @@ class TemplateDetector:
         self.t_desc = descs
         # matches closer than this in the template are "the same point" for the ratio test
         self._same_point_px = 0.03 * max(self.tw, self.th)
-        self._matcher = cv2.BFMatcher(cv2.NORM_L2)
+        if self.config.matcher == "flann":
+            self._matcher = cv2.FlannBasedMatcher(dict(algorithm=1, trees=4), dict(checks=self.config.flann_checks))
+        elif self.config.matcher == "bf":
+            self._matcher = cv2.BFMatcher(cv2.NORM_L2)
+        else:
+            raise InputError(f"detector matcher {self.config.matcher!r} is not 'flann' or 'bf'")
         self._matcher.add([descs])
         self._matcher.train()
         self.outline = _outline(self.tw, self.th)
