@@ -263,3 +263,28 @@ def test_track_cli_end_to_end_on_rendered_frames(tmp_path, capsys):
     assert "cannot open as a video" in capsys.readouterr().err
     assert main(["track", "--model", str(model), str(folder), "--out", str(tmp_path / "j"), "--smooth", "spline"]) == 2
     assert "--smooth" in capsys.readouterr().err
+
+
+def test_smooth_rotations_removes_noise_and_a_flipped_frame():
+    from markerdepth.geometry import rotation_from_angles
+    from markerdepth.trajectory import smooth_rotations
+
+    rng = np.random.default_rng(3)
+    n = 40
+    truth = [rotation_from_angles(10 * np.sin(i / 8), 15 * np.cos(i / 10), 2.0) for i in range(n)]
+    noisy = [rotation_from_angles(10 * np.sin(i / 8) + rng.normal(0, 2), 15 * np.cos(i / 10) + rng.normal(0, 2), 2.0)
+             for i in range(n)]
+    noisy[20] = rotation_from_angles(-10 * np.sin(20 / 8), -15 * np.cos(2.0), 2.0)  # a mirror-branch flip
+    found = np.ones(n, bool)
+    found[5] = False
+    out = smooth_rotations(np.arange(n), np.array(noisy), found, window=4)
+
+    def err(Rs):
+        return np.array([np.degrees(np.arccos(np.clip((np.trace(a.T @ b) - 1) / 2, -1, 1))) for a, b in zip(truth, Rs)])
+
+    e0, e1 = err(noisy), err(out)
+    keep = found.copy()
+    assert np.median(e1[keep]) < 0.8 * np.median(e0[keep])
+    assert e1[20] < 3.0 < e0[20]
+    assert np.allclose(out[5], noisy[5])
+    assert np.allclose(np.einsum("nij,nkj->nik", out, out), np.eye(3), atol=1e-9)

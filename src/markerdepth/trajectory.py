@@ -74,6 +74,48 @@ def positions_from_poses(R, t, found=None, mode: str = "camera") -> np.ndarray:
 
 
 # --------------------------------------------------------------- GFV pan-only baseline
+def _project_so3(M: np.ndarray) -> np.ndarray:
+    U, _, Vt = np.linalg.svd(M)
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
+    return U @ D @ Vt
+
+
+def _angle(Ra: np.ndarray, Rb: np.ndarray) -> np.ndarray:
+    """Angles (rad) between rotations Ra (3, 3) and Rb (N, 3, 3)."""
+    tr = np.einsum("ij,nij->n", Ra, Rb)
+    return np.arccos(np.clip((tr - 1.0) / 2.0, -1.0, 1.0))
+
+
+def smooth_rotations(frames, R, found, window: int = 7, outlier_deg: float = 8.0) -> np.ndarray:
+    """Robust windowed mean of per-frame rotations, ``(N, 3, 3)``.
+
+    frames: (N,); R: (N, 3, 3) marker-to-camera rotations; found: (N,) bool. A camera moves
+    smoothly, but a planar marker's rotation from four corners is ill-conditioned (near
+    face-on, a 0.5 px corner error tilts it by degrees, and IPPE's two mirror solutions swap),
+    and the camera's position ``-R^T t`` inherits that error times the range. Each found
+    frame's rotation is replaced by the chordal mean (projected to SO(3)) of the found
+    rotations within ``window`` frames, after dropping those more than ``outlier_deg`` from
+    the window's median-nearest rotation. Frames not found are returned unchanged.
+    """
+    f = np.asarray(frames, float)
+    Rs = np.asarray(R, float).copy()
+    ok = np.asarray(found, bool) & np.all(np.isfinite(Rs.reshape(len(Rs), -1)), axis=1)
+    if Rs.ndim != 3 or Rs.shape[1:] != (3, 3) or len(Rs) != len(f):
+        raise InputError(f"smooth_rotations: R must be (N, 3, 3) with N = len(frames), got {Rs.shape}")
+    out = Rs.copy()
+    idx = np.flatnonzero(ok)
+    lim = math.radians(outlier_deg)
+    for i in idx:
+        near = idx[np.abs(f[idx] - f[i]) <= window]
+        W = Rs[near]
+        # the rotation with the smallest median angle to the others anchors the window
+        ang = np.array([np.median(_angle(W[k], W)) for k in range(len(W))])
+        anchor = W[int(np.argmin(ang))]
+        keep = _angle(anchor, W) <= lim
+        out[i] = _project_so3(W[keep].sum(axis=0)) if keep.any() else Rs[i]
+    return out
+
+
 def gfv_pan_angle(corners) -> np.ndarray:
     """The GFV paper's pan from the bottom edge: ``atan(|y2 - y1| / |x2 - x1|)``, radians.
 

@@ -41,6 +41,9 @@ def register(sub) -> None:
     p.add_argument("--max-reject", type=float, default=0.07,
                    help="largest acceptable rejection rate of a gate (default 0.07)")
     p.add_argument("--window", type=int, default=15, help="frames in the running fit of the gate (default 15)")
+    p.add_argument("--rotation-window", type=int, default=0,
+                   help="camera mode: smooth the marker's rotation over +-N frames before computing the camera's "
+                        "position: fewer frames lost to the gate, but a smoother-biased path; 0 = per-frame rotations (default)")
     p.add_argument("--max-frames", type=int, help="stop after this many frames")
     p.add_argument("--threads", type=int, default=1, help="CPU threads (default 1)")
     p.add_argument("--no-plot", action="store_true", help="skip trajectory.png")
@@ -118,6 +121,7 @@ def run(args) -> int:
     from ..errors import InputError, MarkerDepthError
     from ..runtime import Ranger, empty_result
     from ..geometry import choose_consistent_rotation, pose_ippe_candidates
+    from ..trajectory import smooth_rotations
     from ..trajectory import (camera_in_marker, clean_trajectory, gfv_camera_path, gfv_object_points,
                               gfv_pan_angle, parse_gates, parse_smooth)
     from ..video import open_frames
@@ -139,6 +143,7 @@ def run(args) -> int:
     cxcy = None
     with atomic_write(out / "frames.jsonl", "w") as fh, Progress(len(src), "track") as bar:
         prev_R = None
+        rots, trans = {}, {}
         for fr in src:
             if fr.image is None:
                 res = empty_result(fr.name, error=fr.error)
@@ -171,6 +176,8 @@ def run(args) -> int:
                         res["rotation"] = np.round(R, 6).tolist()
                         res["pose_branch"] = "temporal"
                     prev_R = R
+                rots[len(frames)] = R
+                trans[len(frames)] = t
                 p = (camera_in_marker(R, t)[0] if args.mode == "camera" else t).tolist()
             frames.append(fr.index)
             pos.append(p)
@@ -182,6 +189,15 @@ def run(args) -> int:
         raise InputError(f"{args.input}: no frames could be read")
     f = np.asarray(frames, float)
     raw = np.asarray(pos, float)
+    if args.mode == "camera" and args.rotation_window > 0 and rots:
+        R_all = np.full((len(frames), 3, 3), np.nan)
+        for i, R in rots.items():
+            R_all[i] = R
+        has = np.zeros(len(frames), bool)
+        has[list(rots)] = True
+        R_s = smooth_rotations(f, R_all, has, window=args.rotation_window)
+        for i, t in trans.items():
+            raw[i] = camera_in_marker(R_s[i], t)[0]
     traj = clean_trajectory(f, raw, gates=gates, max_reject=args.max_reject, smooth=args.smooth, window=args.window)
     found = np.all(np.isfinite(raw), axis=1)
     write_csv(out / "trajectory.csv", f, found, traj.gate.inlier, raw, traj.smoothed)
