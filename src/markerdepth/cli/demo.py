@@ -17,7 +17,7 @@ landscape picture) with a 62 degree camera:
   4. evaluate every method on the same detections, the power fit fitted the thesis' way on the
      face-on captures -> OUT/report/ (report.md, metrics.json, plots), and print the table.
 
-Takes about 5-8 minutes on 2 cores with the defaults."""
+Takes about 4-8 minutes on 2 cores with the defaults."""
 
 
 def register(sub) -> None:
