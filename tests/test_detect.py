@@ -81,7 +81,6 @@ def test_config_round_trip():
 
 
 def test_large_frames_are_searched_downscaled_and_refined(detector):
-    import cv2
 
     rng = np.random.default_rng(13)
     R, t = random_pose(rng, 0.8, 1.6, 30)

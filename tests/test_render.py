@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from markerdepth.data_gen.compose import outline, to_tensor, warp_to_quad
+from markerdepth.data_gen.compose import outline, warp_to_quad
 from markerdepth.data_gen.photometric import jpeg_round_trip, motion_kernel
 from markerdepth.data_gen.render import SceneConfig, SceneRenderer
 from markerdepth.errors import InputError

@@ -7,7 +7,7 @@ import textwrap
 import numpy as np
 import pytest
 
-from helpers import REPO, camera, default_template, random_pose, warp_scene
+from helpers import camera, default_template, random_pose, warp_scene
 
 BLOCK_TORCH = textwrap.dedent("""
     import sys

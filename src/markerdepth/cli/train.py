@@ -73,7 +73,7 @@ def run(args) -> int:
                        image_size=size, captured=args.captured, seed=args.seed, n_train=args.n_train,
                        n_val=args.n_val, range_m=(lo, hi), max_view_angle_deg=args.max_view_angle,
                        background_dir=args.backgrounds, workers=max(1, args.workers), epochs=args.epochs)
-    report = run_training(opt, progress_factory=tqdm_progress)
+    run_training(opt, progress_factory=tqdm_progress)
     print(Path(args.out) / "report.md")
     print((Path(args.out) / "report.md").read_text(encoding="utf-8"))
     return 0
