@@ -118,3 +118,18 @@ def test_dark_and_saturated_frames_give_a_clear_result(detector):
     for frame in (black, white):
         det = detector.detect(frame)
         assert not det.found and det.reason
+
+
+def test_detection_is_repeatable_across_instances():
+    """Same frame, same template -> identical corners, whatever ran before in the process."""
+    import cv2
+
+    rng = np.random.default_rng(19)
+    R, t = random_pose(rng, 1.5, 3.0, 40)
+    img, _ = warp_scene(default_template(), R, t, camera(), seed=8)
+    out = []
+    for seed in (1, 99):
+        cv2.setRNGSeed(seed)
+        det = TemplateDetector(default_template()).detect(img)
+        out.append(None if det.corners is None else det.corners.copy())
+    assert out[0] is not None and np.array_equal(out[0], out[1])

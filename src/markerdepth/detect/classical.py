@@ -130,6 +130,7 @@ class TemplateDetector:
         else:
             raise InputError(f"detector matcher {self.config.matcher!r} is not 'flann' or 'bf'")
         self._matcher.add([descs])
+        cv2.setRNGSeed(12345)  # FLANN's randomised kd-trees: the same index in every process and instance
         self._matcher.train()
         self.outline = _outline(self.tw, self.th)
         self._ecc_cache: dict[int, tuple[np.ndarray, float, float]] = {}
