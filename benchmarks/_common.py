@@ -198,3 +198,19 @@ def stderr_progress(desc: str, total: int):
     from tqdm import tqdm
 
     return tqdm(total=total, desc=desc, unit="it", file=sys.stderr, dynamic_ncols=True, leave=False)
+
+
+def render_set(template_bgr, width_m, height_m, config, n: int, seed: int, desc: str):
+    """``n`` rendered JPEG scenes, decoded: ``(frames [(H, W, 3) uint8], labels [dict])``."""
+    from markerdepth.data_gen.render import SceneRenderer
+
+    ren = SceneRenderer(template_bgr, width_m, height_m, config, seed=seed)
+    frames, labels = [], []
+    bar = stderr_progress(desc, n)
+    for i in range(n):
+        jpeg, lab = ren.render_index_jpeg(i)
+        frames.append(cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR))
+        labels.append(lab)
+        bar.update(1)
+    bar.close()
+    return frames, labels

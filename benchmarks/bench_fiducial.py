@@ -61,7 +61,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import (HFOV_DEG, IMAGE_SIZE, ClassicalReference, default_marker, heldout_config,  # noqa: E402
-                     host_info, md_table, num, pct, rate, stderr_progress, summary_ms, write_json)
+                     host_info, md_table, num, pct, rate, render_set, stderr_progress, summary_ms, write_json)
 
 cv2.setNumThreads(1)
 
@@ -182,20 +182,6 @@ def clean_check(peers: list, ranger, template_gray: np.ndarray, size_m: float, n
 
 
 # --------------------------------------------------------------------------- frames, timing
-def render_set(template_bgr, width_m, height_m, config, n: int, seed: int, desc: str):
-    """``n`` rendered JPEG scenes, decoded: ``(frames [(H, W, 3) uint8], labels [dict])``."""
-    from markerdepth.data_gen.render import SceneRenderer
-
-    ren = SceneRenderer(template_bgr, width_m, height_m, config, seed=seed)
-    frames, labels = [], []
-    bar = stderr_progress(desc, n)
-    for i in range(n):
-        jpeg, lab = ren.render_index_jpeg(i)
-        frames.append(cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR))
-        labels.append(lab)
-        bar.update(1)
-    bar.close()
-    return frames, labels
 
 
 def time_rotating(fns: dict, frames: list, repeats: int, desc: str) -> tuple[dict, dict]:

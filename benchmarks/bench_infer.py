@@ -38,7 +38,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import (HFOV_DEG, SEED_BENCH_FRAMES, ClassicalReference, default_marker, heldout_config,  # noqa: E402
-                     host_info, md_table, num, pct, rate, stderr_progress, summary_ms, write_json)
+                     host_info, md_table, num, pct, rate, render_set, stderr_progress, summary_ms, write_json)
 
 cv2.setNumThreads(1)
 
@@ -55,19 +55,8 @@ def train_small_model(out_dir: Path, seed: int) -> Path:
 
 def render_frames(n: int, seed: int) -> tuple[list[np.ndarray], list[dict]]:
     """``n`` held-out scenes with the marker, as decoded BGR ``(480, 640, 3)`` frames + labels."""
-    from markerdepth.data_gen.render import SceneRenderer
-
     template, marker = default_marker()
-    ren = SceneRenderer(template, marker.width_m, marker.height_m, heldout_config(), seed=seed)
-    frames, labels = [], []
-    bar = stderr_progress("render frames", n)
-    for i in range(n):
-        jpeg, lab = ren.render_index_jpeg(i)
-        frames.append(cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR))
-        labels.append(lab)
-        bar.update(1)
-    bar.close()
-    return frames, labels
+    return render_set(template, marker.width_m, marker.height_m, heldout_config(), n, seed, "render frames")
 
 
 def _timed(fn, x) -> tuple[object, float]:
