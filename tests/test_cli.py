@@ -75,13 +75,15 @@ def test_infer_folder_with_a_broken_image(tiny_model, tmp_path, capsys):
         img, _ = warp_scene(default_template(), R, t, camera(), seed=i)
         cv2.imwrite(str(imgs / f"scene_{i}.jpg"), img)
     (imgs / "scene_9.jpg").write_bytes(b"\xff\xd8\xff garbage")
+    cv2.imwrite(str(imgs / "tiny.png"), np.zeros((1, 1), np.uint8))
     cv2.imwrite(str(imgs / "blank.png"), np.full((480, 640, 3), 200, np.uint8))
     out = tmp_path / "results.jsonl"
     ann = tmp_path / "ann"
     rc = main(["infer", "--model", str(tiny_model), "--hfov", "62", "--out", str(out), "--annotate", str(ann), str(imgs)])
     assert rc == 0
     rows = {r["image"].split("/")[-1]: r for r in map(json.loads, out.read_text().splitlines())}
-    assert set(rows) == {"scene_0.jpg", "scene_1.jpg", "scene_9.jpg", "blank.png"}
+    assert set(rows) == {"scene_0.jpg", "scene_1.jpg", "scene_9.jpg", "blank.png", "tiny.png"}
+    assert "too small" in rows["tiny.png"]["error"]
     assert rows["scene_0.jpg"]["found"] and rows["scene_1.jpg"]["found"]
     assert "error" in rows["scene_9.jpg"] and rows["scene_9.jpg"]["range_m"] is None
     assert rows["blank.png"]["found"] is False and rows["blank.png"]["range_m"] is None

@@ -43,6 +43,11 @@ class TrainOptions:
     captured_weight: float = 5.0
 
 
+def _count_lines(path) -> int:
+    with open(path, encoding="utf-8") as fh:
+        return sum(1 for line in fh if line.strip())
+
+
 def _noop_progress(desc, total):
     class _P:
         def update(self, k=1):
@@ -80,7 +85,7 @@ def run_training(opt: TrainOptions, progress_factory=_noop_progress) -> dict:
     # 1. camera: told, or calibrated from captured frames at known ranges
     captured = None
     if captured_files:
-        n_cap = sum(1 for f in captured_files for line in open(f, encoding="utf-8") if line.strip())
+        n_cap = sum(_count_lines(f) for f in captured_files)
         bar = progress_factory("detect captured", n_cap)
         captured = captured_detections(captured_files, detector, progress=bar.update)
         bar.close()

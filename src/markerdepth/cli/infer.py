@@ -54,6 +54,26 @@ def annotate(image_path, results: list[dict], out_dir: Path) -> None:
     atomic_write_bytes(out_dir / (Path(image_path).stem + "_annotated.jpg"), buf.tobytes())
 
 
+def range_with_all(rangers, path) -> list[dict]:
+    """Read ``path`` once and range it with every ranger; an unreadable file gives each an
+    error entry."""
+    from ..errors import MarkerDepthError
+    from ..imageio import read_image
+    from ..runtime import empty_result
+
+    try:
+        gray = read_image(path, gray=True)
+    except MarkerDepthError as e:
+        return [empty_result(str(path), error=str(e)) for _ in rangers]
+    out = []
+    for r in rangers:
+        try:
+            out.append(r.range(gray, name=str(path)))
+        except MarkerDepthError as e:
+            out.append(empty_result(str(path), error=str(e)))
+    return out
+
+
 def run(args) -> int:
     from ..labels import expand_image_inputs
     from ..runtime import Ranger
@@ -69,7 +89,7 @@ def run(args) -> int:
     try:
         with Progress(len(paths), "infer", enabled=None if args.out else False) as bar:
             for path in paths:
-                results = [next(r.range_many([path])) for r in rangers]
+                results = range_with_all(rangers, path)
                 for r, res in zip(rangers, results):
                     if len(rangers) > 1:
                         res["marker"] = r.marker.name
