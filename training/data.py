@@ -34,11 +34,6 @@ class DetectionSet:
     def n(self) -> int:
         return len(self.range_m)
 
-    def subset(self, mask) -> "DetectionSet":
-        idx = np.flatnonzero(mask)
-        return DetectionSet(self.corners[idx], self.intrinsics[idx], self.range_m[idx],
-                            [self.labels[i] for i in idx], len(idx))
-
     @staticmethod
     def concat(sets: list["DetectionSet"]) -> "DetectionSet":
         sets = [s for s in sets if s is not None and s.n]

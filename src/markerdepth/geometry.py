@@ -54,12 +54,6 @@ def thesis_box_area(corners) -> np.ndarray:
     return np.abs((c[..., 1, 0] - c[..., 0, 0]) * (c[..., 3, 1] - c[..., 0, 1]))
 
 
-def bbox_area(corners) -> np.ndarray:
-    """Area of the axis-aligned bounding box of the quad."""
-    c = check_corners(corners)
-    return (c[..., 0].max(-1) - c[..., 0].min(-1)) * (c[..., 1].max(-1) - c[..., 1].min(-1))
-
-
 def edge_lengths(corners) -> np.ndarray:
     """Lengths of edges TL-TR, TR-BR, BR-BL, BL-TL, ``(..., 4)`` px."""
     c = check_corners(corners)

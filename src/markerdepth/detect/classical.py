@@ -371,10 +371,3 @@ class TemplateDetector:
         b = back.astype(np.float32).ravel() - back.mean()
         den = float(np.linalg.norm(a) * np.linalg.norm(b))
         return float(a @ b / den) if den > 0 else 0.0
-
-
-def check_image_for_detection(image, name: str = "image") -> np.ndarray:
-    """Grey uint8 view of ``image`` or an ``InputError`` naming it."""
-    if image is None:
-        raise InputError(f"{name}: no image")
-    return to_gray_u8(np.asarray(image), name)
