@@ -104,13 +104,17 @@ class RangeRegressor(nn.Module):
         range_sigma_m (B,), position_m (B, 3), rotation (B, 3, 3)."""
         check_corners_intrinsics(corners, intrinsics)
         pose, _, corr, log_sigma = self.raw(corners, intrinsics)
+        return self.outputs(pose, corr, log_sigma)
+
+    @staticmethod
+    def outputs(pose: dict, corr: torch.Tensor, log_sigma: torch.Tensor) -> tuple:
+        """The OUTPUT_NAMES tuple from ``raw``'s pose, log-range correction and log sigma."""
         rng = pose["range"] * torch.exp(corr)
         scale = rng / pose["range"].clamp_min(1e-9)
         position = pose["t"] * scale[:, None]
         sigma = rng * torch.exp(log_sigma)
         return (rng, position[:, 2], pose["view_angle_deg"], pose["tilt_deg"], pose["pan_deg"], sigma,
                 position, pose["R"])
-
 
 def gaussian_nll_log_range(log_pred: torch.Tensor, log_sigma: torch.Tensor, log_true: torch.Tensor) -> torch.Tensor:
     """Mean Gaussian negative log-likelihood of log range (sigma is relative range error)."""

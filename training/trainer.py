@@ -41,8 +41,8 @@ def predict(model: RangeRegressor, corners, intr) -> dict:
     """Range, sigma and analytic range of (N, 4, 2) corners, as NumPy arrays."""
     model.eval()
     c, k, _ = _tensors(corners, intr, np.ones(len(corners)))
-    out = model(c, k)
-    pose, _, _, _ = model.raw(c, k)
+    pose, _, corr, log_sigma = model.raw(c, k)  # one geometry pass for both answers
+    out = model.outputs(pose, corr, log_sigma)
     return {"range_m": out[0].numpy().astype(np.float64), "range_sigma_m": out[5].numpy().astype(np.float64),
             "analytic_range_m": pose["range"].numpy().astype(np.float64)}
 
