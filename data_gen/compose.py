@@ -78,6 +78,14 @@ def _edge_sizes(quad: np.ndarray) -> tuple[float, float]:
     return max(e[0], e[2]), max(e[1], e[3])
 
 
+def _alpha_source(quad: np.ndarray, shift: np.ndarray) -> tuple[np.ndarray, int, int]:
+    """Homography and size ``(m, w, h)`` of the all-ones mask warped onto ``quad`` for its alpha:
+    sampled at about the quad's on-screen resolution (2..4096 px a side)."""
+    pw, ph = _edge_sizes(quad)
+    mw, mh = int(min(max(math.ceil(pw), 2), 4096)), int(min(max(math.ceil(ph), 2), 4096))
+    return shift @ homography_from_points(outline(mw, mh), quad), mw, mh
+
+
 def warp_to_quad(src: torch.Tensor | None, quad: np.ndarray, width: int, height: int,
                  color: tuple[float, float, float] | None = None) -> Patch | None:
     """Warp picture ``src`` ``(1, 3, h, w)`` so its outline lands on ``quad`` ``(4, 2)`` px (kornia).
@@ -100,9 +108,7 @@ def warp_to_quad(src: torch.Tensor | None, quad: np.ndarray, width: int, height:
                                padding_mode="border", align_corners=True)[0].permute(1, 2, 0).numpy()
     else:
         col = np.broadcast_to(np.asarray(color, np.float32), dsize + (3,))
-    pw, ph = _edge_sizes(quad)
-    mw, mh = int(min(max(math.ceil(pw), 2), 4096)), int(min(max(math.ceil(ph), 2), 4096))
-    mm = shift @ homography_from_points(outline(mw, mh), quad)
+    mm, mw, mh = _alpha_source(quad, shift)
     ones = torch.ones((1, 1, mh, mw))
     alpha = warp_perspective(ones, torch.from_numpy(mm).float().unsqueeze(0), dsize, mode="bilinear",
                              padding_mode="zeros", align_corners=True)[0, 0].numpy()
@@ -125,9 +131,7 @@ def warp_to_quad_fast(src_u8: np.ndarray, quad: np.ndarray, width: int, height: 
     hs, ws = src_u8.shape[:2]
     m = shift @ homography_from_points(outline(ws, hs), quad)
     col = cv2.warpPerspective(src_u8, m, dsize, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    pw, ph = _edge_sizes(quad)
-    mw, mh = int(min(max(math.ceil(pw), 2), 4096)), int(min(max(math.ceil(ph), 2), 4096))
-    mm = shift @ homography_from_points(outline(mw, mh), quad)
+    mm, mw, mh = _alpha_source(quad, shift)
     alpha = cv2.warpPerspective(np.ones((mh, mw), np.float32), mm, dsize, flags=cv2.INTER_LINEAR,
                                 borderMode=cv2.BORDER_CONSTANT, borderValue=0)
     return Patch(col.astype(np.float32) * np.float32(1 / 255), alpha, x0, y0)
