@@ -78,6 +78,15 @@ def _edge_sizes(quad: np.ndarray) -> tuple[float, float]:
     return max(e[0], e[2]), max(e[1], e[3])
 
 
+def _local_frame(quad: np.ndarray, width: int, height: int):
+    """``(box, shift)``: the quad's clipped bounding box and the translation to its top-left,
+    or None when the quad misses the image."""
+    box = quad_box(quad, width, height)
+    if box is None:
+        return None
+    return box, np.array([[1.0, 0.0, -box[0]], [0.0, 1.0, -box[1]], [0.0, 0.0, 1.0]])
+
+
 def _alpha_source(quad: np.ndarray, shift: np.ndarray) -> tuple[np.ndarray, int, int]:
     """Homography and size ``(m, w, h)`` of the all-ones mask warped onto ``quad`` for its alpha:
     sampled at about the quad's on-screen resolution (2..4096 px a side)."""
@@ -95,11 +104,10 @@ def warp_to_quad(src: torch.Tensor | None, quad: np.ndarray, width: int, height:
     misses the ``width x height`` image.
     """
     quad = np.asarray(quad, np.float64).reshape(4, 2)
-    box = quad_box(quad, width, height)
-    if box is None:
+    local = _local_frame(quad, width, height)
+    if local is None:
         return None
-    x0, y0, x1, y1 = box
-    shift = np.array([[1.0, 0.0, -x0], [0.0, 1.0, -y0], [0.0, 0.0, 1.0]])
+    (x0, y0, x1, y1), shift = local
     dsize = (y1 - y0, x1 - x0)
     if src is not None:
         hs, ws = src.shape[-2:]
@@ -122,11 +130,10 @@ def warp_to_quad_fast(src_u8: np.ndarray, quad: np.ndarray, width: int, height: 
     sub-pixel placement does not matter (OpenCV uses the same pixel-centre convention).
     """
     quad = np.asarray(quad, np.float64).reshape(4, 2)
-    box = quad_box(quad, width, height)
-    if box is None:
+    local = _local_frame(quad, width, height)
+    if local is None:
         return None
-    x0, y0, x1, y1 = box
-    shift = np.array([[1.0, 0.0, -x0], [0.0, 1.0, -y0], [0.0, 0.0, 1.0]])
+    (x0, y0, x1, y1), shift = local
     dsize = (x1 - x0, y1 - y0)
     hs, ws = src_u8.shape[:2]
     m = shift @ homography_from_points(outline(ws, hs), quad)
