@@ -1,0 +1,159 @@
+"""Building blocks of :mod:`markerdepth.detect.refine` (NumPy + OpenCV): small homography
+helpers, the blur-kernel bank, and the template pyramid levels with their cached appearance
+bases and steepest-descent images."""
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+
+_CACHE_PER_LEVEL = 40  # prepared (smoothing, kernel) versions kept per pyramid level
+
+
+def outline(w: float, h: float) -> np.ndarray:
+    """Physical outline of a ``w x h`` px image, TL TR BR BL, ``(4, 2)`` float64."""
+    return np.array([[-0.5, -0.5], [w - 0.5, -0.5], [w - 0.5, h - 0.5], [-0.5, h - 0.5]], np.float64)
+
+
+def homography_4pt(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+    """Exact float64 homography ``(3, 3)`` mapping four points ``src (4, 2)`` onto ``dst (4, 2)``."""
+    a = np.zeros((8, 8))
+    b = np.zeros(8)
+    for i, ((x, y), (u, v)) in enumerate(zip(src, dst)):
+        a[2 * i] = [x, y, 1, 0, 0, 0, -u * x, -u * y]
+        a[2 * i + 1] = [0, 0, 0, x, y, 1, -v * x, -v * y]
+        b[2 * i], b[2 * i + 1] = u, v
+    return np.append(np.linalg.solve(a, b), 1.0).reshape(3, 3)
+
+
+def apply_h(H: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    """Map points ``(N, 2)`` by homography ``H (3, 3)``; returns ``(N, 2)``."""
+    p = pts @ H[:, :2].T + H[:, 2]
+    return p[:, :2] / p[:, 2:3]
+
+
+def scale_px(sx: float, sy: float) -> np.ndarray:
+    """Pixel-centre scaling ``x' = (x + 0.5) * sx - 0.5`` as a ``(3, 3)`` matrix."""
+    return np.array([[sx, 0.0, 0.5 * sx - 0.5], [0.0, sy, 0.5 * sy - 0.5], [0.0, 0.0, 1.0]])
+
+
+def edge_distance(quad: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    """Distance ``(N,)`` of points ``(N, 2)`` inside the convex, clockwise-on-screen (y down)
+    ``quad (4, 2)`` to its nearest edge line (negative outside)."""
+    d = np.full(len(pts), np.inf)
+    for k in range(4):
+        a, b = quad[k], quad[(k + 1) % 4]
+        e = b - a
+        n = np.array([-e[1], e[0]]) / max(float(np.hypot(*e)), 1e-12)  # inward normal
+        d = np.minimum(d, (pts - a) @ n)
+    return d
+
+
+def lsq_normal(M: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Solution (float32) of the normal equations ``M (k, k) x = b (k,)``, slightly ridged."""
+    M = M.astype(np.float64)
+    M.flat[::M.shape[0] + 1] += 1e-9 * (np.trace(M) + 1.0)
+    return np.linalg.solve(M, b.astype(np.float64)).astype(np.float32)
+
+
+def lsq(A: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Least-squares ``x`` (float32) of ``A (n, k) x = y (n,)`` by the normal equations."""
+    return lsq_normal(A.T @ A, A.T @ y)
+
+
+def motion_kernel(length: float, angle_deg: float) -> np.ndarray:
+    """Normalised centred linear streak ``length`` px long at ``angle_deg`` (bilinear splats),
+    ``(k, k)`` float32 with ``k`` odd."""
+    k = (math.ceil(length) | 1) + 2
+    c = (k - 1) / 2.0
+    a = math.radians(angle_deg)
+    s = np.linspace(-length / 2.0, length / 2.0, max(16, int(8 * length)))
+    x, y = c + s * math.cos(a), c + s * math.sin(a)
+    x0, y0 = np.floor(x).astype(int), np.floor(y).astype(int)
+    fx, fy = x - x0, y - y0
+    ker = np.zeros((k + 1, k + 1), np.float64)
+    for dx, dy, wgt in ((0, 0, (1 - fx) * (1 - fy)), (1, 0, fx * (1 - fy)), (0, 1, (1 - fx) * fy), (1, 1, fx * fy)):
+        np.add.at(ker, (y0 + dy, x0 + dx), wgt)
+    ker = ker[:k, :k]
+    return (ker / ker.sum()).astype(np.float32)
+
+
+def blur_bank() -> list[tuple[str, np.ndarray, float]]:
+    """Candidate linear motion-blur kernels ``(name, kernel (k, k) float32, reach px)``,
+    template pixels: 4 directions x 3 lengths."""
+    out = []
+    for length in (3.0, 5.5, 8.5):
+        for ang in (0, 45, 90, 135):
+            out.append((f"motion{length:g}@{ang}", motion_kernel(length, ang), 0.5 * length + 0.5))
+    return out
+
+
+class Level:
+    """One template pyramid level: image ``(h, w, C)`` in [0, 1], grids, and cached per-smoothing
+    appearance bases and steepest-descent images.
+
+    ``candidates``: up to ``n_candidates`` pixel indices (into the raveled grid) in a fixed
+    pseudo-random order, so that the first ``k`` of any masked subset are spread evenly over
+    the template. ``pts``, ``xn``, ``yn``, ``border`` and the prepared arrays are per candidate.
+    """
+
+    def __init__(self, img: np.ndarray, full_w: int, full_h: int, n_candidates: int):
+        img = img.astype(np.float32) * np.float32(1 / 255)
+        self.img = img[:, :, None] if img.ndim == 2 else img
+        self.h, self.w, self.C = self.img.shape
+        self.to_level = scale_px(self.w / full_w, self.h / full_h)  # full-template px -> level px
+        ys, xs = np.mgrid[0:self.h, 0:self.w]
+        x, y = xs.ravel().astype(np.float64), ys.ravel().astype(np.float64)
+        self.pts = np.stack([x, y], 1)
+        # normalised coordinates (conditioning of the update): xn = (x - cx) / s
+        cx, cy = (self.w - 1) / 2.0, (self.h - 1) / 2.0
+        s = max(self.w, self.h) / 2.0
+        self.s = s
+        self.N = np.array([[1 / s, 0, -cx / s], [0, 1 / s, -cy / s], [0, 0, 1.0]])
+        self.N_inv = np.linalg.inv(self.N)
+        self.xn = ((x - cx) / s).astype(np.float32)
+        self.yn = ((y - cy) / s).astype(np.float32)
+        self.border = np.minimum(np.minimum(x + 0.5, self.w - 0.5 - x), np.minimum(y + 0.5, self.h - 0.5 - y))
+        cand = np.random.default_rng(12345).permutation(self.w * self.h)[:n_candidates]
+        self.candidates = cand
+        # per candidate (in candidate order): coordinates, normalised coordinates, border distance
+        self.pts = self.pts[cand]
+        self.xn, self.yn, self.border = self.xn[cand], self.yn[cand], self.border[cand]
+        self.pts32 = self.pts.astype(np.float32)
+        # d(warped point)/d(8 homography parameters) at identity, normalised coords:
+        # steepest descent = gx * X1 + gy * X2
+        x, y, z, o = self.xn, self.yn, np.zeros_like(self.xn), np.ones_like(self.xn)
+        self.X1 = np.stack([x, y, o, z, z, z, -x * x, -x * y], 1).astype(np.float32)
+        self.X2 = np.stack([z, z, z, x, y, o, -x * y, -y * y], 1).astype(np.float32)
+        self._cache: dict = {}
+
+    def basis(self, T: np.ndarray, idx: np.ndarray) -> np.ndarray:
+        """Appearance basis ``(n, 2C + 3)`` at candidates ``idx``: each channel ``T (n, C)`` and its
+        square (gain, tone curve), an offset, and a linear illumination gradient."""
+        return np.concatenate([T, T * T, np.ones((len(idx), 1), np.float32), self.xn[idx, None], self.yn[idx, None]], 1)
+
+    def prepared(self, sigma: float, kernel_name: str = "", kernel: np.ndarray | None = None):
+        """``(T, Gx, Gy)``, each ``(n, C)`` float32 at the candidates: the template blurred by
+        ``kernel`` then smoothed by ``sigma`` (quantised to 0.1 px), centred on 0.5, and its
+        gradients w.r.t. the normalised coordinates (central differences)."""
+        sigma = round(sigma * 10.0) / 10.0
+        key = (sigma, kernel_name)
+        if key in self._cache:
+            self._cache[key] = self._cache.pop(key)  # most recently used last
+            return self._cache[key]
+        if len(self._cache) >= _CACHE_PER_LEVEL:
+            self._cache.pop(next(iter(self._cache)))
+        t = self.img
+        if kernel is not None:
+            t = cv2.filter2D(t, -1, kernel, borderType=cv2.BORDER_REPLICATE)
+        if sigma > 0:
+            t = cv2.GaussianBlur(t, (0, 0), sigma, borderType=cv2.BORDER_REPLICATE)
+        t = t.reshape(self.h, self.w, self.C)
+        cand = self.candidates
+        gx = cv2.Sobel(t, cv2.CV_32F, 1, 0, ksize=1, scale=0.5 * self.s, borderType=cv2.BORDER_REPLICATE)
+        gy = cv2.Sobel(t, cv2.CV_32F, 0, 1, ksize=1, scale=0.5 * self.s, borderType=cv2.BORDER_REPLICATE)
+        out = tuple(np.ascontiguousarray(a.reshape(-1, self.C)[cand], dtype=np.float32)
+                    for a in (t - np.float32(0.5), gx, gy))
+        self._cache[key] = out
+        return out

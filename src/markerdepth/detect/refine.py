@@ -1,0 +1,462 @@
+"""Sub-pixel photometric refinement of a marker's quadrilateral (NumPy + OpenCV, torch-free).
+
+Given approximate corners (from a coarse proposer or a keypoint homography), :class:`QuadRefiner`
+aligns the template to the frame under a homography and returns the refined corners and a
+correlation score (the false-alarm check).
+
+Method: inverse-compositional Gauss-Newton (Baker & Matthews) on the template, coarse to fine:
+
+* the frame's neighbourhood of the quad is area-downscaled when the marker's longer side exceeds
+  ``RefineConfig.max_side_px``; the template is taken from an area-averaged pyramid (sqrt(2)
+  steps) at the first level at least as large as the marker there (the frame is interpolated,
+  never aliased), smoothed a little more to match the frame's coarser pixels;
+* both are smoothed by the same Gaussian at each stage; the fit runs on an even pseudo-random
+  subsample of at most ``max_pixels`` template pixels (cost independent of the marker's size);
+* a rim inside the outline, measured in *frame* pixels (plus the smoothing's and the blur's
+  reach), is left out: there the frame mixes the marker with its background (anti-aliasing,
+  blur), which otherwise shrinks the quad;
+* appearance: per pixel ``frame = sum_c (a_c T_c + q_c T_c^2) + b + c x + d y`` over the
+  template's channels (grey, or BGR so that a colour cast cannot bias the fit), i.e. gain, tone
+  curve and a linear illumination gradient, solved jointly with the geometry each iteration
+  (appearance cannot leak into the geometry); Huber, then Tukey weights (occluders, glare);
+* blur: after the fine stage the frame's blur is estimated (a Gaussian of continuous sigma,
+  folded into the template's smoothing, or a linear motion streak from a small bank) by the
+  correlation it gives, and the fit is repeated with the template blurred alike and the rim
+  widened by the blur's reach (a symmetric blur mismatch otherwise biases the fit at the mask's
+  border, and the motion-blurred edge is contaminated over half the streak).
+
+Pixel convention (the project's): the marker's physical outline is the template's outer pixel
+boundary, template pixel coordinates ``(-0.5, -0.5) .. (w - 0.5, h - 0.5)``, mapped into the
+frame by the homography; corners are TL, TR, BR, BL, ``(4, 2)`` float pixels.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass
+
+import cv2
+import numpy as np
+
+from ..errors import InputError
+from ._refine_core import (
+    Level,
+    apply_h,
+    blur_bank,
+    edge_distance,
+    homography_4pt,
+    lsq,
+    lsq_normal,
+    outline,
+    scale_px,
+)
+
+
+@dataclass
+class RefineConfig:
+    """Tunable refiner settings."""
+
+    max_side_px: int = 160         # larger markers are fitted area-downscaled by round(longer side / this)
+    max_pixels: int = 1000         # Gauss-Newton on at most this many template pixels (even subsample)
+    coarse_pixels: int = 600       # ... in the coarse stage
+    rim_px: float = 1.5            # frame px inside the outline left out (anti-aliased edge)
+    coarse_min_side_px: float = 40.0  # a half-resolution stage first when the marker is at least this big
+    coarse_sigma: float = 1.0      # smoothing (template px) of the coarse stage (x 2 without the half step)
+    fine_sigma: float = 0.6        # smoothing (template px) of the fine stage
+    match_blur: float = 0.25       # extra template variance per ((level / frame scale)^2 - 1)
+    coarse_iters: int = 8
+    fine_iters: int = 8
+    coarse_eps_px: float = 0.05    # a stage stops when no corner moves more than this (stage px)
+    fine_eps_px: float = 0.01
+    max_step_frac: float = 0.1     # a Gauss-Newton step moving a corner by more than this share of the template is damped
+    huber: float = 1.5             # Huber threshold (robust standard deviations), first iterations
+    tukey: float = 4.0             # Tukey biweight threshold afterwards (0: Huber throughout)
+    huber_iters: int = 3
+    deblur: bool = True            # estimate the frame's blur (Gaussian or linear streak) and match it
+    deblur_after_fine: bool = True  # estimate it after the fine stage and refit (else before it: faster)
+    refit_iters: int = 4           # iterations of that refit
+    deblur_min_sigma: float = 0.4  # a Gaussian blur below this (template px) is not refitted
+    deblur_below: float = 0.995    # ... when the sharp template's correlation is below this
+    deblur_min_gain: float = 0.003  # a kernel must raise the correlation by this
+    max_shift_px: float = 8.0      # refused when a corner moves further than this ...
+    max_shift_frac: float = 0.15   # ... or this share of the marker's shortest side, whichever is larger
+    min_side_px: float = 6.0       # initial / refined quads with a shorter side are refused
+    min_pixels: int = 40           # fewer usable template pixels than this: refused
+
+    @classmethod
+    def from_dict(cls, d: dict | None) -> RefineConfig:
+        d = dict(d or {})
+        return cls(**{k: v for k, v in d.items() if k in cls.__dataclass_fields__})
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass
+class RefineResult:
+    """Outcome of :meth:`QuadRefiner.refine`.
+
+    ``corners``: refined ``(4, 2)`` float64 px (TL, TR, BR, BL), or None when refused.
+    ``ecc``: zero-mean normalised correlation (-1..1) between the frame warped back by the
+    refined homography and the template's grey level (blurred like the frame when a blur was
+    matched), both with a linear illumination gradient removed, over the fitted pixels: the
+    false-alarm check (None when the alignment failed before it could be computed). ``ok``: the
+    refinement converged to a plausible quad; the correlation is *not* gated here (threshold
+    ``ecc``). ``reason``: why not ok. ``blur``: name of the matched blur kernel ('' = none).
+    ``H``: ``(3, 3)`` homography, full-template px -> frame px, or None.
+    """
+
+    corners: np.ndarray | None
+    ecc: float | None
+    ok: bool
+    reason: str = ""
+    iterations: int = 0
+    blur: str = ""
+    ms: float = 0.0
+    H: np.ndarray | None = None
+
+
+def quad_problem(corners: np.ndarray, min_side: float) -> str:
+    """'' when ``corners (4, 2)`` is a convex TL TR BR BL quad with sides >= ``min_side``, else why not."""
+    d = np.roll(corners, -1, axis=0) - corners
+    cross = d[:, 0] * np.roll(d[:, 1], -1) - d[:, 1] * np.roll(d[:, 0], -1)
+    if not np.all(cross > 0):
+        return "quad not convex or not in TL, TR, BR, BL order"
+    side = float(np.linalg.norm(d, axis=1).min())
+    if side < min_side:
+        return f"quad too small (shortest side {side:.1f} px)"
+    return ""
+
+
+@dataclass
+class _Stage:
+    """One resolution of the frame: ``img`` (float32, smoothed by ``sigma`` template px) and the
+    map ``to_img`` from working px."""
+
+    img: np.ndarray
+    to_img: np.ndarray
+
+
+class QuadRefiner:
+    """Refines a marker's quad in grey frames by photometric alignment of its template.
+
+    ``template``: the marker's template, uint8 ``(h, w)`` grey or ``(h, w, 3)`` BGR (its outline
+    is the template's outer pixel boundary). With a BGR template the frame's grey level is
+    modelled from the three colour channels, so a colour cast or white-balance error of the
+    camera does not bias the fit; frames are always grey. Raises ``InputError`` on an unusable
+    template. Not thread-safe (per-level caches); use one instance per thread.
+    """
+
+    def __init__(self, template: np.ndarray, config: RefineConfig | None = None):
+        t = template
+        if (not isinstance(t, np.ndarray) or t.dtype != np.uint8
+                or not (t.ndim == 2 or (t.ndim == 3 and t.shape[2] == 3))):
+            raise InputError("template: expected a uint8 (h, w) or (h, w, 3) array, got "
+                             f"{getattr(t, 'dtype', type(t).__name__)} {getattr(t, 'shape', '')}")
+        if min(t.shape[:2]) < 8:
+            raise InputError(f"template: {t.shape[1]}x{t.shape[0]} px is too small (at least 8 px a side)")
+        if float(t.std()) < 1.0:
+            raise InputError("template: the template is flat (no texture to align)")
+        self.config = config or RefineConfig()
+        self.th, self.tw = t.shape[:2]
+        self.outline = outline(self.tw, self.th)
+        self.levels: list[Level] = []
+        k = 0
+        while True:
+            f = 2.0 ** (-k / 2)
+            lw, lh = max(round(self.tw * f), 1), max(round(self.th * f), 1)
+            if k and min(lw, lh) < 6:
+                break
+            img = t if k == 0 else cv2.resize(t, (lw, lh), interpolation=cv2.INTER_AREA)
+            self.levels.append(Level(img, self.tw, self.th, 2 * self.config.max_pixels))
+            k += 1
+        self._bank = blur_bank()  # linear streaks
+        self._max_reach = max(max(r for _, _, r in self._bank), 3.6)
+        self._first_round = [k for k, (n, _, _) in enumerate(self._bank) if "5.5@" in n]
+        self._neighbours = {k: [j for j, (m, _, _) in enumerate(self._bank) if m.split("@")[1] == n.split("@")[1] and j != k]
+                            for k, (n, _, _) in enumerate(self._bank)}
+
+    # ------------------------------------------------------------------ public
+    def refine(self, gray: np.ndarray, corners: np.ndarray) -> RefineResult:
+        """Refine ``corners`` ``(4, 2)`` px (TL, TR, BR, BL) in the grey ``(H, W)`` uint8 frame.
+
+        Raises ``InputError`` for a frame that is not 2-D uint8 or corners that are not a
+        finite ``(4, 2)`` array; an implausible quad (not convex, too small, outside the frame)
+        or a failed alignment gives ``ok=False`` with the reason.
+        """
+        t0 = time.perf_counter()
+        if not isinstance(gray, np.ndarray) or gray.dtype != np.uint8 or gray.ndim != 2:
+            raise InputError("gray: expected a uint8 (H, W) array, got "
+                             f"{getattr(gray, 'dtype', type(gray).__name__)} {getattr(gray, 'shape', '')}")
+        if min(gray.shape) < 8:
+            raise InputError(f"gray: {gray.shape[1]}x{gray.shape[0]} px is too small")
+        c0 = np.asarray(corners, dtype=np.float64)
+        if c0.shape != (4, 2):
+            raise InputError(f"corners: expected shape (4, 2), got {tuple(c0.shape)}")
+        if not np.all(np.isfinite(c0)):
+            raise InputError("corners: contains NaN or infinite values")
+        res = self._refine(gray, c0)
+        res.ms = (time.perf_counter() - t0) * 1000.0
+        return res
+
+    # ----------------------------------------------------------------- private
+    def _refine(self, gray: np.ndarray, c0: np.ndarray) -> RefineResult:
+        cfg = self.config
+        why = quad_problem(c0, cfg.min_side_px)
+        if why:
+            return RefineResult(None, None, False, "initial " + why)
+        Hh, Wh = gray.shape
+        if c0[:, 0].max() < 0 or c0[:, 1].max() < 0 or c0[:, 0].min() > Wh - 1 or c0[:, 1].min() > Hh - 1:
+            return RefineResult(None, None, False, "initial quad outside the frame")
+        sides = np.linalg.norm(np.roll(c0, -1, axis=0) - c0, axis=1)
+        work, to_work = self._working_frame(gray, c0, float(sides.max()))
+        fw = float(to_work[0, 0])  # working px per frame px
+        H_w = to_work @ homography_4pt(self.outline, c0)  # full-template px -> working px
+        wc = apply_h(H_w, self.outline)
+        ws = np.linalg.norm(np.roll(wc, -1, axis=0) - wc, axis=1)
+        size = math.sqrt(0.25 * (ws[0] + ws[2]) * (ws[1] + ws[3]))  # geometric-mean side, working px
+        rim = cfg.rim_px * fw
+        iters = 0
+        # coarse: half resolution for markers big enough, else more smoothing
+        if size >= cfg.coarse_min_side_px:
+            half = cv2.pyrDown(work)
+            to_img = scale_px(half.shape[1] / work.shape[1], half.shape[0] / work.shape[0])
+            sig_c, rim_c, base = cfg.coarse_sigma, rim * to_img[0, 0] + 0.5, half
+        else:
+            to_img, sig_c, rim_c, base = np.eye(3), 2.0 * cfg.coarse_sigma, rim, work
+        lvl, extra, ratio = self._level_for(size * to_img[0, 0])
+        stage = _Stage(cv2.GaussianBlur(base, (0, 0), sig_c / ratio), to_img)
+        H_s, n, why, _ = self._stage(stage, to_img @ H_w @ np.linalg.inv(lvl.to_level), lvl, sig_c,
+                                     math.hypot(sig_c, extra), rim_c, cfg.coarse_iters, cfg.coarse_eps_px,
+                                     budget=cfg.coarse_pixels)
+        iters += n
+        if why:
+            return RefineResult(None, None, False, "coarse: " + why, iters)
+        H_w = np.linalg.inv(to_img) @ H_s @ lvl.to_level
+        # fine, with the frame's blur matched
+        lvl, extra, ratio = self._level_for(size)
+        sig, sig_t = cfg.fine_sigma, math.hypot(cfg.fine_sigma, extra)
+        stage = _Stage(cv2.GaussianBlur(work, (0, 0), sig / ratio), np.eye(3))
+        H_s = H_w @ np.linalg.inv(lvl.to_level)
+        if cfg.deblur and not cfg.deblur_after_fine:
+            kname, kernel, reach, sig_t = self._best_blur(stage, H_s, lvl, sig, sig_t, rim)
+        else:
+            kname, kernel, reach = "", None, 0.0
+        H_s, n, why, score = self._stage(stage, H_s, lvl, sig, sig_t, rim + reach / ratio, cfg.fine_iters,
+                                         cfg.fine_eps_px, kname, kernel)
+        iters += n
+        if why:
+            return RefineResult(None, None, False, "fine: " + why, iters)
+        if cfg.deblur and cfg.deblur_after_fine:
+            kname, kernel, reach, sig_b = self._best_blur(stage, H_s, lvl, sig, sig_t, rim)
+            if kname:  # again with the frame's blur matched and the rim widened by its reach
+                H_b, n, why_b, s_b = self._stage(stage, H_s, lvl, sig, sig_b, rim + reach / ratio, cfg.refit_iters,
+                                                 cfg.fine_eps_px, kname, kernel)
+                iters += n
+                if why_b:
+                    kname = ""
+                else:
+                    H_s, score = H_b, s_b
+        H_f = np.linalg.inv(to_work) @ H_s @ lvl.to_level
+        H_f /= H_f[2, 2]
+        new = apply_h(H_f, self.outline)
+        if not np.all(np.isfinite(new)):
+            return RefineResult(None, score, False, "non-finite corners", iters)
+        why = quad_problem(new, cfg.min_side_px)
+        if why:
+            return RefineResult(None, score, False, "refined " + why, iters)
+        moved = float(np.linalg.norm(new - c0, axis=1).max())
+        limit = max(cfg.max_shift_px, cfg.max_shift_frac * float(sides.min()))
+        if moved > limit:
+            return RefineResult(None, score, False, f"a corner moved {moved:.1f} px (limit {limit:.1f})", iters)
+        return RefineResult(new, score, True, "", iters, kname, H=H_f)
+
+    def _working_frame(self, gray: np.ndarray, c0: np.ndarray, longest: float) -> tuple[np.ndarray, np.ndarray]:
+        """The quad's neighbourhood as float32, area-downscaled by an integer factor ``d`` (exact
+        box averages, no resampling jitter) so the marker's longer side is about
+        ``max_side_px`` (``d = round(longest / max_side_px)``); and the ``(3, 3)`` map
+        frame px -> working px."""
+        Hh, Wh = gray.shape
+        d = max(1, round(longest / self.config.max_side_px))
+        pad = 4.0 + 0.1 * longest
+        x0 = int(max(0, math.floor(c0[:, 0].min() - pad)))
+        y0 = int(max(0, math.floor(c0[:, 1].min() - pad)))
+        x1 = int(min(Wh, math.ceil(c0[:, 0].max() + pad) + 1))
+        y1 = int(min(Hh, math.ceil(c0[:, 1].max() + pad) + 1))
+        x1, y1 = x0 + max(d, (x1 - x0) // d * d), y0 + max(d, (y1 - y0) // d * d)  # whole blocks of d x d
+        crop = gray[y0:y1, x0:x1].astype(np.float32)
+        shift = np.array([[1.0, 0, -x0], [0, 1.0, -y0], [0, 0, 1.0]])
+        if d == 1:
+            return crop, shift
+        work = cv2.resize(crop, ((x1 - x0) // d, (y1 - y0) // d), interpolation=cv2.INTER_AREA)
+        return work, scale_px(1.0 / d, 1.0 / d) @ shift
+
+    def _level_for(self, size: float) -> tuple[Level, float, float]:
+        """``(level, extra, ratio)``: the smallest template level whose geometric-mean side is at
+        least ``size`` px (the frame is then interpolated, never aliased), the template smoothing
+        (px) matching its extra sharpness, and template px per frame px."""
+        lvl = self.levels[0]
+        for cand in reversed(self.levels):
+            if math.sqrt(cand.w * cand.h) >= size:
+                lvl = cand
+                break
+        ratio = math.sqrt(lvl.w * lvl.h) / max(size, 1e-6)
+        return lvl, math.sqrt(max(ratio * ratio - 1.0, 0.0) * self.config.match_blur), ratio
+
+    def _pixels(self, H_s: np.ndarray, lvl: Level, shape, rim: float, sig_t: float,
+                budget: int | None = None) -> np.ndarray:
+        """Template pixels used (indices into the level's candidates): mapped inside the image, at least
+        ``rim`` stage px inside the outline, beyond the smoothing's reach (2 sigma) of the
+        template's border; at most ``max_pixels`` of them, an even subsample."""
+        pts = apply_h(H_s, lvl.pts)
+        quad = apply_h(H_s, outline(lvl.w, lvl.h))
+        h, w = shape
+        ok = (pts[:, 0] >= 0) & (pts[:, 1] >= 0) & (pts[:, 0] <= w - 1) & (pts[:, 1] <= h - 1)
+        ok &= edge_distance(quad, pts) >= rim
+        ok &= lvl.border >= 2.0 * sig_t + 0.5
+        return np.flatnonzero(ok)[:budget or self.config.max_pixels]  # candidates are in a shuffled order
+
+    def _sample(self, stage: _Stage, H_s: np.ndarray, lvl: Level, idx: np.ndarray) -> np.ndarray:
+        """The stage image at the template pixels ``idx`` mapped by ``H_s`` (bilinear), ``(n,)``."""
+        p = cv2.perspectiveTransform(lvl.pts32[idx][:, None, :], H_s)
+        return cv2.remap(stage.img, p, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).ravel()
+
+    def _stage(self, stage: _Stage, H_s, lvl: Level, sigma: float, sig_t: float, rim: float, iters: int,
+               eps: float, kname: str = "", kernel: np.ndarray | None = None, budget: int | None = None):
+        """Gauss-Newton iterations (``sigma``: smoothing of the frame, ``sig_t``: of the template,
+        template px; ``rim``: stage px); ``(H_s, iterations, '' or why it failed, correlation)``
+        (the correlation of the last iteration's samples, see :func:`_correlation`).
+
+        The model is linearised in the warp with the previous iteration's tone-curve slopes and
+        solved jointly for the warp update and the appearance.
+        """
+        cfg = self.config
+        T_all, Gx_all, Gy_all = lvl.prepared(sig_t, kname, kernel)
+        idx = self._pixels(H_s, lvl, stage.img.shape, rim + 2.0 * sigma, sig_t, budget)
+        if idx.size < cfg.min_pixels:
+            return H_s, 0, f"too few usable pixels ({idx.size})", None
+        T, Gx, Gy = T_all[idx], Gx_all[idx], Gy_all[idx]
+        GxT, GyT = Gx * T * 2.0, Gy * T * 2.0
+        X1, X2 = lvl.X1[idx], lvl.X2[idx]
+        B = lvl.basis(T, idx)
+        C, m = lvl.C, idx.size
+        corners_l = outline(lvl.w, lvl.h)
+        J = np.empty((m, 8 + B.shape[1]), np.float32)
+        J[:, 8:] = B
+        w = np.ones((m, 1), np.float32)
+        Iw = self._sample(stage, H_s, lvl, idx)
+        coef = lsq(B, Iw)
+        q_old = apply_h(H_s, corners_l)
+        max_step = cfg.max_step_frac * max(lvl.w, lvl.h)
+        n = 0
+        for n in range(1, iters + 1):
+            # frame gradient predicted through the tone curves: sum_c (a_c + 2 q_c T_c) grad T_c
+            a, q = coef[:C], coef[C:2 * C]
+            gx = (Gx @ a + GxT @ q)[:, None]
+            gy = (Gy @ a + GyT @ q)[:, None]
+            J[:, :8] = gx * X1 + gy * X2
+            Jw = J * w
+            try:
+                sol = np.linalg.solve((Jw.T @ J).astype(np.float64), (Jw.T @ Iw).astype(np.float64))
+            except np.linalg.LinAlgError:
+                return H_s, n, "singular normal equations (flat region)", None
+            sol32 = sol.astype(np.float32)
+            coef = sol32[8:]
+            ae = np.abs(Iw - J @ sol32)
+            scale = float(np.partition(ae, m // 2)[m // 2]) * 1.4826 + 1e-6
+            if n <= cfg.huber_iters or cfg.tukey <= 0:
+                w = (1.0 / np.maximum(ae * np.float32(1.0 / (cfg.huber * scale)), 1.0))[:, None]
+            else:
+                r = np.minimum(ae * np.float32(1.0 / (cfg.tukey * scale)), 1.0)
+                w = ((1.0 - r * r) ** 2)[:, None]
+            H_new, q_new, step = self._compose(H_s, sol[:8], lvl, corners_l, q_old)
+            if step > max_step:  # a damped step (far from the optimum the linearisation overshoots)
+                H_new, q_new, step = self._compose(H_s, sol[:8] * (max_step / step), lvl, corners_l, q_old)
+            if not np.all(np.isfinite(q_new)):
+                return H_s, n, "diverged", None
+            H_s, q_old = H_new, q_new
+            if step < eps:
+                break
+            Iw = self._sample(stage, H_s, lvl, idx)
+        return H_s, n, "", _correlation(B, Iw, C)
+
+    @staticmethod
+    def _compose(H_s: np.ndarray, dp: np.ndarray, lvl: Level, corners_l: np.ndarray, q_old: np.ndarray):
+        """Inverse-compositional update ``H_s o W(dp)^-1`` (``dp``: 8 parameters, normalised
+        coords): ``(H, its corners (4, 2), largest corner move)``."""
+        D = np.array([[1 + dp[0], dp[1], dp[2]], [dp[3], 1 + dp[4], dp[5]], [dp[6], dp[7], 1.0]])
+        H = H_s @ (lvl.N_inv @ np.linalg.inv(D) @ lvl.N)
+        H /= H[2, 2]
+        q = apply_h(H, corners_l)
+        return H, q, float(np.abs(q - q_old).max())
+
+    def _best_blur(self, stage: _Stage, H_s, lvl: Level, sigma: float, sig_t: float, rim: float):
+        """The blur that explains the frame best: ``(name, kernel or None, reach template px,
+        template smoothing)``. An isotropic blur is a Gaussian of continuous sigma (a parabola
+        through the best of 0, 0.6, 1.2, 1.8 px and its neighbours) folded into the template's
+        smoothing; a linear streak (4 directions at 5.5 px, then 3 and 8.5 px at the best one)
+        is used when it beats that by ``deblur_min_gain``. Nothing when the sharp template
+        already correlates above ``deblur_below``."""
+        cfg = self.config
+        none = ("", None, 0.0, sig_t)
+        idx = self._pixels(H_s, lvl, stage.img.shape, rim + 2.0 * sigma + self._max_reach, sig_t)
+        if idx.size < cfg.min_pixels:
+            return none
+        Iw = self._sample(stage, H_s, lvl, idx)
+        G = lvl.basis(np.zeros((idx.size, 0), np.float32), idx)  # offset and gradient
+        Q = np.linalg.qr(G)[0].astype(np.float32)
+        res = Iw - Q @ (Q.T @ Iw)
+        rr = float(res @ res)
+        if rr <= 0:
+            return none
+
+        def corr(sig: float, name: str = "", ker=None) -> float:
+            T = lvl.prepared(sig, name, ker)[0][idx]
+            A = np.concatenate([T, T * T], 1)
+            A -= Q @ (Q.T @ A)
+            b = A.T @ res
+            return math.sqrt(max(float(b @ lsq_normal(A.T @ A, b)), 0.0) / rr)
+
+        grid = [0.0, 0.6, 1.2, 1.8]
+        c = [corr(sig_t)]
+        if c[0] >= cfg.deblur_below:
+            return none
+        for g in grid[1:]:
+            c.append(corr(math.hypot(sig_t, g)))
+            if c[-1] < c[-2]:
+                break
+        k = int(np.argmax(c))
+        g_best, c_best = grid[k], c[k]
+        if 0 < k < len(c) - 1:  # parabola through the best and its neighbours (even spacing)
+            den = c[k - 1] - 2 * c[k] + c[k + 1]
+            if den < 0:
+                g_best = grid[k] + 0.6 * float(np.clip(0.5 * (c[k - 1] - c[k + 1]) / den, -0.5, 0.5))
+        gauss = (f"gauss{g_best:.1f}" if g_best >= cfg.deblur_min_sigma else "", None, 2.0 * g_best,
+                 math.hypot(sig_t, g_best))
+        scores = {j: corr(sig_t, *self._bank[j][:2]) for j in self._first_round}
+        j = max(scores, key=scores.get)
+        if scores[j] < c_best + cfg.deblur_min_gain:
+            return gauss
+        for i in self._neighbours[j]:
+            scores[i] = corr(sig_t, *self._bank[i][:2])
+        j = max(scores, key=scores.get)
+        name, ker, reach = self._bank[j]
+        return name, ker, reach, sig_t
+
+
+_LUMA_BGR = np.array([0.114, 0.587, 0.299], np.float32)  # OpenCV's BGR -> grey weights
+
+
+def _correlation(B: np.ndarray, Iw: np.ndarray, C: int) -> float:
+    """Zero-mean normalised correlation of the frame samples ``Iw (n,)`` with the template's grey
+    level (from the appearance basis ``B (n, 2C + 3)``: channels first, then squares, offset and
+    illumination gradient), both with the offset and the linear illumination gradient removed.
+
+    Deliberately stricter than the fitted model (no per-channel gains, no tone curve): a wrong
+    region cannot be explained by re-weighting the channels."""
+    t = B[:, :C] @ (_LUMA_BGR if C == 3 else np.ones(C, np.float32))
+    G = B[:, 2 * C:]
+    t = t - G @ lsq(G, t)
+    res = Iw - G @ lsq(G, Iw)
+    den = float(np.linalg.norm(t) * np.linalg.norm(res))
+    return float(t @ res / den) if den > 0 else 0.0

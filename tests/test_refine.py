@@ -1,0 +1,180 @@
+"""Photometric quad refiner: bad input, exact round trips, rendered scenes (accuracy from
+perturbed corners, no shrink bias on clean renders, motion blur), and the correlation score
+separating the marker from wrong regions."""
+import cv2
+import numpy as np
+import pytest
+from helpers import H_M, W_M, default_template
+
+from markerdepth.detect.refine import QuadRefiner, RefineConfig, RefineResult
+from markerdepth.errors import InputError
+
+CLEAN = {"blur_prob": 0.0, "motion_blur_prob": 0.0, "occlusion_prob": 0.0, "noise_sigma": (0.0, 0.0),
+         "jpeg_quality": (95, 95), "max_illumination": 0.0, "max_vignette": 0.0}
+
+
+def held_out(**kw):
+    """Issue 2's held-out setting (as ``benchmarks/_common.heldout_config``)."""
+    from markerdepth.data_gen.render import SceneConfig
+
+    base = {"image_size": (640, 480), "hfov_deg": (62.0, 62.0), "range_m": (0.6, 6.0), "max_view_angle_deg": 55.0,
+            "max_roll_deg": 20.0}
+    return SceneConfig(**{**base, **kw})
+
+
+def scenes(cfg, seed: int, n: int):
+    """``n`` rendered scenes: ``[(grey (480, 640) uint8, true corners (4, 2) or None when absent)]``."""
+    from markerdepth.data_gen.render import SceneRenderer
+
+    ren = SceneRenderer(default_template(), W_M, H_M, cfg, seed=seed)
+    out = []
+    for i in range(n):
+        img, lab = ren.render_index(i)
+        out.append((cv2.cvtColor(img, cv2.COLOR_BGR2GRAY), None if lab.get("absent") else np.asarray(lab["corners_px"])))
+    return out
+
+
+def perturb(c: np.ndarray, rng, px: float = 3.0, scale: float = 0.03) -> np.ndarray:
+    ang = rng.uniform(0, 2 * np.pi, 4)
+    m = c.mean(0)
+    return m + (c - m) * (1 + scale * rng.choice([-1.0, 1.0])) + px * np.stack([np.cos(ang), np.sin(ang)], 1)
+
+
+def rms(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.sqrt(((a - b) ** 2).sum(1).mean()))
+
+
+def radial(est: np.ndarray, true: np.ndarray) -> float:
+    u = true - true.mean(0)
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    return float(((est - true) * u).sum(1).mean())
+
+
+@pytest.fixture(scope="module")
+def refiner():
+    return QuadRefiner(default_template())
+
+
+def pasted(width: int):
+    """The template area-resized to ``width`` px pasted at integer offset (100, 80) on grey:
+    ``(frame, exact corners)``."""
+    t = cv2.cvtColor(default_template(), cv2.COLOR_BGR2GRAY)
+    h = round(width * 0.75)
+    small = cv2.resize(t, (width, h), interpolation=cv2.INTER_AREA)
+    frame = np.full((480, 640), 60, np.uint8)
+    frame[80:80 + h, 100:100 + width] = small
+    return frame, np.array([[99.5, 79.5], [99.5 + width, 79.5], [99.5 + width, 79.5 + h], [99.5, 79.5 + h]])
+
+
+# ----------------------------------------------------------------------------- bad input
+def test_bad_inputs_raise(refiner):
+    frame, true = pasted(170)
+    with pytest.raises(InputError, match="gray"):
+        refiner.refine(frame.astype(np.float32), true)
+    with pytest.raises(InputError, match="gray"):
+        refiner.refine(np.dstack([frame] * 3), true)
+    with pytest.raises(InputError, match="corners"):
+        refiner.refine(frame, true[:3])
+    with pytest.raises(InputError, match="NaN"):
+        refiner.refine(frame, np.where(np.eye(4, 2, dtype=bool), np.nan, true))
+    with pytest.raises(InputError, match="template"):
+        QuadRefiner(np.zeros((50, 50), np.uint8))
+    with pytest.raises(InputError, match="template"):
+        QuadRefiner(np.zeros((50, 50, 2), np.uint8))
+    with pytest.raises(InputError, match="too small"):
+        QuadRefiner(np.arange(25, dtype=np.uint8).reshape(5, 5))
+
+
+def test_implausible_quads_are_refused_not_raised(refiner):
+    frame, true = pasted(170)
+    for quad, why in [(true[[1, 0, 3, 2]], "convex"), (true[0] + 3 * (true - true[0]) / 170, "small"),
+                      (true + 1000, "outside")]:
+        r = refiner.refine(frame, quad)
+        assert isinstance(r, RefineResult) and not r.ok and r.corners is None
+        assert why in r.reason, r.reason
+
+
+# ----------------------------------------------------------------------------- exact round trips
+@pytest.mark.parametrize("width, tol", [(60, 0.08), (170, 0.08), (240, 0.15), (320, 0.25)])
+def test_exact_paste_round_trip(refiner, width, tol):
+    """The template pasted at known corners (grey and BGR templates): from 3 px + 3 % off to
+    < 0.08 px. 240 and 320 px wide are fitted area-downscaled by 2, less exactly: the double
+    area-averaging of the frame matches no template level exactly (a known 0.1-0.2 px residual)."""
+    frame, true = pasted(width)
+    rng = np.random.default_rng(width)
+    grey = QuadRefiner(cv2.cvtColor(default_template(), cv2.COLOR_BGR2GRAY))
+    for q in (refiner, grey):
+        for _ in range(2):
+            c0 = perturb(true, rng, 3.0, 0.03)
+            r = q.refine(frame, c0)
+            assert r.ok, r.reason
+            assert r.corners.shape == (4, 2) and r.corners.dtype == np.float64
+            assert rms(r.corners, true) < tol, (rms(c0, true), rms(r.corners, true))
+            assert r.ecc > 0.98 and r.iterations > 0 and r.ms > 0
+            assert np.allclose(cv2.perspectiveTransform(q.outline[None].astype(np.float64), r.H)[0], r.corners)
+
+
+# ----------------------------------------------------------------------------- rendered scenes
+def test_damaged_scenes_from_perturbed_corners(refiner):
+    """Held-out damaged renders (blur, noise, JPEG, occluders, gamma, colour cast): from 3 px +
+    3 % scale off, the median corner RMS ends under 0.5 px and far below the start."""
+    rng = np.random.default_rng(11)
+    e0, e1 = [], []
+    for gray, true in scenes(held_out(), 4243, 20):
+        c0 = perturb(true, rng)
+        r = refiner.refine(gray, c0)
+        e0.append(rms(c0, true))
+        e1.append(rms(r.corners, true) if r.ok else rms(c0, true))
+    assert np.median(e1) < 0.5, np.round(e1, 2)
+    assert np.median(e1) < np.median(e0) / 5, (np.median(e0), np.median(e1))
+    assert np.mean(np.array(e1) < 1.0) >= 0.75, np.round(e1, 2)
+
+
+def test_no_shrink_bias_on_clean_renders(refiner):
+    """Clean renders: the mean signed radial error is within 0.1 px (ECC shrank by ~0.35 px)."""
+    rng = np.random.default_rng(5)
+    rad, err = [], []
+    for gray, true in scenes(held_out(**CLEAN), 777, 16):
+        r = refiner.refine(gray, perturb(true, rng))
+        assert r.ok, r.reason
+        rad.append(radial(r.corners, true))
+        err.append(rms(r.corners, true))
+    assert abs(np.mean(rad)) < 0.1, np.round(rad, 3)
+    assert np.median(err) < 0.25, np.round(err, 3)
+
+
+def test_motion_blur_is_matched(refiner):
+    """Motion-blurred renders: a blur kernel is matched and the corners end within ~1 px."""
+    rng = np.random.default_rng(9)
+    cfg = held_out(motion_blur_prob=1.0, blur_prob=0.0, occlusion_prob=0.0, max_motion_px=8.0)
+    errs, blurred = [], 0
+    for gray, true in scenes(cfg, 99, 8):
+        r = refiner.refine(gray, perturb(true, rng))
+        errs.append(rms(r.corners, true) if r.ok else 9.9)
+        blurred += bool(r.blur)
+    assert np.median(errs) < 0.8, np.round(errs, 2)
+    assert blurred >= 4
+
+
+def test_wrong_region_gets_low_correlation(refiner):
+    """A marker-sized quad on scenes without the marker scores far below the true marker."""
+    rng = np.random.default_rng(2)
+    res = [refiner.refine(g, perturb(t, rng)) for g, t in scenes(held_out(occlusion_prob=0.0), 31, 6)]
+    true_scores = [r.ecc for r in res if r.ok]
+    assert len(true_scores) >= 5, [r.reason for r in res]
+    wrong = []
+    for gray, _ in scenes(held_out(absent_fraction=1.0), 32, 6):
+        m = np.array([320.0, 240.0])
+        quad = m + np.array([[-80.0, -60.0], [80.0, -60.0], [80.0, 60.0], [-80.0, 60.0]]) * rng.uniform(0.5, 1.5)
+        r = refiner.refine(gray, quad)
+        wrong.append(r.ecc if r.ecc is not None else -1.0)
+    assert min(true_scores) > 0.8, true_scores
+    assert max(wrong) < 0.6, wrong
+
+
+def test_config_round_trip():
+    cfg = RefineConfig(max_pixels=500, deblur=False)
+    assert RefineConfig(**cfg.to_dict()) == cfg
+    frame, true = pasted(120)
+    r = QuadRefiner(default_template(), cfg).refine(frame, perturb(true, np.random.default_rng(0)))
+    assert r.ok and r.blur == "" and rms(r.corners, true) < 0.1
