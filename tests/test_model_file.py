@@ -11,7 +11,7 @@ from markerdepth.model_file import (FORMAT, METADATA_KEY, SCHEMA_VERSION, decode
 
 def _meta(**over):
     m = {"schema_version": SCHEMA_VERSION, "format": FORMAT, "marker": {"name": "m", "width_m": 0.4, "height_m": 0.3},
-         "template": {}, "detector": {}, "camera": {"mode": "hfov", "hfov_deg": 62.0, "image_size": [640, 480]},
+         "template": {}, "detector": {"kind": "sift-magsac-ecc", "config": {}}, "camera": {"mode": "hfov", "hfov_deg": 62.0, "image_size": [640, 480]},
          "io": {"outputs": []}}
     m.update(over)
     return m
@@ -28,10 +28,16 @@ def test_valid_metadata_passes():
     ({"marker": {"name": "m", "width_m": -1, "height_m": 0.3}}, "positive"),
     ({"camera": {"mode": "magic", "image_size": [640, 480]}}, "camera mode"),
     ({"camera": {"mode": "hfov", "image_size": [640]}}, "image_size"),
+    ({"detector": {"kind": "yolo"}}, "detector kind"),
+    ({"detector": {"kind": "learned", "config": {}}}, "learned detector needs"),
 ])
 def test_bad_metadata_is_refused(over, msg):
     with pytest.raises(ModelFileError, match=msg):
         validate_metadata(_meta(**over))
+
+
+def test_version_1_files_still_load():
+    assert validate_metadata(_meta(schema_version=1))["schema_version"] == 1
 
 
 def test_schema_version_is_checked_first():

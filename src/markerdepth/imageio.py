@@ -12,8 +12,8 @@ MAX_PIXELS = 100_000_000  # refuse images above 100 megapixels
 MIN_SIDE = 16
 
 
-def to_gray_u8(img: np.ndarray, name: str = "image") -> np.ndarray:
-    """Any decoded image (grey, BGR, BGRA; uint8, uint16 or float) to grey uint8."""
+def _as_u8(img: np.ndarray, name: str) -> np.ndarray:
+    """Validate a decoded image (grey, BGR, BGRA; uint8, uint16 or float) and make it uint8."""
     if not isinstance(img, np.ndarray) or img.size == 0:
         raise ImageReadError(f"{name}: empty image")
     if img.ndim == 3 and img.shape[2] == 1:
@@ -29,6 +29,12 @@ def to_gray_u8(img: np.ndarray, name: str = "image") -> np.ndarray:
         img = np.clip(img * (255.0 if img.max() <= 1.0 else 1.0), 0, 255).astype(np.uint8)
     elif img.dtype != np.uint8:
         raise ImageReadError(f"{name}: unsupported pixel type {img.dtype}")
+    return img
+
+
+def to_gray_u8(img: np.ndarray, name: str = "image") -> np.ndarray:
+    """Any decoded image (grey, BGR, BGRA; uint8, uint16 or float) to grey uint8."""
+    img = _as_u8(img, name)
     if img.ndim == 3:
         code = cv2.COLOR_BGRA2GRAY if img.shape[2] == 4 else cv2.COLOR_BGR2GRAY
         img = cv2.cvtColor(img, code)
@@ -36,14 +42,13 @@ def to_gray_u8(img: np.ndarray, name: str = "image") -> np.ndarray:
 
 
 def to_bgr_u8(img: np.ndarray, name: str = "image") -> np.ndarray:
-    g = img
-    if img.dtype == np.uint16:
-        g = (img >> 8).astype(np.uint8)
-    if g.ndim == 2:
-        return cv2.cvtColor(g, cv2.COLOR_GRAY2BGR)
-    if g.shape[2] == 4:
-        return cv2.cvtColor(g, cv2.COLOR_BGRA2BGR)
-    return g
+    """Any decoded image (grey, BGR, BGRA; uint8, uint16 or float) to BGR uint8."""
+    img = _as_u8(img, name)
+    if img.ndim == 2:
+        return cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
+    if img.shape[2] == 4:
+        return cv2.cvtColor(img, cv2.COLOR_BGRA2BGR)
+    return np.ascontiguousarray(img)
 
 
 def header_size(data: np.ndarray) -> tuple[int, int] | None:

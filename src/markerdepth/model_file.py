@@ -1,23 +1,32 @@
 """The model file contract: one ONNX file whose metadata (key ``markerdepth``, JSON) carries
 everything the runtime needs. Torch-free; validated on load, schema version first.
 
-Metadata schema, version 1::
+Metadata schema, version 2 (version 1 files, which have no proposer, still load)::
 
     {
-      "schema_version": 1,
+      "schema_version": 2,
       "format": "markerdepth-range-model",
       "package_version": "0.1.0",
       "created_utc": "...",
       "marker": {"name": str, "width_m": float, "height_m": float},
-      "template": {"png_base64": str, "width": int, "height": int},   # grey PNG the detector uses
-      "detector": {"kind": "sift-magsac-ecc", "config": {...DetectorConfig}},
+      "template": {"png_base64": str, "width": int, "height": int},   # PNG (grey, or BGR since v2)
+      "detector": {"kind": "sift-magsac-ecc", "config": {...DetectorConfig}}
+               | {"kind": "learned", "config": {...DetectorConfig}, "proposer": {...ProposerConfig}},
       "camera": {"mode": "hfov" | "calibrated", "image_size": [W, H],
                  "hfov_deg": float | null, "intrinsics": [fx, fy, cx, cy] | null},
-      "io": {"inputs": {"corners": "(B, 4, 2) float32 px", "intrinsics": "(B, 4) float32 fx,fy,cx,cy"},
-             "outputs": [names...]},
+      "io": {"inputs": {"corners": "(B, 4, 2) float32 px", "intrinsics": "(B, 4) float32 fx,fy,cx,cy",
+                        "image": "(1, H, W, 3) float32 BGR", "patch": "(N, 64, 64, 3) float32 BGR"
+                        # these two: learned detector only},
+             "outputs": [names...],
+             "proposal_output": "proposal", "patch_output": "patch_delta"  # learned detector only},
       "power_fit": {"a", "b", "c", "area": "box", "unit": "m", "n": int} | null,
       "training": {...summary: sizes, seconds, validation errors}
     }
+
+With a learned detector the graph holds three parts that share no node: the range model
+(``corners``, ``intrinsics`` -> the range outputs), the proposer network (``image`` ->
+``proposal``) and the patch network (``patch`` -> ``patch_delta``); the runtime feeds a small
+dummy to the parts it does not need. Version 2 added the learned detector.
 """
 from __future__ import annotations
 
@@ -31,7 +40,8 @@ import numpy as np
 from .errors import ModelFileError
 
 METADATA_KEY = "markerdepth"
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
+DETECTOR_KINDS = ("sift-magsac-ecc", "learned")
 FORMAT = "markerdepth-range-model"
 REQUIRED = ("marker", "template", "detector", "camera", "io")
 
@@ -45,12 +55,13 @@ def encode_template(gray: np.ndarray) -> dict:
 
 
 def decode_template(entry: dict, source: str) -> np.ndarray:
+    """The template as stored: grey ``(h, w)`` or BGR ``(h, w, 3)`` uint8."""
     try:
         raw = base64.b64decode(entry["png_base64"], validate=True)
     except (KeyError, TypeError, ValueError) as e:
         raise ModelFileError(f"{source}: template in metadata is not base64 PNG ({e})") from None
-    img = cv2.imdecode(np.frombuffer(raw, np.uint8), cv2.IMREAD_GRAYSCALE)
-    if img is None:
+    img = cv2.imdecode(np.frombuffer(raw, np.uint8), cv2.IMREAD_UNCHANGED)
+    if img is None or img.dtype != np.uint8 or img.ndim not in (2, 3):
         raise ModelFileError(f"{source}: template in metadata does not decode")
     return img
 
@@ -79,6 +90,16 @@ def validate_metadata(meta, source: str = "model") -> dict:
             raise ModelFileError(f"{source}: marker size must be positive, got {m}")
     except (KeyError, TypeError, ValueError):
         raise ModelFileError(f"{source}: marker entry malformed: {m!r}") from None
+    det = meta["detector"]
+    if not isinstance(det, dict) or det.get("kind") not in DETECTOR_KINDS:
+        kind = det.get("kind") if isinstance(det, dict) else det
+        raise ModelFileError(f"{source}: detector kind {kind!r} is not one of {', '.join(DETECTOR_KINDS)}")
+    if det["kind"] == "learned":
+        io = meta["io"] if isinstance(meta["io"], dict) else {}
+        if not isinstance(det.get("proposer"), dict) or not {"image", "patch"} <= set(io.get("inputs", {})) \
+                or not io.get("proposal_output") or not io.get("patch_output"):
+            raise ModelFileError(f"{source}: a learned detector needs detector.proposer, 'image' and 'patch' "
+                                 "inputs, io.proposal_output and io.patch_output")
     cam = meta["camera"]
     if cam.get("mode") not in ("hfov", "calibrated"):
         raise ModelFileError(f"{source}: camera mode {cam.get('mode')!r} is not 'hfov' or 'calibrated'")
@@ -119,7 +140,10 @@ def load_session_and_metadata(path, threads: int = 1):
         raise ModelFileError(f"{p}: markerdepth metadata is not valid JSON ({e.msg})") from None
     validate_metadata(meta, str(p))
     names = [o.name for o in sess.get_outputs()]
-    missing = [n for n in meta["io"].get("outputs", []) if n not in names]
+    wanted = list(meta["io"].get("outputs", []))
+    if meta["detector"]["kind"] == "learned":
+        wanted += [meta["io"]["proposal_output"], meta["io"]["patch_output"]]
+    missing = [n for n in wanted if n not in names]
     if missing:
         raise ModelFileError(f"{p}: outputs {missing} named in metadata are missing from the graph")
     return sess, meta

@@ -15,8 +15,10 @@ import numpy as np
 
 from .camera import check_hfov, intrinsics_from_hfov, scale_intrinsics
 from .detect import Detection, DetectorConfig, TemplateDetector
+from .detect.learned import LearnedDetector, ProposerConfig, default_refine_config
+from .detect.refine import QuadRefiner, RefineConfig
 from .errors import InputError, MarkerDepthError
-from .imageio import read_image, to_gray_u8
+from .imageio import read_image, to_bgr_u8, to_gray_u8
 from .labels import MarkerSpec
 from .model_file import decode_template, load_session_and_metadata
 
@@ -37,10 +39,12 @@ class Ranger:
 
     ``hfov_deg`` overrides the model's camera (horizontal angle of view of the whole image).
     ``threads`` is the ONNX Runtime / OpenCV thread budget (1 suits small CPUs).
+    ``detector``: ``"auto"`` (the model's: the learned proposer when the file has one),
+    ``"learned"`` or ``"classical"`` (keypoints over the whole frame).
     """
 
     def __init__(self, model_path, hfov_deg: float | None = None, threads: int = 1,
-                 detector_config: DetectorConfig | None = None):
+                 detector_config: DetectorConfig | None = None, detector: str = "auto"):
         import cv2
 
         cv2.setNumThreads(max(1, int(threads)))
@@ -54,6 +58,39 @@ class Ranger:
         self.detector = TemplateDetector(template, cfg, name=f"{self.model_path} template")
         self.output_names = list(self.metadata["io"]["outputs"])
         self._hint: np.ndarray | None = None
+        kind = self.metadata["detector"]["kind"]
+        if detector not in ("auto", "learned", "classical"):
+            raise InputError(f"detector {detector!r} is not 'auto', 'learned' or 'classical'")
+        if detector == "learned" and kind != "learned":
+            raise InputError(f"{self.model_path}: this model has no learned detector (kind {kind!r}); "
+                             "retrain it with this markerdepth, or use the classical detector")
+        self._feeds: dict = {}
+        self.learned: LearnedDetector | None = None
+        if kind == "learned":
+            # the graph's two parts share no node: feed a dummy to the part not wanted
+            # (zero-sized batches where the graph allows it: ORT then skips most of that part's work)
+            self._feeds = {"image": np.zeros((1, 16, 16, 3), np.float32), "patch": np.zeros((0, 64, 64, 3), np.float32),
+                           "corners": np.zeros((0, 4, 2), np.float32), "intrinsics": np.zeros((0, 4), np.float32)}
+            if detector != "classical":
+                pcfg = ProposerConfig.from_dict(self.metadata["detector"].get("proposer"))
+                tpl = template if template.shape[:2] == self.detector.template.shape else cv2.resize(
+                    template, (self.detector.tw, self.detector.th), interpolation=cv2.INTER_AREA)
+                rdict = self.metadata["detector"].get("refine") or default_refine_config().to_dict()
+                refiner = QuadRefiner(tpl, RefineConfig.from_dict(rdict))
+                self.learned = LearnedDetector(self._run_proposer, self._run_patch, self.detector, refiner, config=pcfg)
+        self.detector_kind = "learned" if self.learned is not None else "classical"
+
+    @property
+    def wants_colour(self) -> bool:
+        """True when the detector uses colour (the learned one): pass BGR frames, not grey."""
+        return self.learned is not None
+
+    def _run_proposer(self, x: np.ndarray) -> np.ndarray:
+        out = self.session.run([self.metadata["io"]["proposal_output"]], {**self._feeds, "image": x})
+        return out[0][0]
+
+    def _run_patch(self, patches: np.ndarray) -> np.ndarray:
+        return self.session.run([self.metadata["io"]["patch_output"]], {**self._feeds, "patch": patches})[0]
 
     # -------------------------------------------------------------- camera
     def intrinsics(self, width: int, height: int) -> np.ndarray:
@@ -73,7 +110,12 @@ class Ranger:
         self._hint = None if corners is None else np.asarray(corners, np.float64).reshape(4, 2)
 
     def detect(self, image) -> Detection:
-        """Detect the marker in a grey or colour array (tracking hint first, if set)."""
+        """Detect the marker in a grey or BGR array (tracking hint first, if set)."""
+        if self.learned is not None:
+            img = np.asarray(image)
+            if not (img.dtype == np.uint8 and (img.ndim == 2 or (img.ndim == 3 and img.shape[2] == 3))):
+                img = to_bgr_u8(img)
+            return self.learned.detect(np.ascontiguousarray(img), hint=self._hint)
         gray = to_gray_u8(np.asarray(image))
         if self._hint is not None:
             lo, hi = self._hint.min(0), self._hint.max(0)
@@ -89,7 +131,10 @@ class Ranger:
         k = np.asarray(intrinsics, np.float32).reshape(-1, 4)
         if len(c) != len(k):
             raise InputError(f"regress: {len(c)} corner sets but {len(k)} intrinsics rows")
-        outs = self.session.run(self.output_names, {"corners": c, "intrinsics": k})
+        feed = {"corners": c, "intrinsics": k}
+        if self._feeds:
+            feed["image"], feed["patch"] = self._feeds["image"], self._feeds["patch"]
+        outs = self.session.run(self.output_names, feed)
         return {n: np.asarray(v, np.float64) for n, v in zip(self.output_names, outs)}
 
     # ------------------------------------------------------------- whole
@@ -100,13 +145,14 @@ class Ranger:
         an ``error`` entry and goes on.
         """
         t0 = time.perf_counter()
+        colour = self.learned is not None
         if isinstance(image, (str, Path)):
             name = name if name is not None else str(image)
-            gray = read_image(image, gray=True)
+            img = read_image(image, gray=not colour)
         else:
-            gray = to_gray_u8(np.asarray(image), name or "image")
-        h, w = gray.shape
-        det = self.detect(gray)
+            img = (to_bgr_u8 if colour else to_gray_u8)(np.asarray(image), name or "image")
+        h, w = img.shape[:2]
+        det = self.detect(img)
         if not det.found:
             return empty_result(name, ms=round((time.perf_counter() - t0) * 1000, 2), reason=det.reason)
         intr = self.intrinsics(w, h)

@@ -114,13 +114,16 @@ class TemplateDetector:
         self.th, self.tw = gray.shape
         self.original_size = (w0, h0)
         self._sift = cv2.SIFT_create(nfeatures=self.config.max_features, contrastThreshold=self.config.contrast_threshold)
-        pts, descs = self._template_features(gray)
+        pts, descs, levels = self._template_features(gray)
         if len(pts) < 20:
             raise TrainingError(
                 f"{name}: the template has too little texture ({len(pts)} keypoints, need 20); "
                 "use a photo of a textured object or a printed tag")
         self.t_pts = pts
         self.t_desc = descs
+        self.t_level = levels  # (N,) template pyramid level (scale 0.5 ** level) of each feature
+        self._level_matchers: dict[tuple[int, ...], tuple] = {}
+        self._sift_region = cv2.SIFT_create(nfeatures=400, contrastThreshold=self.config.contrast_threshold)
         # matches closer than this in the template are "the same point" for the ratio test
         self._same_point_px = 0.03 * max(self.tw, self.th)
         if self.config.matcher == "flann":
@@ -135,14 +138,14 @@ class TemplateDetector:
         self.outline = _outline(self.tw, self.th)
         self._ecc_cache: dict[int, tuple[np.ndarray, float, float]] = {}
 
-    def _template_features(self, gray: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _template_features(self, gray: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """SIFT features of the template at several scales (1, 1/2, 1/4, 1/8) and, at each,
         under simulated foreshortening (ASIFT-style views), in template pixel coordinates.
 
         A far marker shows only the coarse structure, which the downscaled copies describe as
         it appears in the frame; a steeply viewed one is matched by the foreshortened views.
         """
-        pts, descs = [], []
+        pts, descs, lvls = [], [], []
         h, w = gray.shape
         for level in range(self.config.template_levels):
             s = 0.5 ** level
@@ -164,9 +167,10 @@ class TemplateDetector:
                 keep = (p[:, 0] > -0.5) & (p[:, 0] < w - 0.5) & (p[:, 1] > -0.5) & (p[:, 1] < h - 0.5)
                 pts.append(p[keep].astype(np.float32))
                 descs.append(desc[keep])
+                lvls.append(np.full(int(keep.sum()), level, np.int16))
         if not pts:
-            return np.zeros((0, 2), np.float32), np.zeros((0, 128), np.float32)
-        return np.concatenate(pts), np.concatenate(descs)
+            return np.zeros((0, 2), np.float32), np.zeros((0, 128), np.float32), np.zeros(0, np.int16)
+        return np.concatenate(pts), np.concatenate(descs), np.concatenate(lvls)
 
     def _views(self, w: int, h: int) -> list:
         """Homographies of simulated oblique views of a ``w`` x ``h`` image (None = as is):
@@ -224,8 +228,73 @@ class TemplateDetector:
         det.ms = (time.perf_counter() - t0) * 1000.0
         return det
 
+    def detect_near(self, gray: np.ndarray, corners: np.ndarray, pad: float = 0.5, max_marker_px: float = 128.0,
+                    refine: bool = True, level_match: bool = True) -> Detection:
+        """Keypoint detection in the region around an approximate quad ``corners`` ((4, 2) px).
+
+        The region (the quad's box grown by ``pad`` times its size) is cut out and shrunk so the
+        marker spans at most ``max_marker_px``, which bounds the keypoint work whatever the
+        marker's size; the homography found there is mapped back to the full frame and, with
+        ``refine``, refined (ECC) on it. With ``level_match`` only the template features within a
+        factor of about 2 of the marker's scale there are matched (exactly). Corners are
+        full-frame pixels.
+        """
+        t0 = time.perf_counter()
+        c = np.asarray(corners, np.float64).reshape(4, 2)
+        lo, hi = c.min(0), c.max(0)
+        ext = float(max(hi - lo))
+        H_img, W_img = gray.shape
+        x0, y0 = (int(max(0, np.floor(v))) for v in lo - pad * ext - 8)
+        x1, y1 = int(min(W_img, np.ceil(hi[0] + pad * ext + 8))), int(min(H_img, np.ceil(hi[1] + pad * ext + 8)))
+        if x1 - x0 < 16 or y1 - y0 < 16:
+            return Detection(False, reason="empty search region")
+        s = min(1.0, max_marker_px / max(ext, 1.0))
+        crop = gray[y0:y1, x0:x1]
+        if s < 1.0:
+            crop = cv2.resize(crop, (max(16, round((x1 - x0) * s)), max(16, round((y1 - y0) * s))),
+                              interpolation=cv2.INTER_AREA)
+        sx, sy = crop.shape[1] / (x1 - x0), crop.shape[0] / (y1 - y0)
+        # template levels within a factor ~2 of the marker's scale in the region
+        rel = max(ext * s, 1.0) / max(self.tw, self.th)
+        lv = -np.log2(rel)
+        levels = tuple(int(v) for v in range(self.config.template_levels) if abs(v - lv) <= 1.0)
+        if not levels or not np.isin(self.t_level, levels).any():
+            levels = (int(self.t_level.max()),)
+        det = self._detect(crop, None, refine=False, levels=levels if level_match else None)
+        if det.found:
+            q = det.corners.copy()
+            q[:, 0] = (q[:, 0] + 0.5) / sx - 0.5 + x0
+            q[:, 1] = (q[:, 1] + 0.5) / sy - 0.5 + y0
+            det.corners = q
+            if refine and self.config.refine:
+                H = cv2.getPerspectiveTransform(self.outline.astype(np.float32), q.astype(np.float32))
+                refined, ecc = self._refine(gray, H.astype(np.float64), q)
+                need = self.config.min_ecc_fallback if det.extra.get("model") == "affine+ecc" else self.config.min_ecc
+                if refined is None or ecc is None or ecc < need:
+                    det = Detection(False, inliers=det.inliers, matches=det.matches, ecc=ecc,
+                                    reason=f"photometric check failed (ecc {ecc if ecc is None else round(ecc, 3)})")
+                else:
+                    det.corners, det.ecc = refined, ecc
+        det.ms = (time.perf_counter() - t0) * 1000.0
+        return det
+
     # ----------------------------------------------------------------- private
-    def _detect(self, gray: np.ndarray, roi) -> Detection:
+    def _level_matcher(self, levels: tuple[int, ...]):
+        """(exact matcher, feature indices) over the template features of ``levels`` (cached)."""
+        key = tuple(sorted(set(int(v) for v in levels)))
+        if key not in self._level_matchers:
+            idx = np.nonzero(np.isin(self.t_level, key))[0]
+            m = cv2.BFMatcher(cv2.NORM_L2)
+            m.add([self.t_desc[idx]])
+            m.train()
+            self._level_matchers[key] = (m, idx)
+        return self._level_matchers[key]
+
+    def _detect(self, gray: np.ndarray, roi, refine: bool | None = None, levels: tuple[int, ...] | None = None
+                ) -> Detection:
+        """Keypoints, matching, homography, gates (and ECC unless ``refine`` is False).
+        ``levels``: match only the template features of these pyramid levels (region search,
+        where the marker's scale is known), with an exact matcher and fewer frame features."""
         cfg = self.config
         H_img, W_img = gray.shape
         if roi is not None:
@@ -240,12 +309,18 @@ class TemplateDetector:
             search, offset = gray, np.zeros(2, np.float32)
         if cfg.equalize:
             search = cv2.equalizeHist(search)
-        kp, desc = self._sift.detectAndCompute(search, None)
+        sift = self._sift if levels is None else self._sift_region
+        kp, desc = sift.detectAndCompute(search, None)
         if desc is None or len(kp) < cfg.min_inliers:
             return Detection(False, reason="too few keypoints in frame")
-        knn = self._matcher.knnMatch(desc, k=4)
+        if levels is None:
+            knn = self._matcher.knnMatch(desc, k=4)
+            tp = self.t_pts
+        else:
+            matcher, idx = self._level_matcher(levels)
+            knn = matcher.knnMatch(desc, k=4)
+            tp = self.t_pts[idx]
         src, dst = [], []
-        tp = self.t_pts
         same = self._same_point_px
         for m in knn:
             if not m:
@@ -281,7 +356,10 @@ class TemplateDetector:
             return Detection(False, matches=n_match, inliers=n_inl, reason=why)
         corners = _apply_h(H, self.outline)
         ecc = None
-        if cfg.refine:
+        if refine is False:
+            if fallback and not cfg.refine:
+                return Detection(False, matches=n_match, inliers=n_inl, reason="affine fallback needs refinement")
+        elif cfg.refine:
             refined, ecc = self._refine(gray, H, corners)
             if refined is not None:
                 corners = refined

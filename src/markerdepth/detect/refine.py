@@ -158,6 +158,7 @@ class QuadRefiner:
         if float(t.std()) < 1.0:
             raise InputError("template: the template is flat (no texture to align)")
         self.config = config or RefineConfig()
+        self.template = t
         self.th, self.tw = t.shape[:2]
         self.outline = outline(self.tw, self.th)
         self.levels: list[Level] = []

@@ -1,0 +1,104 @@
+"""Turn the proposer network's output into candidate quadrilaterals (torch-free).
+
+The network (``markerdepth.models.proposer``) sees the frame resized to a working size; its
+output ``(12, h, w)`` is a centre heatmap (channel 0, probabilities here), the centre's offset
+from each cell, the marker's log size and its shape (see ``decode_proposals``).
+"""
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+
+from ..errors import InputError
+
+WORK_PIXELS = 320 * 240  # the working frame's pixel count (the proposer is trained at 320 x 240)
+
+
+def working_size(width: int, height: int, stride: int = 8, pixels: int = WORK_PIXELS) -> tuple[int, int, float, float]:
+    """``(w, h, sx, sy)``: the working frame for a ``width`` x ``height`` frame, about ``pixels``
+    pixels, the aspect kept, each side a multiple of ``stride``; ``sx, sy`` = working / original."""
+    if width < 32 or height < 32:
+        raise InputError(f"frame {width}x{height} is too small for the detector (at least 32 x 32 px)")
+    s = math.sqrt(pixels / float(width * height))
+    w = max(stride * 2, int(round(width * s / stride)) * stride)
+    h = max(stride * 2, int(round(height * s / stride)) * stride)
+    return w, h, w / width, h / height
+
+
+def decode_proposals(out: np.ndarray, stride: int, size_norm: float, min_score: float = 0.05,
+                     max_candidates: int = 3) -> list[tuple[float, np.ndarray]]:
+    """Peaks of the proposer's heatmap as ``[(score, corners (4, 2) working px), ...]``, best first.
+
+    out: ``(12, h, w)``: heat probabilities (channel 0), centre offset in cells (1-2),
+    ``log(size / size_norm)`` (3), shape ``(corner - centre) / size`` (4-11). A peak is a cell not
+    below any of its 8 neighbours with ``score >= min_score``; its corners are the heat-weighted
+    mean of those its 3 x 3 neighbourhood predicts.
+    """
+    out = np.asarray(out, np.float32)
+    if out.ndim != 3 or out.shape[0] != 12:
+        raise InputError(f"proposer output: expected (12, h, w), got {out.shape}")
+    heat = out[0]
+    h, w = heat.shape
+    peaks = (heat >= cv2.dilate(heat, np.ones((3, 3), np.uint8))) & (heat >= min_score)
+    ys, xs = np.nonzero(peaks)
+    if len(ys) == 0:
+        return []
+    order = np.argsort(-heat[ys, xs])[:max_candidates]
+    res = []
+    for k in order:
+        i, j = int(ys[k]), int(xs[k])
+        i0, i1, j0, j1 = max(0, i - 1), min(h, i + 2), max(0, j - 1), min(w, j + 2)
+        wgt = heat[i0:i1, j0:j1].reshape(-1)
+        gy, gx = np.mgrid[i0:i1, j0:j1]
+        reg = out[1:, i0:i1, j0:j1].reshape(11, -1)
+        cx = (gx.reshape(-1) + reg[0]) * stride + (stride - 1) / 2.0
+        cy = (gy.reshape(-1) + reg[1]) * stride + (stride - 1) / 2.0
+        size = size_norm * np.exp(np.clip(reg[2], -8.0, 8.0))
+        corners = np.empty((4, 2, len(wgt)), np.float64)
+        corners[:, 0] = cx + size * reg[3::2]
+        corners[:, 1] = cy + size * reg[4::2]
+        corners = (corners * wgt).sum(-1) / float(wgt.sum())
+        res.append((float(heat[i, j]), corners))
+    return res
+
+
+def to_frame_px(corners: np.ndarray, sx: float, sy: float) -> np.ndarray:
+    """Working-frame pixel coordinates -> original-frame pixel coordinates (pixel centres)."""
+    c = np.asarray(corners, np.float64).copy()
+    c[..., 0] = (c[..., 0] + 0.5) / sx - 0.5
+    c[..., 1] = (c[..., 1] + 0.5) / sy - 0.5
+    return c
+
+
+PATCH = 64
+PATCH_INNER = 12
+
+
+def patch_square() -> np.ndarray:
+    """``(4, 2)`` the square the current corner estimate maps to in a canonical patch."""
+    a, b = PATCH_INNER - 0.5, PATCH - PATCH_INNER - 0.5
+    return np.array([[a, a], [b, a], [b, b], [a, b]], np.float64)
+
+
+def extract_patches(bgr: np.ndarray, corners: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Canonical patches for the patch network: ``bgr`` (H, W, 3) uint8, ``corners`` (N, 4, 2)
+    px in that image. Returns ``(patches (N, 64, 64, 3) float32, H (N, 3, 3) patch px -> image px)``."""
+    c = np.asarray(corners, np.float64).reshape(-1, 4, 2)
+    sq = patch_square().astype(np.float32)
+    patches = np.empty((len(c), PATCH, PATCH, 3), np.float32)
+    Hs = np.empty((len(c), 3, 3), np.float64)
+    for i, q in enumerate(c):
+        H = cv2.getPerspectiveTransform(sq, q.astype(np.float32))
+        Hs[i] = H
+        patches[i] = cv2.warpPerspective(bgr, H, (PATCH, PATCH), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                                         borderMode=cv2.BORDER_REPLICATE)
+    return patches, Hs
+
+
+def apply_patch_correction(Hs: np.ndarray, delta: np.ndarray) -> np.ndarray:
+    """New corners ``(N, 4, 2)`` image px from the patch network's ``delta`` ``(N, 8)``."""
+    pts = patch_square()[None] + np.asarray(delta, np.float64).reshape(-1, 4, 2)
+    p = np.concatenate([pts, np.ones((*pts.shape[:2], 1))], axis=2) @ np.transpose(Hs, (0, 2, 1))
+    return p[..., :2] / p[..., 2:3]

@@ -1,0 +1,172 @@
+"""The learned detector's logic with a stand-in proposer that proposes exactly where the marker
+is (so these tests are deterministic and train nothing): refinement to sub-pixel corners, the
+photometric gate, two copies, tracking, dark / saturated / flat frames, frame sizes, a marker
+cut by the frame edge. The trained networks are tested in test_proposer.py and, end to end,
+in test_learned_model.py."""
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from helpers import default_template
+from markerdepth.detect import DetectorConfig, TemplateDetector
+from markerdepth.detect.learned import LearnedDetector, ProposerConfig, default_refine_config
+from markerdepth.detect.proposals import working_size
+from markerdepth.detect.refine import QuadRefiner
+from markerdepth.models.proposer import make_targets
+
+TPL = default_template()
+
+
+def _scene(quads, size=(640, 480), seed=0, gain=1.0, offset=0.0):
+    """A textured background with the template pasted at each quad (exact corners)."""
+    rng = np.random.default_rng(seed)
+    W, H = size
+    bg = cv2.GaussianBlur(rng.integers(0, 255, (H // 8, W // 8, 3), np.uint8), (3, 3), 0)
+    img = cv2.resize(bg, (W, H), interpolation=cv2.INTER_LINEAR).astype(np.float32)
+    h, w = TPL.shape[:2]
+    src = np.float32([[-0.5, -0.5], [w - 0.5, -0.5], [w - 0.5, h - 0.5], [-0.5, h - 0.5]])
+    for q in quads:
+        # pixel-centre convention: template px (u, v) -> frame px by Hm; drawn 4x supersampled
+        # (frame x -> big 4x + 1.5) and area-averaged down
+        Hm = _shift(1.5) @ np.diag([4.0, 4.0, 1.0]) @ cv2.getPerspectiveTransform(src, np.float32(q))
+        big = cv2.warpPerspective(TPL, Hm, (4 * W, 4 * H), flags=cv2.INTER_LINEAR)
+        mask = cv2.warpPerspective(np.ones((h, w), np.float32), Hm, (4 * W, 4 * H), flags=cv2.INTER_LINEAR)
+        big = cv2.resize(big.astype(np.float32), (W, H), interpolation=cv2.INTER_AREA)
+        m = cv2.resize(mask, (W, H), interpolation=cv2.INTER_AREA)[..., None]
+        img = img * (1 - m) + big * m
+    return np.clip(img * gain + offset, 0, 255).astype(np.uint8)
+
+
+def _shift(d):
+    return np.array([[1, 0, d], [0, 1, d], [0, 0, 1]], np.float64)
+
+
+def _quad(cx, cy, w, h, skew=0.0):
+    return np.array([[cx - w / 2, cy - h / 2 + skew], [cx + w / 2, cy - h / 2], [cx + w / 2, cy + h / 2],
+                     [cx - w / 2, cy + h / 2 - skew]], np.float64)
+
+
+class PerfectProposer:
+    """Proposes each of ``quads`` (frame px) at its place: the proposer's output computed from
+    the true corners (``make_targets``), optionally off by ``error`` px per corner."""
+
+    def __init__(self, quads, frame_size, error=0.0, seed=0):
+        W, H = frame_size
+        w, h, sx, sy = working_size(W, H)
+        rng = np.random.default_rng(seed)
+        self.quads = []
+        for q in quads:
+            c = np.asarray(q, np.float64) + rng.normal(0, error, (4, 2)) if error else np.asarray(q, np.float64)
+            c = np.stack([(c[:, 0] + 0.5) * sx - 0.5, (c[:, 1] + 0.5) * sy - 0.5], 1)
+            self.quads.append(c)
+        self.calls = 0
+
+    def __call__(self, x):
+        self.calls += 1
+        _, h, w, _ = x.shape
+        out = np.zeros((12, h // 8, w // 8), np.float32)
+        for q in self.quads:
+            heat, reg, _ = make_targets(torch.from_numpy(q[None].astype(np.float32)), torch.tensor([True]),
+                                        h // 8, w // 8)
+            heat, reg = heat[0].numpy(), reg[0].numpy()
+            take = heat > out[0]
+            out[0][take] = heat[take]
+            out[1:, take] = reg[:, take]
+        return out
+
+
+def _detector(proposer, **cfg):
+    kp = TemplateDetector(TPL, DetectorConfig())
+    tpl = cv2.resize(TPL, (kp.tw, kp.th), interpolation=cv2.INTER_AREA)
+    return LearnedDetector(proposer, lambda p: np.zeros((len(p), 8), np.float32), kp,
+                           QuadRefiner(tpl, default_refine_config()), ProposerConfig(**cfg))
+
+
+def _rms(a, b):
+    return float(np.sqrt(((np.asarray(a) - np.asarray(b)) ** 2).sum(1).mean()))
+
+
+def test_refines_a_coarse_proposal_to_subpixel():
+    q = _quad(300, 220, 160, 120, skew=8)
+    img = _scene([q])
+    det = _detector(PerfectProposer([q], (640, 480), error=2.0)).detect(img)
+    assert det.found, det.reason
+    assert det.extra["model"] == "learned/direct" and det.extra["copies"] == 1
+    assert _rms(det.corners, q) < 0.3
+    assert 0.0 < det.score <= 1.0 and det.ecc > 0.9
+
+
+def test_a_wrong_region_is_refused():
+    q = _quad(300, 220, 160, 120)
+    img = _scene([])  # no marker: the stand-in proposes empty background
+    det = _detector(PerfectProposer([q], (640, 480)), region_keypoints=False).detect(img)
+    assert not det.found and "direct" in det.reason
+
+
+def test_two_copies_best_returned_and_counted():
+    a, b = _quad(170, 200, 180, 135), _quad(480, 260, 110, 82)
+    img = _scene([a, b], seed=1)
+    det = _detector(PerfectProposer([a, b], (640, 480))).detect(img)
+    assert det.found and det.extra["copies"] == 2
+    best, other = (a, b) if _rms(det.corners, a) < _rms(det.corners, b) else (b, a)
+    assert _rms(det.corners, best) < 0.3
+    assert _rms(det.extra["others"][0], other) < 0.5
+
+
+def test_tracking_hint_skips_the_proposer():
+    q = _quad(320, 240, 200, 150, skew=5)
+    img = _scene([q], seed=2)
+    prop = PerfectProposer([q], (640, 480))
+    det = _detector(prop).detect(img, hint=q + 1.5)
+    assert det.found and det.extra["model"] == "learned/track" and prop.calls == 0
+    assert _rms(det.corners, q) < 0.3
+    # a hint where the marker is not: the proposer runs and finds it
+    det = _detector(prop).detect(img, hint=_quad(100, 100, 60, 45))
+    assert det.found and det.extra["model"] == "learned/direct" and prop.calls == 1
+
+
+@pytest.mark.parametrize("gain,offset,found", [(0.15, 0.0, True), (0.0, 0.0, False), (0.0, 255.0, False),
+                                               (4.0, 0.0, False)])
+def test_dark_black_white_and_saturated_frames(gain, offset, found):
+    """A dark but intact frame is found (the fit models gain); black, white and clipped
+    frames are not, with a reason."""
+    q = _quad(300, 220, 160, 120)
+    img = _scene([q], seed=3, gain=gain, offset=offset)
+    det = _detector(PerfectProposer([q], (640, 480)), region_keypoints=False).detect(img)
+    assert det.found == found, det.reason
+    if not found:
+        assert det.reason
+
+
+@pytest.mark.parametrize("size", [(1280, 960), (320, 240), (1600, 900)])
+def test_frame_sizes_far_from_the_training_size(size):
+    W, H = size
+    s = W / 640
+    q = _quad(300 * s, 0.45 * H, 150 * s, 112 * s, skew=4 * s)
+    img = _scene([q], size=size, seed=4)
+    det = _detector(PerfectProposer([q], size, error=1.0 * s)).detect(img)
+    assert det.found, det.reason
+    assert _rms(det.corners, q) < 0.3 * max(1.0, s)
+
+
+def test_marker_cut_by_the_frame_edge():
+    """Most of the marker inside: found with its corners outside the frame extrapolated; only a
+    sliver inside: not found."""
+    q = _quad(40, 240, 200, 150)  # a quarter of it outside the left edge
+    img = _scene([q], seed=5)
+    det = _detector(PerfectProposer([q], (640, 480)), region_keypoints=False).detect(img)
+    assert det.found, det.reason
+    assert _rms(det.corners, q) < 1.0
+    sliver = _quad(-80, 240, 200, 150)
+    det = _detector(PerfectProposer([sliver], (640, 480)), region_keypoints=False).detect(_scene([sliver], seed=5))
+    assert not det.found
+
+
+def test_bad_image_is_refused():
+    from markerdepth.errors import InputError
+
+    with pytest.raises(InputError, match="uint8"):
+        _detector(PerfectProposer([], (64, 64))).detect(np.zeros((64, 64, 3), np.float32))
+    with pytest.raises(InputError, match="shape"):
+        _detector(PerfectProposer([], (64, 64))).detect(np.zeros((64, 64, 2), np.uint8))
