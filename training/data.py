@@ -48,6 +48,20 @@ class DetectionSet:
 _STATE: dict = {}
 
 
+def make_detect(template_bgr: np.ndarray, det: DetectorConfig | str | Path):
+    """A function ``BGR uint8 image -> Detection``: the classical detector for a
+    ``DetectorConfig``, or the runtime's detector of a model file (a path), learned included."""
+    if isinstance(det, DetectorConfig):
+        import cv2
+
+        td = TemplateDetector(template_bgr, det)
+        return lambda img: td.detect(cv2.cvtColor(img, cv2.COLOR_BGR2GRAY) if img.ndim == 3 else img)
+    from markerdepth.runtime import Ranger
+
+    ranger = Ranger(det, threads=1)
+    return ranger.detect
+
+
 def _init_worker(template_bgr, width_m, height_m, config, seed, det_cfg):
     import cv2
     import torch
@@ -57,21 +71,21 @@ def _init_worker(template_bgr, width_m, height_m, config, seed, det_cfg):
     from markerdepth.data_gen.render import SceneRenderer
 
     _STATE["renderer"] = SceneRenderer(template_bgr, width_m, height_m, config, seed)
-    _STATE["detector"] = TemplateDetector(template_bgr, det_cfg)
+    _STATE["detect"] = make_detect(template_bgr, det_cfg)
 
 
 def _render_detect(index: int) -> tuple[dict, np.ndarray | None]:
-    import cv2
-
     img, label = _STATE["renderer"].render_index(index)
-    det = _STATE["detector"].detect(cv2.cvtColor(img, cv2.COLOR_BGR2GRAY))
+    det = _STATE["detect"](img)
     return label, (det.corners if det.found else None)
 
 
 def synthetic_detections(template_bgr: np.ndarray, width_m: float, height_m: float, config, n: int, seed: int,
-                         det_cfg: DetectorConfig, workers: int = 2, progress=None) -> DetectionSet:
-    """Render ``n`` scenes (``SceneRenderer.render_index(i)``), detect, collect found ones."""
-    args = (template_bgr, width_m, height_m, config, seed, det_cfg)
+                         det_cfg: DetectorConfig | str | Path, workers: int = 2, progress=None) -> DetectionSet:
+    """Render ``n`` scenes (``SceneRenderer.render_index(i)``), detect (``make_detect``), collect
+    the found ones."""
+    args = (template_bgr, width_m, height_m, config, seed, det_cfg if isinstance(det_cfg, DetectorConfig)
+            else str(det_cfg))
     results = []
     if workers <= 1:
         _init_worker(*args)
@@ -121,8 +135,9 @@ class CapturedSet:
     errors: list  # (path, reason) of frames that could not be used
 
 
-def captured_detections(label_files, detector: TemplateDetector, progress=None) -> CapturedSet:
-    """Detect the marker in every captured photo of the given ``labels.jsonl`` files.
+def captured_detections(label_files, detect, progress=None) -> CapturedSet:
+    """Detect the marker in every captured photo of the given ``labels.jsonl`` files;
+    ``detect``: ``BGR image -> Detection`` (``make_detect``).
 
     A photo that cannot be read or where the marker is not found is reported in ``errors``;
     the others are used.
@@ -133,11 +148,11 @@ def captured_detections(label_files, detector: TemplateDetector, progress=None) 
             if rec.absent:
                 continue
             try:
-                gray = read_image(rec.image)
+                img = read_image(rec.image, gray=False)
             except MarkerDepthError as e:
                 errors.append((str(rec.image), str(e)))
                 continue
-            det = detector.detect(gray)
+            det = detect(img)
             if progress:
                 progress(1)
             if not det.found:
@@ -145,7 +160,7 @@ def captured_detections(label_files, detector: TemplateDetector, progress=None) 
                 continue
             corners.append(det.corners)
             ranges.append(rec.range_m)
-            sizes.append((gray.shape[1], gray.shape[0]))
+            sizes.append((img.shape[1], img.shape[0]))
             paths.append(str(rec.image))
     return CapturedSet(np.asarray(corners, np.float64).reshape(-1, 4, 2), np.asarray(ranges, np.float64),
                        np.asarray(sizes, np.int64).reshape(-1, 2), paths, errors)

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import platform
+import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -16,10 +17,13 @@ import numpy as np
 from markerdepth.atomic import atomic_write_text
 from markerdepth.camera import check_hfov, hfov_from_focal, intrinsics_from_hfov
 from markerdepth.detect import DetectorConfig, TemplateDetector
+from markerdepth.detect.learned import ProposerConfig, default_refine_config
 from markerdepth.errors import InputError, TrainingError
 from markerdepth.labels import MarkerSpec
 
-from .data import DetectionSet, calibrate_focal, captured_detections, check_captured_files, synthetic_detections
+from .data import (DetectionSet, calibrate_focal, captured_detections, check_captured_files, make_detect,
+                   synthetic_detections)
+from .proposer import ProposerOptions
 from .trainer import FitConfig, calibrate_sigma, fit, keep_correction_if_better, predict, rel_errors, sigma_coverage
 
 
@@ -41,6 +45,8 @@ class TrainOptions:
     workers: int = 2
     epochs: int = 300
     captured_weight: float = 5.0
+    proposer: bool = True  # train the learned detector's proposer network (else: classical detector only)
+    proposer_options: ProposerOptions = field(default_factory=ProposerOptions)
 
 
 def _count_lines(path) -> int:
@@ -64,11 +70,6 @@ def run_training(opt: TrainOptions, progress_factory=_noop_progress) -> dict:
     into ``opt.out_dir``. Returns the report dict."""
     import torch
 
-    from markerdepth.baselines import FitError, fit_power, marker_area
-    from markerdepth.data_gen.render import SceneConfig
-    from markerdepth.export.onnx_export import build_metadata, export_onnx
-    from markerdepth.models.regressor import RangeRegressor
-
     t_start = time.perf_counter()
     torch.manual_seed(opt.seed)
     captured_files = check_captured_files(opt.captured)
@@ -80,14 +81,28 @@ def run_training(opt: TrainOptions, progress_factory=_noop_progress) -> dict:
         check_hfov(opt.hfov_deg)
     det_cfg = DetectorConfig()
     detector = TemplateDetector(opt.template_bgr, det_cfg, name="template")  # raises on a textureless template
-    W, H = opt.image_size
+    tmp_dir = tempfile.TemporaryDirectory(prefix="markerdepth-train-")  # removed even on a crash
+    try:
+        return _run(opt, progress_factory, det_cfg, detector, captured_files, Path(tmp_dir.name), t_start)
+    finally:
+        tmp_dir.cleanup()
 
+
+def _run(opt: TrainOptions, progress_factory, det_cfg, detector, captured_files, tmp: Path, t_start: float) -> dict:
+    import torch
+
+    from markerdepth.baselines import FitError, fit_power, marker_area
+    from markerdepth.data_gen.render import SceneConfig
+    from markerdepth.export.onnx_export import build_metadata, export_onnx
+    from markerdepth.models.regressor import RangeRegressor
+
+    W, H = opt.image_size
     # 1. camera: told, or calibrated from captured frames at known ranges
     captured = None
     if captured_files:
         n_cap = sum(_count_lines(f) for f in captured_files)
         bar = progress_factory("detect captured", n_cap)
-        captured = captured_detections(captured_files, detector, progress=bar.update)
+        captured = captured_detections(captured_files, make_detect(opt.template_bgr, det_cfg), progress=bar.update)
         bar.close()
         if captured.corners.shape[0] == 0:
             raise TrainingError(f"the marker was found in none of the captured photos ({len(captured.errors)} tried): "
@@ -105,9 +120,30 @@ def run_training(opt: TrainOptions, progress_factory=_noop_progress) -> dict:
                   "intrinsics": [f, f, (W - 1) / 2, (H - 1) / 2], "calibrated_hfov_deg": hfov,
                   "calibrated_from": len(captured.range_m)}
 
-    # 2. synthetic scenes through the real detector
     base = dict(image_size=(W, H), hfov_deg=(hfov, hfov), range_m=tuple(opt.range_m),
                 max_view_angle_deg=opt.max_view_angle_deg, background_dir=opt.background_dir)
+    if opt.proposer:  # the learned detector is trained for rolls up to max_roll_deg: so is the regressor
+        base["max_roll_deg"] = float(opt.proposer_options.max_roll_deg)
+
+    # 2. the learned detector's proposer; the regressor then learns from that detector's corners
+    detect_with = det_cfg
+    proposer = patch_net = proposer_report = None
+    pcfg = ProposerConfig()
+    if opt.proposer:
+        proposer, patch_net, proposer_report = train_proposer_stage(opt, SceneConfig(**base), hfov, progress_factory)
+        meta = build_metadata(_template_for_file(opt.template_bgr, detector), opt.marker.to_json(), camera,
+                              det_cfg.to_dict(), proposer_config=pcfg.to_dict(), training={"stage": "proposer"},
+                              refine_config=default_refine_config().to_dict())
+        detect_with = tmp / "proposer.onnx"
+        export_onnx(RangeRegressor(opt.marker.width_m, opt.marker.height_m), meta, detect_with, proposer=proposer,
+                    patch_net=patch_net)
+        if captured_files:
+            bar = progress_factory("detect captured (learned)", sum(_count_lines(f) for f in captured_files))
+            captured = captured_detections(captured_files, make_detect(opt.template_bgr, detect_with),
+                                           progress=bar.update)
+            bar.close()
+
+    # 3. synthetic scenes through the runtime's detector
     sets = {}
     for split, n, seed, extra in (("train", opt.n_train, opt.seed, {}),
                                   ("val", opt.n_val, opt.seed + 1_000_003, {}),
@@ -116,7 +152,7 @@ def run_training(opt: TrainOptions, progress_factory=_noop_progress) -> dict:
         cfg = SceneConfig(**{**base, **extra})
         bar = progress_factory(f"render+detect {split}", n)
         sets[split] = synthetic_detections(opt.template_bgr, opt.marker.width_m, opt.marker.height_m, cfg, n, seed,
-                                           det_cfg, workers=opt.workers, progress=bar.update)
+                                           detect_with, workers=opt.workers, progress=bar.update)
         bar.close()
     train, val, caps = sets["train"], sets["val"], sets["captures"]
     if train.n < 50 or val.n < 20:
@@ -129,7 +165,7 @@ def run_training(opt: TrainOptions, progress_factory=_noop_progress) -> dict:
         train = DetectionSet.concat([train, cap_set])
         weights = np.concatenate([weights, np.full(cap_set.n, opt.captured_weight)])
 
-    # 3. fit
+    # 4. fit
     model = RangeRegressor(opt.marker.width_m, opt.marker.height_m)
     bar = progress_factory("train", opt.epochs)
     hist = fit(model, train, val, FitConfig(epochs=opt.epochs, seed=opt.seed), sample_weight=weights,
@@ -140,7 +176,7 @@ def run_training(opt: TrainOptions, progress_factory=_noop_progress) -> dict:
     coverage = sigma_coverage(model, val)
     coverage["calibration_factor"] = sigma_factor
 
-    # 4. power-fit baseline, fitted the thesis' way on face-on captures (box area)
+    # 5. power-fit baseline, fitted the thesis' way on face-on captures (box area)
     power = None
     power_val = None
     if caps.n >= 3:
@@ -162,24 +198,80 @@ def run_training(opt: TrainOptions, progress_factory=_noop_progress) -> dict:
                  "captured_used": 0 if captured is None else int(captured.corners.shape[0]),
                  "captured_errors": [] if captured is None else [f"{p}: {e}" for p, e in captured.errors]},
         "validation": {"learned": final, "analytic_pose": decision["analytic"], "power_fit": power_val,
-                       "correction_kept": decision["correction_kept"], "sigma": coverage},
+                       "correction_kept": decision["correction_kept"], "sigma": coverage,
+                       "detector": "learned" if proposer is not None else "classical"},
+        "proposer": proposer_report,
         "power_fit": power,
         "fit": {"epochs": hist["epochs"], "best_val_nll": hist["best_val_nll"]},
         "seconds": round(seconds, 1),
         "seed": opt.seed,
         "host": {"python": platform.python_version(), "torch": torch.__version__, "workers": opt.workers},
     }
-    metadata = build_metadata(detector.template, opt.marker.to_json(), camera, det_cfg.to_dict(),
-                              power_fit=power if power and "failed" not in power else None,
-                              training={k: report[k] for k in ("data", "validation", "seconds", "seed")})
+    metadata = build_metadata(_template_for_file(opt.template_bgr, detector), opt.marker.to_json(), camera,
+                              det_cfg.to_dict(), power_fit=power if power and "failed" not in power else None,
+                              training={k: report[k] for k in ("data", "validation", "seconds", "seed")},
+                              proposer_config=pcfg.to_dict() if proposer is not None else None,
+                              refine_config=default_refine_config().to_dict())
     out = Path(opt.out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    verify = export_onnx(model, metadata, out / "marker.onnx")
+    verify = export_onnx(model, metadata, out / "marker.onnx", proposer=proposer, patch_net=patch_net)
     report["export"] = verify
     report["seconds"] = round(time.perf_counter() - t_start, 1)
     atomic_write_text(out / "report.json", json.dumps(report, indent=2, allow_nan=False))
     atomic_write_text(out / "report.md", render_report_md(report))
     return report
+
+
+def _template_for_file(template_bgr: np.ndarray, detector: TemplateDetector) -> np.ndarray:
+    """The colour template at the detector's template size (what the model file stores)."""
+    import cv2
+
+    bgr = template_bgr if template_bgr.ndim == 3 else cv2.cvtColor(template_bgr, cv2.COLOR_GRAY2BGR)
+    if bgr.shape[2] == 4:
+        bgr = cv2.cvtColor(bgr, cv2.COLOR_BGRA2BGR)
+    return cv2.resize(bgr, (detector.tw, detector.th), interpolation=cv2.INTER_AREA)
+
+
+def train_proposer_stage(opt: TrainOptions, base, hfov: float, progress_factory):
+    """Render the proposer's scenes at the working size, train it, validate it on scenes of
+    the camera's own field of view; train the patch network on the same scenes. Returns
+    ``(proposer, patch network, report dict)``."""
+    from dataclasses import replace
+
+    from markerdepth.detect.proposals import working_size
+
+    from .proposer import evaluate_proposer, proposer_scene_config, render_scenes, train_patch_net, train_proposer
+
+    popt = opt.proposer_options
+    w, h, _, _ = working_size(*base.image_size)
+    t0 = time.perf_counter()
+    cfg = proposer_scene_config(base, (w, h), hfov, popt)
+    bar = progress_factory("render proposer scenes", popt.n_train + popt.n_val)
+    train = render_scenes(opt.template_bgr, opt.marker.width_m, opt.marker.height_m, cfg, popt.n_train,
+                          opt.seed + 3_000_017, workers=opt.workers, progress=bar.update)
+    vcfg = replace(cfg, hfov_deg=(hfov, hfov), max_roll_deg=min(20.0, popt.max_roll_deg), absent_fraction=0.25,
+                   allow_cut=False)
+    val = render_scenes(opt.template_bgr, opt.marker.width_m, opt.marker.height_m, vcfg, popt.n_val,
+                        opt.seed + 4_000_037, workers=opt.workers, progress=bar.update)
+    bar.close()
+    t_render = time.perf_counter() - t0
+    steps = max(1, popt.n_train // popt.batch) * popt.epochs
+    bar = progress_factory("train proposer", steps)
+    model, hist = train_proposer(train, popt, progress=bar.update)
+    bar.close()
+    bar = progress_factory("train patch network", popt.patch_steps)
+    patch_net, phist = train_patch_net(train, popt, steps=popt.patch_steps, progress=bar.update)
+    bar.close()
+    ev = evaluate_proposer(model, val, 8, 32.0)
+    absent, present = ev.pop("absent_scores"), ev.pop("present_scores")
+    report = {"working_size": [w, h], "scenes": popt.n_train, "epochs": popt.epochs, "steps": steps,
+              "seconds_render": round(t_render, 1), "seconds_train": round(hist["seconds"], 1),
+              "final_loss": hist["loss"][-1], "validation": ev,
+              "patch_net": {"steps": phist["steps"], "seconds": round(phist["seconds"], 1),
+                            "loss_first": phist["loss_first"], "loss_last": phist["loss_last"]},
+              "absent_score_p99": float(np.percentile(absent, 99)) if absent else None,
+              "present_score_p05": float(np.percentile(present, 5)) if present else None}
+    return model, patch_net, report
 
 
 def _pct(v) -> str:

@@ -170,7 +170,7 @@ def detect_frames(ranger, records: list[LabelRecord], progress=None, base=None) 
         name = relpath(rec.image, base) if base is not None else str(rec.image)
         row = FrameRow(name, rec.absent, rec.range_m, None if va is None else float(va))
         try:
-            gray = read_image(rec.image, gray=True)
+            gray = read_image(rec.image, gray=not ranger.wants_colour)
             row.size = (gray.shape[1], gray.shape[0])
             t0 = time.perf_counter()
             det = ranger.detect(gray)
@@ -225,7 +225,7 @@ def capture_corners(ranger, path) -> tuple[np.ndarray, np.ndarray, str]:
         return np.stack(corners), np.array([r.range_m for r in recs]), "labelled corners_px"
     found, dists = [], []
     for r in recs:
-        det = ranger.detect(read_image(r.image, gray=True))
+        det = ranger.detect(read_image(r.image, gray=not ranger.wants_colour))
         if det.found:
             found.append(np.asarray(det.corners, dtype=np.float64))
             dists.append(r.range_m)

@@ -24,6 +24,9 @@ def register(sub) -> None:
     p.add_argument("--out", help="results file (JSON lines; default: standard output)")
     p.add_argument("--annotate", metavar="DIR", help="also write annotated copies of the images here")
     p.add_argument("--threads", type=int, default=1, help="CPU threads (default 1)")
+    p.add_argument("--detector", choices=("auto", "learned", "classical"), default="auto",
+                   help="auto: the model's learned detector when it has one (fast), else keypoints; "
+                        "classical: keypoints over the whole frame (default auto)")
     p.set_defaults(func=run)
 
 
@@ -62,13 +65,13 @@ def range_with_all(rangers, path) -> list[dict]:
     from ..runtime import empty_result
 
     try:
-        gray = read_image(path, gray=True)
+        img = read_image(path, gray=not any(r.wants_colour for r in rangers))
     except MarkerDepthError as e:
         return [empty_result(str(path), error=str(e)) for _ in rangers]
     out = []
     for r in rangers:
         try:
-            out.append(r.range(gray, name=str(path)))
+            out.append(r.range(img, name=str(path)))
         except MarkerDepthError as e:
             out.append(empty_result(str(path), error=str(e)))
     return out
@@ -79,7 +82,7 @@ def run(args) -> int:
     from ..runtime import Ranger
     from ._progress import Progress
 
-    rangers = [Ranger(m, hfov_deg=args.hfov, threads=args.threads) for m in args.model]
+    rangers = [Ranger(m, hfov_deg=args.hfov, threads=args.threads, detector=args.detector) for m in args.model]
     paths = expand_image_inputs(args.inputs)
     ann = Path(args.annotate) if args.annotate else None
     if ann:

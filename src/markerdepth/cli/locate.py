@@ -28,6 +28,9 @@ def register(sub) -> None:
                    help="1-sigma of the angle between two markers' directions, radians (default 0.003)")
     p.add_argument("--out", help="also write the JSON to this file")
     p.add_argument("--threads", type=int, default=1, help="CPU threads (default 1)")
+    p.add_argument("--detector", choices=("auto", "learned", "classical"), default="auto",
+                   help="auto: the model's learned detector when it has one (fast), else keypoints; "
+                        "classical: keypoints over the whole frame (default auto)")
     p.set_defaults(func=run)
 
 
@@ -56,7 +59,7 @@ def run(args) -> int:
     angle_sigma = check_positive(args.angle_sigma, "--angle-sigma")
     rangers = {}
     for mp in model_paths(room, args.model):
-        r = Ranger(mp, hfov_deg=args.hfov, threads=args.threads)
+        r = Ranger(mp, hfov_deg=args.hfov, threads=args.threads, detector=args.detector)
         name = r.marker.name
         if room.get(name) is None:
             raise InputError(f"{mp}: its marker {name!r} is not in {args.map} "
@@ -64,10 +67,10 @@ def run(args) -> int:
         if name in rangers:
             raise InputError(f"{mp}: a second model for marker {name!r}")
         rangers[name] = r
-    gray = read_image(args.image, gray=True)
+    img = read_image(args.image, gray=not any(r.wants_colour for r in rangers.values()))
     seen, obs = {}, []
     for name, r in rangers.items():
-        res = r.range(gray, name=str(args.image))
+        res = r.range(img, name=str(args.image))
         seen[name] = {k: res.get(k) for k in ("found", "range_m", "range_sigma_m", "score", "corners_px")}
         o = observation_from_result(name, res)
         if o is not None:

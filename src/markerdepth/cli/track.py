@@ -46,6 +46,9 @@ def register(sub) -> None:
                         "position: fewer frames lost to the gate, but a smoother-biased path; 0 = per-frame rotations (default)")
     p.add_argument("--max-frames", type=int, help="stop after this many frames")
     p.add_argument("--threads", type=int, default=1, help="CPU threads (default 1)")
+    p.add_argument("--detector", choices=("auto", "learned", "classical"), default="auto",
+                   help="auto: the model's learned detector when it has one (fast), else keypoints; "
+                        "classical: keypoints over the whole frame (default auto)")
     p.add_argument("--no-plot", action="store_true", help="skip trajectory.png")
     p.set_defaults(func=run)
 
@@ -137,7 +140,7 @@ def run(args) -> int:
     if out.exists() and not out.is_dir():
         raise InputError(f"--out: {out} exists and is not a folder")
     src = open_frames(args.input, max_frames=args.max_frames)
-    ranger = Ranger(args.model, hfov_deg=args.hfov, threads=args.threads)
+    ranger = Ranger(args.model, hfov_deg=args.hfov, threads=args.threads, detector=args.detector)
     out.mkdir(parents=True, exist_ok=True)
     frames, pos, corners, ranges, n_err = [], [], [], [], 0
     cxcy = None

@@ -7,9 +7,11 @@ from pathlib import Path
 
 from ..errors import InputError
 
-HELP = """Render synthetic scenes of the marker, run the real detector on them, train the range
-regressor (physics-started MLP with uncertainty), validate on held-out scenes beside the
-thesis' power fit, and export one self-contained ONNX file with a training report.
+HELP = """Train the learned detector (a proposer network on 320x240 scenes and a patch network
+that sharpens its corners), render synthetic scenes of the marker, run that detector on them,
+train the range regressor (physics-started MLP with uncertainty), validate on held-out scenes
+beside the thesis' power fit, and export one self-contained ONNX file (range model and
+detector networks) with a training report. About 6-8 minutes on 2 cores.
 
 The camera must be known one way or the other:
   --hfov DEG                 horizontal angle of view of the whole image, or
@@ -41,6 +43,13 @@ def register(sub) -> None:
     p.add_argument("--backgrounds", help="folder of background photos to use besides procedural ones")
     p.add_argument("--epochs", type=int, default=300, help="training epochs (early stopping; default 300)")
     p.add_argument("--workers", type=int, default=2, help="render/detect worker processes (default 2)")
+    p.add_argument("--no-proposer", action="store_true",
+                   help="skip the learned detector (proposer and patch networks); the model then uses keypoints")
+    p.add_argument("--proposer-scenes", type=int, default=6000,
+                   help="320x240 scenes the proposer network is trained on (default 6000)")
+    p.add_argument("--proposer-epochs", type=int, default=8, help="proposer training epochs (default 8)")
+    p.add_argument("--max-roll", type=float, default=45.0,
+                   help="largest camera roll the proposer is trained for, degrees (default 45)")
     p.set_defaults(func=run)
 
 
@@ -62,17 +71,26 @@ def run(args) -> int:
     size = parse_image_size(args.image_size)
     if args.n_train < 100 or args.n_val < 40:
         raise InputError("--n-train must be at least 100 and --n-val at least 40")
+    if args.proposer_scenes < 200 or args.proposer_epochs < 1:
+        raise InputError("--proposer-scenes must be at least 200 and --proposer-epochs at least 1")
+    if not 0 <= args.max_roll <= 180:
+        raise InputError(f"--max-roll {args.max_roll}: must be between 0 and 180 degrees")
     lo, hi = args.range_m
     if not (0 < lo < hi):
         raise InputError(f"--range-m: need 0 < MIN < MAX, got {lo} {hi}")
     try:
         from markerdepth.training.pipeline import TrainOptions, run_training
+        from markerdepth.training.proposer import ProposerOptions
     except ImportError as e:
         raise InputError(f"training needs the 'train' extra (pip install 'markerdepth[train]'): {e}") from None
     opt = TrainOptions(template_bgr=template, marker=marker, out_dir=Path(args.out), hfov_deg=args.hfov,
                        image_size=size, captured=args.captured, seed=args.seed, n_train=args.n_train,
                        n_val=args.n_val, range_m=(lo, hi), max_view_angle_deg=args.max_view_angle,
-                       background_dir=args.backgrounds, workers=max(1, args.workers), epochs=args.epochs)
+                       background_dir=args.backgrounds, workers=max(1, args.workers), epochs=args.epochs,
+                       proposer=not args.no_proposer,
+                       proposer_options=ProposerOptions(n_train=args.proposer_scenes, epochs=args.proposer_epochs,
+                                                        max_roll_deg=args.max_roll,
+                                                        seed=args.seed))
     run_training(opt, progress_factory=tqdm_progress)
     print(Path(args.out) / "report.md")
     print((Path(args.out) / "report.md").read_text(encoding="utf-8"))

@@ -1,0 +1,87 @@
+"""A model with the learned detector, trained by the real pipeline (briefly): the file, the
+runtime's choice of detector, and detection on rendered scenes with exact labels."""
+import json
+import math
+
+import numpy as np
+import pytest
+
+from helpers import default_template
+from markerdepth.errors import InputError
+from markerdepth.runtime import Ranger
+
+
+def _scenes(n, seed, absent=False):
+    from markerdepth.data_gen.render import SceneConfig, SceneRenderer
+
+    cfg = SceneConfig(hfov_deg=(62.0, 62.0), range_m=(0.7, 1.6), max_view_angle_deg=25.0, max_roll_deg=10.0,
+                      distractors=(1, 3), occlusion_prob=0.0, motion_blur_prob=0.0,
+                      absent_fraction=1.0 if absent else 0.0)
+    ren = SceneRenderer(default_template(), 0.40, 0.30, cfg, seed=seed)
+    return [ren.render_index(i) for i in range(n)]
+
+
+def test_the_file_carries_the_learned_detector(tiny_learned_model):
+    import json
+
+    r = Ranger(tiny_learned_model, hfov_deg=62)
+    assert r.detector_kind == "learned"
+    assert r.metadata["schema_version"] == 2 and r.metadata["detector"]["kind"] == "learned"
+    assert {"image", "patch"} <= set(r.metadata["io"]["inputs"])
+    report = json.loads((tiny_learned_model.parent / "report.json").read_text())
+    assert report["export"]["checked_proposer"] is True
+    assert report["validation"]["detector"] == "learned"
+    assert report["proposer"]["validation"]["recall_top3"] > 0.5
+
+
+def test_learned_detector_finds_near_markers_to_subpixel(tiny_learned_model):
+    r = Ranger(tiny_learned_model, hfov_deg=62)
+    errs, range_errs, found = [], [], 0
+    scenes = _scenes(10, seed=11)
+    for img, label in scenes:
+        res = r.range(img)
+        if not res["found"]:
+            continue
+        found += 1
+        t = np.asarray(label["corners_px"])
+        errs.append(math.sqrt(((np.asarray(res["corners_px"]) - t) ** 2).sum(1).mean()))
+        range_errs.append(abs(res["range_m"] - label["range_m"]) / label["range_m"])
+    assert found >= 8, f"found {found}/10"
+    assert np.median(errs) < 1.0
+    assert np.median(range_errs) < 0.03
+
+
+def test_learned_detector_no_false_alarms(tiny_learned_model):
+    r = Ranger(tiny_learned_model, hfov_deg=62)
+    hits = [r.range(img)["found"] for img, _ in _scenes(8, seed=12, absent=True)]
+    assert not any(hits)
+
+
+def test_detector_choice(tiny_learned_model, tiny_model):
+    img, label = _scenes(1, seed=13)[0]
+    classical = Ranger(tiny_learned_model, hfov_deg=62, detector="classical")
+    assert classical.detector_kind == "classical" and classical.learned is None
+    assert classical.range(img)["found"]
+    with pytest.raises(InputError, match="no learned detector"):
+        Ranger(tiny_model, detector="learned")
+    with pytest.raises(InputError, match="not 'auto'"):
+        Ranger(tiny_model, detector="yolo")
+
+
+def test_cli_infer_with_the_learned_detector(tiny_learned_model, tiny_model, tmp_path, capsys):
+    import cv2
+
+    from markerdepth.cli import main
+
+    folder = tmp_path / "imgs"
+    folder.mkdir()
+    for i, (img, _) in enumerate(_scenes(3, seed=11)):
+        cv2.imwrite(str(folder / f"s{i}.jpg"), img)
+    p = folder / "s0.jpg"
+    out = tmp_path / "r.jsonl"
+    assert main(["infer", "--model", str(tiny_learned_model), "--hfov", "62", "--detector", "learned",
+                 "--out", str(out), str(folder)]) == 0
+    rows = [json.loads(x) for x in out.read_text().splitlines()]
+    assert len(rows) == 3 and sum(r["found"] for r in rows) >= 2
+    assert main(["infer", "--model", str(tiny_model), "--detector", "learned", str(p)]) == 2
+    assert "no learned detector" in capsys.readouterr().err

@@ -1,0 +1,281 @@
+"""Train the per-marker proposer network (``markerdepth.models.proposer``) on synthetic scenes.
+
+Scenes are rendered at the working size (about 320 x 240, the frame's aspect) by the scene
+renderer in a spawn pool, kept in memory as uint8, and the network is trained on random crops
+(a fully convolutional net: crops are cheaper and the same net runs on the whole frame).
+Validation decodes the full working frames with the runtime's own decoder.
+"""
+from __future__ import annotations
+
+import math
+import multiprocessing as mp
+import time
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from markerdepth.detect.proposals import decode_proposals
+
+_STATE: dict = {}
+
+
+@dataclass
+class ProposerOptions:
+    n_train: int = 6000
+    n_val: int = 400
+    epochs: int = 8
+    batch: int = 32
+    patch_steps: int = 1000  # training steps of the patch network (batches of 128 patches)
+    crop: tuple[int, int] = (160, 128)  # (w, h) training crops, multiples of 8
+    lr: float = 3e-3
+    absent_fraction: float = 0.12
+    max_roll_deg: float = 45.0
+    hfov_spread: float = 0.25  # scenes use hfov * (1 -+ spread): the net must not learn one lens
+    seed: int = 0
+
+
+@dataclass
+class SceneStack:
+    images: np.ndarray   # (N, h, w, 3) uint8 BGR
+    corners: np.ndarray  # (N, 4, 2) float32 working px (nan where absent)
+    present: np.ndarray  # (N,) bool
+    min_side: np.ndarray  # (N,) float32 working px (nan where absent)
+
+
+def _init(template_bgr, width_m, height_m, config, seed):
+    import cv2
+    import torch
+
+    torch.set_num_threads(1)
+    cv2.setNumThreads(1)
+    from markerdepth.data_gen.render import SceneRenderer
+
+    _STATE["renderer"] = SceneRenderer(template_bgr, width_m, height_m, config, seed)
+
+
+def _render(index: int):
+    img, label = _STATE["renderer"].render_index(index)
+    c = None if label.get("absent") else np.asarray(label["corners_px"], np.float32)
+    return img, c
+
+
+def render_scenes(template_bgr, width_m: float, height_m: float, config, n: int, seed: int, workers: int = 2,
+                  progress=None) -> SceneStack:
+    """Render ``n`` scenes of ``config`` (whose ``image_size`` is the working size) into memory."""
+    W, H = config.image_size
+    images = np.zeros((n, H, W, 3), np.uint8)
+    corners = np.full((n, 4, 2), np.nan, np.float32)
+    args = (template_bgr, width_m, height_m, config, seed)
+    if workers <= 1:
+        _init(*args)
+        it = map(_render, range(n))
+        pool = None
+    else:
+        pool = mp.get_context("spawn").Pool(workers, initializer=_init, initargs=args)
+        it = pool.imap(_render, range(n), chunksize=16)
+    try:
+        for i, (img, c) in enumerate(it):
+            images[i] = img
+            if c is not None:
+                corners[i] = c
+            if progress:
+                progress(1)
+    finally:
+        if pool is not None:
+            pool.close()
+            pool.join()
+    present = np.isfinite(corners[:, 0, 0])
+    sides = np.linalg.norm(np.roll(corners, -1, axis=1) - corners, axis=2).min(axis=1)
+    return SceneStack(images, corners, present, sides)
+
+
+def proposer_scene_config(base, work_size: tuple[int, int], hfov_deg: float, opt: ProposerOptions):
+    """The training scenes: the pipeline's scene config at the working size, a spread of
+    fields of view around the camera's, roll up to ``opt.max_roll_deg``, some absent scenes."""
+    lo, hi = hfov_deg * (1 - opt.hfov_spread), min(150.0, hfov_deg * (1 + opt.hfov_spread))
+    scale = work_size[0] / base.image_size[0]
+    return replace(base, image_size=tuple(work_size), hfov_deg=(lo, hi), max_roll_deg=opt.max_roll_deg,
+                   absent_fraction=opt.absent_fraction, min_side_px=max(4.0, base.min_side_px * scale),
+                   max_motion_px=base.max_motion_px * scale, edge_margin_px=0.0, allow_cut=True,
+                   min_visible_frac=0.7)
+
+
+def _crop_batch(stack: SceneStack, idx: np.ndarray, crop: tuple[int, int], rng: np.random.Generator):
+    cw, ch = crop
+    N, H, W, _ = stack.images.shape
+    imgs = np.empty((len(idx), ch, cw, 3), np.uint8)
+    corners = np.zeros((len(idx), 4, 2), np.float32)
+    for k, i in enumerate(idx):
+        if stack.present[i] and rng.random() < 0.85:  # a crop holding the marker's centre
+            c = stack.corners[i].mean(0)
+            x0 = int(np.clip(rng.uniform(c[0] - cw + 8, c[0] - 8), 0, W - cw))
+            y0 = int(np.clip(rng.uniform(c[1] - ch + 8, c[1] - 8), 0, H - ch))
+        else:
+            x0, y0 = int(rng.integers(0, W - cw + 1)), int(rng.integers(0, H - ch + 1))
+        imgs[k] = stack.images[i, y0:y0 + ch, x0:x0 + cw]
+        corners[k] = np.nan_to_num(stack.corners[i]) - np.float32([x0, y0])
+    # present in the crop = its centre inside the crop
+    centre = corners.mean(1)
+    inside = (centre[:, 0] >= 0) & (centre[:, 0] < cw) & (centre[:, 1] >= 0) & (centre[:, 1] < ch)
+    return imgs, corners, stack.present[idx] & inside
+
+
+def _photometric(imgs: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Cheap extra brightness / contrast jitter per crop (the renderer already damages scenes)."""
+    g = rng.uniform(0.75, 1.25, (len(imgs), 1, 1, 1)).astype(np.float32)
+    b = rng.uniform(-20, 20, (len(imgs), 1, 1, 1)).astype(np.float32)
+    return np.clip(imgs.astype(np.float32) * g + b, 0, 255)
+
+
+def evaluate_proposer(model, stack: SceneStack, stride: int, size_norm: float, batch: int = 32) -> dict:
+    """Top-1 proposals on full working frames: recall (centre within 25 % of the marker's size),
+    median / p90 corner RMS error (working px) of the recalled ones, and the best peak's score on
+    absent scenes (what the false-alarm threshold is set against)."""
+    import torch
+
+    model.eval()
+    scores_absent, errs, hits, n_present, top_present = [], [], 0, 0, []
+    with torch.no_grad():
+        for s in range(0, len(stack.images), batch):
+            out = model(torch.from_numpy(stack.images[s:s + batch].astype(np.float32))).numpy()
+            for k in range(out.shape[0]):
+                i = s + k
+                o = out[k].copy()
+                o[0] = 1.0 / (1.0 + np.exp(-o[0]))
+                props = decode_proposals(o, stride, size_norm, min_score=0.0, max_candidates=3)
+                if not stack.present[i]:
+                    scores_absent.append(props[0][0] if props else 0.0)
+                    continue
+                n_present += 1
+                truth = stack.corners[i].astype(np.float64)
+                size = math.sqrt(max(1e-9, abs(_shoelace(truth))))
+                best = None
+                for sc, c in props:
+                    if np.linalg.norm(c.mean(0) - truth.mean(0)) < 0.25 * size:
+                        best = (sc, c)
+                        break
+                if best is not None:
+                    hits += 1
+                    top_present.append(best[0])
+                    errs.append(float(np.sqrt(((best[1] - truth) ** 2).sum(1).mean())))
+    errs_a = np.asarray(errs) if errs else np.full(1, np.nan)
+    return {"recall_top3": hits / max(1, n_present), "n_present": n_present, "n_absent": len(scores_absent),
+            "corner_rms_median_px": float(np.median(errs_a)), "corner_rms_p90_px": float(np.percentile(errs_a, 90)),
+            "absent_max_score": float(max(scores_absent)) if scores_absent else 0.0,
+            "absent_scores": [float(v) for v in scores_absent], "present_scores": [float(v) for v in top_present]}
+
+
+def _shoelace(c: np.ndarray) -> float:
+    x, y = c[:, 0], c[:, 1]
+    return 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)))
+
+
+def train_proposer(train: SceneStack, opt: ProposerOptions, progress=None):
+    """Fit a :class:`MarkerProposer` on ``train``; returns ``(model, history)``.
+
+    Adam with a one-cycle learning rate, ``opt.epochs`` passes of random crops."""
+    import torch
+
+    from markerdepth.models.proposer import MarkerProposer, make_targets, proposer_loss
+
+    torch.manual_seed(opt.seed)
+    rng = np.random.default_rng([opt.seed, 77])
+    model = MarkerProposer()
+    steps_per_epoch = max(1, len(train.images) // opt.batch)
+    total = steps_per_epoch * opt.epochs
+    optim = torch.optim.AdamW(model.parameters(), lr=opt.lr, weight_decay=1e-4)
+    sched = torch.optim.lr_scheduler.OneCycleLR(optim, max_lr=opt.lr, total_steps=total, pct_start=0.15)
+    cw, ch = opt.crop
+    hist = {"loss": [], "focal": [], "reg": []}
+    t0 = time.perf_counter()
+    model.train()
+    for epoch in range(opt.epochs):
+        perm = rng.permutation(len(train.images))
+        run = {"loss": 0.0, "focal": 0.0, "reg": 0.0}
+        for s in range(steps_per_epoch):
+            idx = perm[s * opt.batch:(s + 1) * opt.batch]
+            imgs, corners, present = _crop_batch(train, idx, opt.crop, rng)
+            x = torch.from_numpy(_photometric(imgs, rng))
+            heat, off, wgt = make_targets(torch.from_numpy(corners), torch.from_numpy(present), ch // 8, cw // 8)
+            out = model(x)
+            loss, parts = proposer_loss(out, heat, off, wgt)
+            optim.zero_grad(set_to_none=True)
+            loss.backward()
+            optim.step()
+            sched.step()
+            run["loss"] += float(loss.detach())
+            run["focal"] += parts["focal"]
+            run["reg"] += parts["reg"]
+            if progress:
+                progress(1)
+        for k in run:
+            hist[k].append(run[k] / steps_per_epoch)
+    hist["seconds"] = time.perf_counter() - t0
+    hist["steps"] = total
+    model.eval()
+    return model, hist
+
+
+# ------------------------------------------------------------------ stage 2: patch network
+def _perturb(corners: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """A coarse estimate of ``corners`` (4, 2): shift, scale and per-corner errors of a random
+    magnitude (1-22 % of the marker's size), like the proposer's and smaller."""
+    c = corners.astype(np.float64)
+    x, y = c[:, 0], c[:, 1]
+    size = math.sqrt(max(1.0, abs(0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1))))))
+    mag = rng.uniform(0.01, 0.22) * size
+    centre = c.mean(0)
+    scale = math.exp(rng.normal(0.0, 0.5 * mag / size))
+    return centre + (c - centre) * scale + rng.normal(0.0, 0.6 * mag, 2) + rng.normal(0.0, 0.5 * mag, (4, 2))
+
+
+def patch_batch(stack: SceneStack, idx: np.ndarray, rng: np.random.Generator):
+    """``(patches (N, 64, 64, 3) float32, target (N, 8) float32)`` from perturbed true corners."""
+    from markerdepth.detect.proposals import extract_patches, patch_square
+
+    starts = np.stack([_perturb(stack.corners[i], rng) for i in idx])
+    patches = np.empty((len(idx), 64, 64, 3), np.float32)
+    target = np.empty((len(idx), 8), np.float32)
+    sq = patch_square()
+    for k, i in enumerate(idx):
+        p, Hs = extract_patches(stack.images[i], starts[k][None])
+        patches[k] = p[0]
+        Hinv = np.linalg.inv(Hs[0])
+        t = np.concatenate([stack.corners[i].astype(np.float64), np.ones((4, 1))], 1) @ Hinv.T
+        target[k] = (t[:, :2] / t[:, 2:3] - sq).reshape(8)
+    return patches, target
+
+
+def train_patch_net(train: SceneStack, opt: ProposerOptions, steps: int = 2000, batch: int = 128, progress=None):
+    """Fit a :class:`PatchRefiner` on perturbed corners of ``train``'s scenes; ``(model, history)``."""
+    import torch
+    import torch.nn.functional as F
+
+    from markerdepth.models.proposer import PatchRefiner
+
+    torch.manual_seed(opt.seed + 1)
+    rng = np.random.default_rng([opt.seed, 78])
+    present = np.nonzero(train.present)[0]
+    if len(present) < 10:
+        raise ValueError(f"train_patch_net: {len(present)} scenes with the marker; need at least 10")
+    model = PatchRefiner()
+    optim = torch.optim.AdamW(model.parameters(), lr=2e-3, weight_decay=1e-4)
+    sched = torch.optim.lr_scheduler.OneCycleLR(optim, max_lr=2e-3, total_steps=steps, pct_start=0.1)
+    t0 = time.perf_counter()
+    losses = []
+    model.train()
+    for _ in range(steps):
+        idx = rng.choice(present, size=batch)
+        p, t = patch_batch(train, idx, rng)
+        out = model(torch.from_numpy(_photometric(p, rng)))
+        loss = F.smooth_l1_loss(out, torch.from_numpy(t), beta=0.5)
+        optim.zero_grad(set_to_none=True)
+        loss.backward()
+        optim.step()
+        sched.step()
+        losses.append(float(loss.detach()))
+        if progress:
+            progress(1)
+    model.eval()
+    return model, {"seconds": time.perf_counter() - t0, "steps": steps, "loss_first": float(np.mean(losses[:50])),
+                   "loss_last": float(np.mean(losses[-50:]))}
