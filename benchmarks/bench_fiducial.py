@@ -330,10 +330,26 @@ def _outer(lab: dict) -> np.ndarray:
     return np.asarray(lab["corners_px"], np.float64)
 
 
-def _common_entries(ranger, template_gray: np.ndarray) -> dict:
-    """Our runtime (when it accepted the template) and the classical reference."""
+def _trained_rangers(path: str | None) -> dict:
+    """A trained model's learned detector and, from the same file, its keypoint detector."""
+    from markerdepth.runtime import Ranger
+
+    if not path:
+        return {}
+    learned = Ranger(path, hfov_deg=HFOV_DEG, threads=1)
+    if learned.detector_kind != "learned":
+        raise SystemExit(f"{path}: no learned detector in this model")
+    return {"markerdepth learned": learned,
+            "markerdepth keypoints": Ranger(path, hfov_deg=HFOV_DEG, threads=1, detector="classical")}
+
+
+def _common_entries(ranger, template_gray: np.ndarray, trained: dict | None = None) -> dict:
+    """Our runtime (a trained model's two detectors, or the physics model's keypoint
+    detector when it accepted the template) and the classical reference."""
     out = {}
-    if ranger is not None:
+    for name, r in (trained or {}).items():
+        out[name] = Entry(r.range, lambda o: np.asarray(o["corners_px"], np.float64) if o["found"] else None, _outer)
+    if ranger is not None and not trained:
         out["markerdepth runtime"] = Entry(ranger.range, lambda r: np.asarray(r["corners_px"], np.float64)
                                            if r["found"] else None, _outer)
     out["classical reference"] = Entry(ClassicalReference(template_gray).detect,
@@ -367,6 +383,9 @@ def main(argv=None) -> int:
                     help="AprilTag quad_decimate values; the first is the peer of the ratios (default 2 1)")
     ap.add_argument("--repeats", type=int, default=1, help="timed runs per frame, their median counts (default 1)")
     ap.add_argument("--seed", type=int, default=0, help="offset added to every scene seed (default 0)")
+    ap.add_argument("--tag-model", help="a model trained on the tag (markerdepth train): its learned and "
+                                        "keypoint detectors are measured instead of the physics model's")
+    ap.add_argument("--photo-model", help="the same for the photo run (a model of the default marker)")
     ap.add_argument("--json", help="also write the numbers as JSON here")
     args = ap.parse_args(argv)
     if min(args.tag_frames, args.repeats) < 1 or min(args.tag_absent, args.photo_frames, args.photo_absent) < 0:
@@ -403,7 +422,7 @@ def main(argv=None) -> int:
     frames, labels = render_set(tag_bgr, size, size, tag_cfg, args.tag_frames, SEED_TAG + args.seed, "render tag scenes")
     absent, _ = render_set(tag_bgr, size, size, heldout_config(absent_fraction=1.0), args.tag_absent,
                            SEED_TAG_ABSENT + args.seed, "render absent scenes")
-    entries = _common_entries(ranger, tag)
+    entries = _common_entries(ranger, tag, _trained_rangers(args.tag_model))
     for p in peers:
         entries[f"AprilTag 3 (decimate {p.decimate:g})"] = Entry(
             p.run, p.corners, lambda lab: black_square(_outer(lab)), lambda o: len(o) > 0)
@@ -427,8 +446,8 @@ def main(argv=None) -> int:
         pabsent, _ = render_set(tpl, w_m, h_m, heldout_config(absent_fraction=1.0), args.photo_absent,
                                 SEED_PHOTO_ABSENT + args.seed, "render absent scenes")
         gray = pr.detector.template if pr is not None else cv2.cvtColor(tpl, cv2.COLOR_BGR2GRAY)
-        photo_scores = run_set(_common_entries(pr, gray), pframes, plabels, pabsent, args.repeats,
-                               "classical reference", "time photo run")
+        photo_scores = run_set(_common_entries(pr, gray, _trained_rangers(args.photo_model)), pframes, plabels,
+                               pabsent, args.repeats, "classical reference", "time photo run")
         out["photo"] = {"marker": "default_marker.png", "size_m": [w_m, h_m], "range_m": [0.6, 6.0],
                         "frames": args.photo_frames, "absent": args.photo_absent, "peer": "classical reference",
                         "seeds": [SEED_PHOTO + args.seed, SEED_PHOTO_ABSENT + args.seed],
@@ -515,16 +534,18 @@ def report(out: dict, tag_scores: dict, photo_scores: dict | None) -> None:
     print("Clean check (flat background, no blur/noise/JPEG, view <= 30 deg, medians over frames): "
           + "; ".join(parts) + ".\n")
     _print_run(tag_scores, tg["peer"], True)
-    runs = {"tag run": tag_scores["markerdepth runtime"]} if "markerdepth runtime" in tag_scores else {}
+    ours = next((k for k in ("markerdepth learned", "markerdepth runtime") if k in tag_scores), None)
+    runs = {"tag run": tag_scores[ours]} if ours else {}
     if photo_scores is not None:
         ph = out["photo"]
         print(f"### Photo run: default marker ({ph['size_m'][0]:g} x {ph['size_m'][1]:g} m), range 0.6-6 m, "
               f"{ph['frames']} scenes with it, {ph['absent']} without\n")
         _print_run(photo_scores, ph["peer"], False)
-        if "markerdepth runtime" in photo_scores:
-            runs["photo run"] = photo_scores["markerdepth runtime"]
+        ours_p = next((k for k in ("markerdepth learned", "markerdepth runtime") if k in photo_scores), None)
+        if ours_p:
+            runs["photo run"] = photo_scores[ours_p]
     if runs:
-        print("### Issue 4's targets, markerdepth runtime\n")
+        print(f"### Issue 4's targets, {ours or 'markerdepth'}\n")
         print(md_table(["what", "target", *runs], _targets_rows(runs)))
     hb, ha = out["host_before"], out["host_after"]
     print(f"\nHost: {hb['cpu']} ({hb['cpu_count']} CPUs, shared), load average before {hb['loadavg_1_5_15']}, "

@@ -128,9 +128,9 @@ def evaluate_model(name: str, model: Path, hfov, test_recs, absent_recs, cap_rec
     ms = []
     bar = stderr_progress(f"range test ({name})", n + len(absent_recs) + len(cap_recs))
     for i, rec in enumerate(test_recs):
-        gray = read_image(rec.image, gray=True)
+        img = read_image(rec.image, gray=not ranger.wants_colour)
         t0 = time.perf_counter()
-        r = ranger.range(gray, name=str(rec.image))
+        r = ranger.range(img, name=str(rec.image))
         ms.append((time.perf_counter() - t0) * 1000)
         if r["found"]:
             found[i] = True
@@ -140,11 +140,11 @@ def evaluate_model(name: str, model: Path, hfov, test_recs, absent_recs, cap_rec
         bar.update(1)
     absent_found = []
     for rec in absent_recs:
-        absent_found.append(bool(ranger.detect(read_image(rec.image, gray=True)).found))
+        absent_found.append(bool(ranger.detect(read_image(rec.image, gray=not ranger.wants_colour)).found))
         bar.update(1)
     cap_c, cap_r = [], []
     for rec in cap_recs:
-        det = ranger.detect(read_image(rec.image, gray=True))
+        det = ranger.detect(read_image(rec.image, gray=not ranger.wants_colour))
         if det.found:
             cap_c.append(det.corners)
             cap_r.append(rec.range_m)
