@@ -30,7 +30,7 @@ def main() -> int:
     ap.add_argument("--depth", type=float, default=1.5, help="distance of the circle's centre from the marker")
     ap.add_argument("--corrupt", type=float, default=0.05)
     ap.add_argument("--smooth", default="poly")
-    ap.add_argument("--rotation-window", type=int, default=0, help="track --rotation-window (0: per-frame rotations)")
+    ap.add_argument("--rotation-window", type=int, default=3, help="track --rotation-window (default 3; 0: per-frame rotations)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default="/tmp/markerdepth_bench_circle")
     args = ap.parse_args()

@@ -41,9 +41,10 @@ def register(sub) -> None:
     p.add_argument("--max-reject", type=float, default=0.07,
                    help="largest acceptable rejection rate of a gate (default 0.07)")
     p.add_argument("--window", type=int, default=15, help="frames in the running fit of the gate (default 15)")
-    p.add_argument("--rotation-window", type=int, default=0,
+    p.add_argument("--rotation-window", type=int, default=3,
                    help="camera mode: smooth the marker's rotation over +-N frames before computing the camera's "
-                        "position: fewer frames lost to the gate, but a smoother-biased path; 0 = per-frame rotations (default)")
+                        "position (near face-on, the rotation from four corners is ill-conditioned): fewer frames "
+                        "lost to the gate; 0 = per-frame rotations (default 3)")
     p.add_argument("--max-frames", type=int, help="stop after this many frames")
     p.add_argument("--threads", type=int, default=1, help="CPU threads (default 1)")
     p.add_argument("--detector", choices=("auto", "learned", "classical"), default="auto",

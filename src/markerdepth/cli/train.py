@@ -48,6 +48,8 @@ def register(sub) -> None:
     p.add_argument("--proposer-scenes", type=int, default=6000,
                    help="320x240 scenes the proposer network is trained on (default 6000)")
     p.add_argument("--proposer-epochs", type=int, default=8, help="proposer training epochs (default 8)")
+    p.add_argument("--patch-steps", type=int, default=1000,
+                   help="training steps of the patch network, 128 patches each (default 1000)")
     p.add_argument("--max-roll", type=float, default=45.0,
                    help="largest camera roll the proposer is trained for, degrees (default 45)")
     p.set_defaults(func=run)
@@ -71,8 +73,9 @@ def run(args) -> int:
     size = parse_image_size(args.image_size)
     if args.n_train < 100 or args.n_val < 40:
         raise InputError("--n-train must be at least 100 and --n-val at least 40")
-    if args.proposer_scenes < 200 or args.proposer_epochs < 1:
-        raise InputError("--proposer-scenes must be at least 200 and --proposer-epochs at least 1")
+    if args.proposer_scenes < 200 or args.proposer_epochs < 1 or args.patch_steps < 10:
+        raise InputError("--proposer-scenes must be at least 200, --proposer-epochs at least 1 "
+                         "and --patch-steps at least 10")
     if not 0 <= args.max_roll <= 180:
         raise InputError(f"--max-roll {args.max_roll}: must be between 0 and 180 degrees")
     lo, hi = args.range_m
@@ -89,7 +92,7 @@ def run(args) -> int:
                        background_dir=args.backgrounds, workers=max(1, args.workers), epochs=args.epochs,
                        proposer=not args.no_proposer,
                        proposer_options=ProposerOptions(n_train=args.proposer_scenes, epochs=args.proposer_epochs,
-                                                        max_roll_deg=args.max_roll,
+                                                        max_roll_deg=args.max_roll, patch_steps=args.patch_steps,
                                                         seed=args.seed))
     run_training(opt, progress_factory=tqdm_progress)
     print(Path(args.out) / "report.md")
