@@ -31,6 +31,7 @@ def main() -> int:
     ap.add_argument("--corrupt", type=float, default=0.05)
     ap.add_argument("--smooth", default="poly")
     ap.add_argument("--rotation-window", type=int, default=3, help="track --rotation-window (default 3; 0: per-frame rotations)")
+    ap.add_argument("--sigma-floor", type=float, default=0.003, help="track --sigma-floor (default 0.003)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default="/tmp/markerdepth_bench_circle")
     args = ap.parse_args()
@@ -58,6 +59,7 @@ def main() -> int:
     t_render = time.perf_counter() - t0
     t0 = time.perf_counter()
     rc = cli(["track", "--model", model, "--hfov", "62", str(folder), "--out", str(out / "track"),
+              "--sigma-floor", str(args.sigma_floor),
               "--smooth", args.smooth, "--rotation-window", str(args.rotation_window)])
     t_track = time.perf_counter() - t0
     if rc:
@@ -73,7 +75,7 @@ def main() -> int:
     summ = json.loads((out / "track" / "summary.json").read_text())
     res = {
         "frames": args.frames, "radius_m": args.radius, "depth_m": args.depth, "corrupted": int(bad.sum()),
-        "model": model, "smooth": args.smooth, "rotation_window": args.rotation_window,
+        "model": model, "smooth": args.smooth, "rotation_window": args.rotation_window, "sigma_floor": args.sigma_floor,
         "found_good": float(found[~bad].mean()), "found_corrupted": int(found[bad].sum()),
         "corrupted_rejected_or_missed": float((~inl[bad]).mean()),
         "good_lost": float((~inl[~bad]).mean()),

@@ -144,6 +144,39 @@ def test_gate_picks_tightest_gate_under_max_reject():
     assert set(g3.rates) == {2.0, 8.0}
 
 
+def test_sigma_floor_keeps_deviations_below_the_ranging_precision():
+    """A path measured to 0.1 mm with a few 5 mm wobbles: the plain robust sigma calls the
+    wobbles outliers; a floor of 0.3 % of the 2 m distance (6 mm) keeps them, and 0.3 m
+    decoys are still rejected."""
+    rng = np.random.default_rng(4)
+    n = 300
+    f = np.arange(n)
+    truth = np.stack([0.5 * np.sin(f / 50.0), np.zeros(n), 2.0 + 0.5 * np.cos(f / 50.0)], axis=1)
+    raw = truth + rng.normal(0, 1e-4, truth.shape)
+    wob = np.arange(20, 300, 40)
+    raw[wob, 0] += 0.005
+    dec = np.arange(35, 300, 50)
+    raw[dec] += 0.3
+    plain = adaptive_gate(f, raw)
+    floored = adaptive_gate(f, raw, sigma_floor=0.003)
+    assert plain.rejected[wob].all() and plain.rejected[dec].all()
+    assert not floored.rejected[wob].any() and floored.rejected[dec].all()
+    with pytest.raises(InputError, match="sigma_floor"):
+        adaptive_gate(f, raw, sigma_floor=1.5)
+
+
+def test_pose_branch_kept_only_when_it_reprojects_as_well():
+    """Near face-on both IPPE branches fit; the one consistent with the last frame is kept
+    only while its reprojection error is within 2x + 0.2 px of the best."""
+    from markerdepth.geometry import choose_consistent_rotation
+
+    Ra, Rb = np.eye(3), np.diag([1.0, -1.0, -1.0])
+    t = np.zeros(3)
+    assert choose_consistent_rotation([(Ra, t, 0.1), (Rb, t, 0.25)], Rb)[0] is Rb
+    assert choose_consistent_rotation([(Ra, t, 0.1), (Rb, t, 0.6)], Rb)[0] is Ra
+    assert choose_consistent_rotation([(Ra, t, 0.1), (Rb, t, 0.25)], None)[0] is Ra
+
+
 def test_running_fit_follows_a_curve_despite_outlier_bursts():
     f = np.arange(200)
     y = np.stack([0.002 * (f - 100) ** 2, np.sin(f / 15.0)], axis=1)

@@ -145,15 +145,21 @@ def pose_ippe_candidates(corners, intr, width_m: float, height_m: float) -> list
     return sorted(out, key=lambda x: x[2])
 
 
-def choose_consistent_rotation(candidates, previous_R: np.ndarray | None, max_err_ratio: float = 4.0):
+def choose_consistent_rotation(candidates, previous_R: np.ndarray | None, max_err_ratio: float = 2.0,
+                               slack_px: float = 0.2):
     """Of ``pose_ippe_candidates``, the rotation closest to ``previous_R`` among those whose
-    reprojection error is within ``max_err_ratio`` of the best (plus 0.5 px); the best one
-    when there is no previous rotation. Returns ``(R, t)`` or None."""
+    reprojection error is within ``max_err_ratio`` of the best plus ``slack_px``; the best one
+    when there is no previous rotation. Returns ``(R, t)`` or None.
+
+    The tolerance is what the corners' precision allows: with sub-pixel corners (about 0.3 px)
+    a branch that reprojects 0.5 px worse is wrong, and keeping it because the last frame had
+    it would carry a wrong pose on for many frames (measured: 35 frames, up to 0.4 m off, with
+    the former 4x + 0.5 px)."""
     if not candidates:
         return None
     if previous_R is None or len(candidates) == 1:
         return candidates[0][:2]
     best = candidates[0][2]
-    ok = [c for c in candidates if c[2] <= max_err_ratio * best + 0.5]
+    ok = [c for c in candidates if c[2] <= max_err_ratio * best + slack_px]
     angle = lambda R: math.acos(max(-1.0, min(1.0, (np.trace(previous_R.T @ R) - 1) / 2)))
     return min(ok, key=lambda c: angle(c[0]))[:2]

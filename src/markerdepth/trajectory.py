@@ -331,7 +331,7 @@ def parse_gates(text) -> tuple[float, ...]:
 
 
 def adaptive_gate(frames, positions, gates=DEFAULT_GATES, max_reject: float = DEFAULT_MAX_REJECT,
-                  window: int = 15, sigma_window: int | None = 31) -> GateResult:
+                  window: int = 15, sigma_window: int | None = 31, sigma_floor: float = 0.0) -> GateResult:
     """The GFV paper's adaptive sigma gate on a path ``positions: (N, D)`` (NaN = missing).
 
     Residuals against ``running_fit``; each coordinate's residual is divided by its robust
@@ -340,8 +340,14 @@ def adaptive_gate(frames, positions, gates=DEFAULT_GATES, max_reject: float = DE
     frame's score is the largest of them; gate ``k`` rejects frames with score
     > k. The tightest gate whose rejection rate (rejected / valid frames) is <= ``max_reject``
     is chosen; when none is, the loosest gate is used and ``gate_ok`` is False.
+
+    ``sigma_floor``: each frame's sigma is at least this fraction of its distance ``|p|``
+    (the ranging precision): a deviation the measurement cannot resolve is no outlier, however
+    quiet its neighbours are (0 = the paper's plain robust sigma).
     """
     f, p, valid = _check_series(frames, positions)
+    if not 0.0 <= float(sigma_floor) < 1.0:
+        raise InputError(f"sigma_floor: must be within 0-1 (a fraction of the distance), got {sigma_floor}")
     gates = tuple(sorted(float(g) for g in gates))
     if not gates or any(g <= 0 for g in gates):
         raise InputError(f"gates: must be positive numbers, got {gates}")
@@ -354,6 +360,8 @@ def adaptive_gate(frames, positions, gates=DEFAULT_GATES, max_reject: float = DE
                           np.zeros(p.shape[0], bool), score, np.full_like(p, np.nan), 0, float(max_reject),
                           np.full_like(p, np.nan))
     fit, sig = running_fit(f, p, window=window, sigma_window=sigma_window)
+    if sigma_floor > 0:
+        sig = np.maximum(sig, float(sigma_floor) * np.linalg.norm(p, axis=1)[:, None])
     res = p - fit
     ok = valid & np.all(np.isfinite(res), axis=1) & np.all(np.isfinite(sig), axis=1)
     score[ok] = np.max(np.abs(res[ok]) / sig[ok], axis=1)
@@ -531,14 +539,15 @@ class TrajectoryResult:
 
 def clean_trajectory(frames, positions, gates=DEFAULT_GATES, max_reject: float = DEFAULT_MAX_REJECT,
                      smooth: str = "ma:3", window: int = 15, sigma_window: int | None = 31,
-                     t=None, weighted: bool = True) -> TrajectoryResult:
+                     t=None, weighted: bool = True, sigma_floor: float = 0.0) -> TrajectoryResult:
     """Gate then smooth a path ``positions: (N, D)`` (NaN rows = marker not found).
 
     ``smooth``: ``"ma:N"``, ``"poly"`` or ``"none"`` (see ``parse_smooth``); with
     ``weighted`` the polynomial is weighted by the gate's local sigma.
     """
     f, p, _ = _check_series(frames, positions)
-    g = adaptive_gate(f, p, gates=gates, max_reject=max_reject, window=window, sigma_window=sigma_window)
+    g = adaptive_gate(f, p, gates=gates, max_reject=max_reject, window=window, sigma_window=sigma_window,
+                      sigma_floor=sigma_floor)
     method, n = parse_smooth(smooth)
     if method == "ma":
         s = moving_average(f, p, g.inlier, n)

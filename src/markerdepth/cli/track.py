@@ -38,6 +38,9 @@ def register(sub) -> None:
                    help="camera: camera moving, marker fixed (default); object: camera fixed, marker moving")
     p.add_argument("--smooth", default="ma:3", help="ma:N (moving average of N frames), poly, or none (default ma:3)")
     p.add_argument("--gates", default="3,4,5,6", help="sigma gates to try, tightest first (default 3,4,5,6)")
+    p.add_argument("--sigma-floor", type=float, default=0.003,
+                   help="the gate's sigma is at least this fraction of the distance (the ranging precision; "
+                        "default 0.003; 0 = the paper's plain robust sigma)")
     p.add_argument("--max-reject", type=float, default=0.07,
                    help="largest acceptable rejection rate of a gate (default 0.07)")
     p.add_argument("--window", type=int, default=15, help="frames in the running fit of the gate (default 15)")
@@ -133,6 +136,8 @@ def run(args) -> int:
 
     gates = parse_gates(args.gates)
     parse_smooth(args.smooth)
+    if not 0.0 <= args.sigma_floor < 1.0:
+        raise InputError(f"--sigma-floor: {args.sigma_floor} must be within 0-1 (a fraction of the distance)")
     if not 0.0 <= args.max_reject <= 1.0:
         raise InputError(f"--max-reject: {args.max_reject} must be between 0 and 1")
     if args.window < 3:
@@ -202,7 +207,8 @@ def run(args) -> int:
         R_s = smooth_rotations(f, R_all, has, window=args.rotation_window)
         for i, t in trans.items():
             raw[i] = camera_in_marker(R_s[i], t)[0]
-    traj = clean_trajectory(f, raw, gates=gates, max_reject=args.max_reject, smooth=args.smooth, window=args.window)
+    traj = clean_trajectory(f, raw, gates=gates, max_reject=args.max_reject, smooth=args.smooth, window=args.window,
+                            sigma_floor=args.sigma_floor)
     found = np.all(np.isfinite(raw), axis=1)
     write_csv(out / "trajectory.csv", f, found, traj.gate.inlier, raw, traj.smoothed)
     if args.mode == "camera" and found.any() and cxcy is not None:
@@ -217,7 +223,8 @@ def run(args) -> int:
     summary = traj.summary()
     summary.update(mode=args.mode, model=str(args.model), input=str(args.input), source=src.kind,
                    frames_expected=src.expected, frames_read=src.n_read, ended_early=src.ended_early,
-                   n_errors=n_err)
+                   n_errors=n_err, sigma_floor=args.sigma_floor, rotation_window=args.rotation_window,
+                   detector=ranger.detector_kind)
     atomic_write_text(out / "summary.json", json.dumps(json_safe(summary), indent=2, allow_nan=False) + "\n")
     g = traj.gate
     msg = (f"markerdepth track: {src.n_read} frames, marker found in {int(found.sum())}, gate {g.chosen_gate:g} sigma "
