@@ -10,14 +10,15 @@ from pathlib import Path
 HELP = """Train, export, range and evaluate on the bundled default marker (a 0.40 m x 0.30 m
 landscape picture) with a 62 degree camera:
 
-  1. train the marker (synthetic scenes through the real detector) -> OUT/model/marker.onnx
+  1. train the marker (the learned detector, then synthetic scenes through it) -> OUT/model/marker.onnx
   2. render held-out test scenes (range 0.6-6 m, view angle up to 55 deg, roll up to 20 deg,
      clutter, blur, noise, JPEG; some without the marker) and 40 face-on "captures"
   3. range the test scenes with the ONNX model (torch-free runtime) -> OUT/results.jsonl
   4. evaluate every method on the same detections, the power fit fitted the thesis' way on the
      face-on captures -> OUT/report/ (report.md, metrics.json, plots), and print the table.
 
-Takes about 4-8 minutes on 2 cores with the defaults."""
+Takes about 9-10 minutes on 2 cores with the defaults (the learned detector's networks are
+trained too)."""
 
 
 def register(sub) -> None:
