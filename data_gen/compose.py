@@ -21,24 +21,8 @@ import numpy as np
 import torch
 from kornia.geometry.transform import warp_perspective
 
-
-def outline(w: float, h: float) -> np.ndarray:
-    """Physical outline of a ``w x h`` px picture, TL TR BR BL, ``(4, 2)`` float64."""
-    return np.array([[-0.5, -0.5], [w - 0.5, -0.5], [w - 0.5, h - 0.5], [-0.5, h - 0.5]], np.float64)
-
-
-def homography_from_points(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
-    """Exact float64 homography ``(3, 3)`` mapping four ``src`` points ``(4, 2)`` to ``dst``."""
-    src = np.asarray(src, np.float64).reshape(4, 2)
-    dst = np.asarray(dst, np.float64).reshape(4, 2)
-    a = np.zeros((8, 8))
-    b = np.zeros(8)
-    for i, ((x, y), (u, v)) in enumerate(zip(src, dst)):
-        a[2 * i] = [x, y, 1, 0, 0, 0, -u * x, -u * y]
-        a[2 * i + 1] = [0, 0, 0, x, y, 1, -v * x, -v * y]
-        b[2 * i], b[2 * i + 1] = u, v
-    hvec = np.linalg.solve(a, b)
-    return np.append(hvec, 1.0).reshape(3, 3)
+from markerdepth.geometry import homography_4pt as homography_from_points
+from markerdepth.geometry import picture_outline as outline
 
 
 def to_tensor(img_u8: np.ndarray) -> torch.Tensor:

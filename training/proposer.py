@@ -15,6 +15,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from markerdepth.detect.proposals import decode_proposals
+from markerdepth.geometry import shoelace_area
 
 _STATE: dict = {}
 
@@ -148,7 +149,7 @@ def evaluate_proposer(model, stack: SceneStack, stride: int, size_norm: float, b
                     continue
                 n_present += 1
                 truth = stack.corners[i].astype(np.float64)
-                size = math.sqrt(max(1e-9, abs(_shoelace(truth))))
+                size = math.sqrt(max(1e-9, float(shoelace_area(truth))))
                 best = None
                 for sc, c in props:
                     if np.linalg.norm(c.mean(0) - truth.mean(0)) < 0.25 * size:
@@ -163,11 +164,6 @@ def evaluate_proposer(model, stack: SceneStack, stride: int, size_norm: float, b
             "corner_rms_median_px": float(np.median(errs_a)), "corner_rms_p90_px": float(np.percentile(errs_a, 90)),
             "absent_max_score": float(max(scores_absent)) if scores_absent else 0.0,
             "absent_scores": [float(v) for v in scores_absent], "present_scores": [float(v) for v in top_present]}
-
-
-def _shoelace(c: np.ndarray) -> float:
-    x, y = c[:, 0], c[:, 1]
-    return 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)))
 
 
 def train_proposer(train: SceneStack, opt: ProposerOptions, progress=None):
@@ -221,8 +217,7 @@ def _perturb(corners: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """A coarse estimate of ``corners`` (4, 2): shift, scale and per-corner errors of a random
     magnitude (1-22 % of the marker's size), like the proposer's and smaller."""
     c = corners.astype(np.float64)
-    x, y = c[:, 0], c[:, 1]
-    size = math.sqrt(max(1.0, abs(0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1))))))
+    size = math.sqrt(max(1.0, float(shoelace_area(c))))
     mag = rng.uniform(0.01, 0.22) * size
     centre = c.mean(0)
     scale = math.exp(rng.normal(0.0, 0.5 * mag / size))

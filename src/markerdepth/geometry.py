@@ -40,6 +40,31 @@ def marker_object_points(width_m: float, height_m: float) -> np.ndarray:
     return np.array([[-w, -h, 0.0], [w, -h, 0.0], [w, h, 0.0], [-w, h, 0.0]])
 
 
+def picture_outline(w: float, h: float) -> np.ndarray:
+    """Physical outline of a ``w x h`` px picture, TL TR BR BL, ``(4, 2)`` float64: its outer
+    pixel boundary ``(-0.5, -0.5) .. (w - 0.5, h - 0.5)`` (pixel centres at integers)."""
+    return np.array([[-0.5, -0.5], [w - 0.5, -0.5], [w - 0.5, h - 0.5], [-0.5, h - 0.5]], np.float64)
+
+
+def homography_4pt(src, dst) -> np.ndarray:
+    """Exact float64 homography ``(3, 3)`` mapping four points ``src (4, 2)`` onto ``dst (4, 2)``."""
+    src = np.asarray(src, np.float64).reshape(4, 2)
+    dst = np.asarray(dst, np.float64).reshape(4, 2)
+    a = np.zeros((8, 8))
+    b = np.zeros(8)
+    for i, ((x, y), (u, v)) in enumerate(zip(src, dst)):
+        a[2 * i] = [x, y, 1, 0, 0, 0, -u * x, -u * y]
+        a[2 * i + 1] = [0, 0, 0, x, y, 1, -v * x, -v * y]
+        b[2 * i], b[2 * i + 1] = u, v
+    return np.append(np.linalg.solve(a, b), 1.0).reshape(3, 3)
+
+
+def apply_homography(H: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    """Map points ``(N, 2)`` by homography ``H (3, 3)``; returns ``(N, 2)``."""
+    p = np.asarray(pts) @ H[:, :2].T + H[:, 2]
+    return p[:, :2] / p[:, 2:3]
+
+
 def shoelace_area(corners) -> np.ndarray:
     """Signed-free polygon area of ``(..., 4, 2)`` quads, ``(...)`` px^2."""
     c = check_corners(corners)

@@ -145,7 +145,7 @@ class Ranger:
         an ``error`` entry and goes on.
         """
         t0 = time.perf_counter()
-        colour = self.learned is not None
+        colour = self.wants_colour
         if isinstance(image, (str, Path)):
             name = name if name is not None else str(image)
             img = read_image(image, gray=not colour)

@@ -1,5 +1,5 @@
-"""Building blocks of :mod:`markerdepth.detect.refine` (NumPy + OpenCV): small homography
-helpers, the blur-kernel bank, and the template pyramid levels with their cached appearance
+"""Building blocks of :mod:`markerdepth.detect.refine` (NumPy + OpenCV): least squares,
+the blur-kernel bank, and the template pyramid levels with their cached appearance
 bases and steepest-descent images."""
 from __future__ import annotations
 
@@ -9,28 +9,6 @@ import cv2
 import numpy as np
 
 _CACHE_PER_LEVEL = 40  # prepared (smoothing, kernel) versions kept per pyramid level
-
-
-def outline(w: float, h: float) -> np.ndarray:
-    """Physical outline of a ``w x h`` px image, TL TR BR BL, ``(4, 2)`` float64."""
-    return np.array([[-0.5, -0.5], [w - 0.5, -0.5], [w - 0.5, h - 0.5], [-0.5, h - 0.5]], np.float64)
-
-
-def homography_4pt(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
-    """Exact float64 homography ``(3, 3)`` mapping four points ``src (4, 2)`` onto ``dst (4, 2)``."""
-    a = np.zeros((8, 8))
-    b = np.zeros(8)
-    for i, ((x, y), (u, v)) in enumerate(zip(src, dst)):
-        a[2 * i] = [x, y, 1, 0, 0, 0, -u * x, -u * y]
-        a[2 * i + 1] = [0, 0, 0, x, y, 1, -v * x, -v * y]
-        b[2 * i], b[2 * i + 1] = u, v
-    return np.append(np.linalg.solve(a, b), 1.0).reshape(3, 3)
-
-
-def apply_h(H: np.ndarray, pts: np.ndarray) -> np.ndarray:
-    """Map points ``(N, 2)`` by homography ``H (3, 3)``; returns ``(N, 2)``."""
-    p = pts @ H[:, :2].T + H[:, 2]
-    return p[:, :2] / p[:, 2:3]
 
 
 def scale_px(sx: float, sy: float) -> np.ndarray:

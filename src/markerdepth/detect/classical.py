@@ -15,6 +15,8 @@ import cv2
 import numpy as np
 
 from ..errors import InputError, TrainingError
+from ..geometry import apply_homography as _apply_h
+from ..geometry import picture_outline as _outline
 from ..imageio import to_gray_u8
 
 
@@ -67,15 +69,6 @@ class Detection:
     ms: float = 0.0
     reason: str = ""
     extra: dict = field(default_factory=dict)
-
-
-def _outline(w: float, h: float) -> np.ndarray:
-    return np.array([[-0.5, -0.5], [w - 0.5, -0.5], [w - 0.5, h - 0.5], [-0.5, h - 0.5]], np.float64)
-
-
-def _apply_h(H: np.ndarray, pts: np.ndarray) -> np.ndarray:
-    p = np.concatenate([pts, np.ones((len(pts), 1))], 1) @ H.T
-    return p[:, :2] / p[:, 2:3]
 
 
 def quad_ok(corners: np.ndarray, image_size: tuple[int, int], min_side: float) -> str:

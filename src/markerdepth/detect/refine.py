@@ -39,17 +39,10 @@ import cv2
 import numpy as np
 
 from ..errors import InputError
-from ._refine_core import (
-    Level,
-    apply_h,
-    blur_bank,
-    edge_distance,
-    homography_4pt,
-    lsq,
-    lsq_normal,
-    outline,
-    scale_px,
-)
+from ..geometry import apply_homography as apply_h
+from ..geometry import homography_4pt
+from ..geometry import picture_outline as outline
+from ._refine_core import Level, blur_bank, edge_distance, lsq, lsq_normal, scale_px
 
 
 @dataclass
