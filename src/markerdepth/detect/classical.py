@@ -18,6 +18,7 @@ from ..errors import InputError, TrainingError
 from ..geometry import apply_homography as _apply_h
 from ..geometry import picture_outline as _outline
 from ..imageio import to_gray_u8
+from .proposals import to_frame_px
 
 
 @dataclass
@@ -208,9 +209,7 @@ class TemplateDetector:
             sroi = None if roi is None else (roi[0] * sx, roi[1] * sy, roi[2] * sx, roi[3] * sy)
             det = self._detect(small, sroi)
             if det.found:
-                c = det.corners.copy()
-                c[:, 0] = (c[:, 0] + 0.5) / sx - 0.5
-                c[:, 1] = (c[:, 1] + 0.5) / sy - 0.5
+                c = to_frame_px(det.corners, sx, sy)
                 H = cv2.getPerspectiveTransform(self.outline.astype(np.float32), c.astype(np.float32))
                 refined, ecc = self._refine(gray, H, c) if self.config.refine else (None, det.ecc)
                 det.corners = c if refined is None else refined
@@ -255,9 +254,7 @@ class TemplateDetector:
             levels = (int(self.t_level.max()),)
         det = self._detect(crop, None, refine=False, levels=levels if level_match else None)
         if det.found:
-            q = det.corners.copy()
-            q[:, 0] = (q[:, 0] + 0.5) / sx - 0.5 + x0
-            q[:, 1] = (q[:, 1] + 0.5) / sy - 0.5 + y0
+            q = to_frame_px(det.corners, sx, sy) + np.array([x0, y0], np.float64)
             det.corners = q
             if refine and self.config.refine:
                 H = cv2.getPerspectiveTransform(self.outline.astype(np.float32), q.astype(np.float32))

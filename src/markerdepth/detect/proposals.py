@@ -65,7 +65,8 @@ def decode_proposals(out: np.ndarray, stride: int, size_norm: float, min_score: 
 
 
 def to_frame_px(corners: np.ndarray, sx: float, sy: float) -> np.ndarray:
-    """Working-frame pixel coordinates -> original-frame pixel coordinates (pixel centres)."""
+    """Pixel coordinates in a copy resized by ``(sx, sy)`` (copy / original) -> the original's
+    (pixel centres at integers in both); a new float64 array."""
     c = np.asarray(corners, np.float64).copy()
     c[..., 0] = (c[..., 0] + 0.5) / sx - 0.5
     c[..., 1] = (c[..., 1] + 0.5) / sy - 0.5
