@@ -178,3 +178,77 @@ def test_config_round_trip():
     frame, true = pasted(120)
     r = QuadRefiner(default_template(), cfg).refine(frame, perturb(true, np.random.default_rng(0)))
     assert r.ok and r.blur == "" and rms(r.corners, true) < 0.1
+
+
+# ----------------------------------------------------------------------------- occluders, screen
+def _occluded(frame: np.ndarray, true: np.ndarray, frac: float, seed: int) -> np.ndarray:
+    """``frame`` with a flat bright rectangle over the lower right ``frac`` of the quad's box
+    (a hand, a cable, a sticker: nothing the template can explain)."""
+    rng = np.random.default_rng(seed)
+    out = frame.copy()
+    lo, hi = true.min(0), true.max(0)
+    w = (hi - lo) * np.sqrt(frac)
+    x0, y0 = (hi - w).astype(int)
+    out[y0:int(hi[1]) + 6, x0:int(hi[0]) + 6] = int(rng.integers(215, 240))
+    return out
+
+
+def test_robust_weights_keep_an_occluded_marker():
+    """A tenth of the marker's box covered by a flat patch: robust appearance weights before
+    the first step and a correlation weighted by them (the learned detector's settings) keep the
+    corners within 0.2 px and the correlation near 1; without them the correlation drops by more
+    than 0.2. (Blur matching is off here: an occluder's edge can pass for blur, a separate
+    matter; measured on held-out scenes, weighting the blur's choice too did not help.)"""
+    from markerdepth.detect.learned import default_refine_config
+
+    frame, true = pasted(170)
+    occ = _occluded(frame, true, 0.1, 0)
+    base = {**default_refine_config().to_dict(), "deblur": False}
+    robust = QuadRefiner(default_template(), RefineConfig(**base))
+    plain = QuadRefiner(default_template(), RefineConfig(**{**base, "prefit_iters": 0, "weighted_ecc": False}))
+    rng = np.random.default_rng(4)
+    for _ in range(3):
+        c0 = perturb(true, rng, 2.0, 0.02)
+        r = robust.refine(occ, c0)
+        assert r.ok, r.reason
+        assert rms(r.corners, true) < 0.2 and r.ecc > 0.97, (rms(r.corners, true), r.ecc)
+        assert 0.5 < r.inliers < 1.0
+        p = plain.refine(occ, c0)
+        assert p.ecc is None or p.ecc < r.ecc - 0.2, (p.ecc, r.ecc)
+
+
+def test_weighted_correlation_ignores_zero_weight_samples():
+    """``_correlation`` with weights: samples of weight 0 do not count (the marker's correlation
+    is the same with a corrupted half given weight 0 as without that half)."""
+    from markerdepth.detect.refine import _correlation
+
+    rng = np.random.default_rng(0)
+    n = 400
+    T = rng.uniform(0, 1, (n, 1)).astype(np.float32)
+    xy = rng.uniform(-1, 1, (n, 2)).astype(np.float32)
+    B = np.concatenate([T, T * T, np.ones((n, 1), np.float32), xy], 1)
+    Iw = (0.8 * T[:, 0] + 0.1 + 0.05 * rng.normal(size=n)).astype(np.float32)
+    bad = Iw.copy()
+    bad[: n // 2] = rng.uniform(0, 1, n // 2)
+    w = np.r_[np.zeros(n // 2), np.ones(n - n // 2)].astype(np.float32)
+    half = _correlation(B[n // 2:], Iw[n // 2:], 1)
+    assert _correlation(B, bad, 1, w) == pytest.approx(half, abs=1e-5)
+    assert _correlation(B, bad, 1) < half - 0.2
+
+
+def test_screen_scores_without_refining(refiner):
+    """``screen``: high at the true corners, still clearly positive 2 px off, low on an empty
+    region; None for an implausible quad; bad input raises like ``refine``."""
+    frame, true = pasted(170)
+    at_truth = refiner.screen(frame, true)
+    off = refiner.screen(frame, perturb(true, np.random.default_rng(1), 2.0, 0.02))
+    assert at_truth > 0.95 and off > 0.6, (at_truth, off)
+    assert refiner.screen(frame, true) == at_truth  # deterministic
+    gray, _ = scenes(held_out(absent_fraction=1.0), 32, 1)[0]
+    wrong = refiner.screen(gray, true + np.array([150.0, 100.0]))
+    assert wrong is not None and wrong < 0.5, wrong
+    assert refiner.screen(frame, true[[1, 0, 3, 2]]) is None
+    with pytest.raises(InputError, match="corners"):
+        refiner.screen(frame, true[:3])
+    with pytest.raises(InputError, match="gray"):
+        refiner.screen(frame.astype(np.float32), true)

@@ -65,12 +65,15 @@ class RefineConfig:
     huber: float = 1.5             # Huber threshold (robust standard deviations), first iterations
     tukey: float = 4.0             # Tukey biweight threshold afterwards (0: Huber throughout)
     huber_iters: int = 3
+    prefit_iters: int = 0          # robust appearance-only fits at the start geometry (weights for the first step)
+    weighted_ecc: bool = False     # the correlation weighted by the final robust weights (occluders left out)
     deblur: bool = True            # estimate the frame's blur (Gaussian or linear streak) and match it
     deblur_after_fine: bool = True  # estimate it after the fine stage and refit (else before it: faster)
     refit_iters: int = 4           # iterations of that refit
     deblur_min_sigma: float = 0.4  # a Gaussian blur below this (template px) is not refitted
     deblur_below: float = 0.995    # ... when the sharp template's correlation is below this
     deblur_min_gain: float = 0.003  # a kernel must raise the correlation by this
+    motion_below: float = 1.0      # motion streaks are tried only when the best Gaussian correlates below this
     max_shift_px: float = 8.0      # refused when a corner moves further than this ...
     max_shift_frac: float = 0.15   # ... or this share of the marker's shortest side, whichever is larger
     min_side_px: float = 6.0       # initial / refined quads with a shorter side are refused
@@ -92,8 +95,10 @@ class RefineResult:
     ``corners``: refined ``(4, 2)`` float64 px (TL, TR, BR, BL), or None when refused.
     ``ecc``: zero-mean normalised correlation (-1..1) between the frame warped back by the
     refined homography and the template's grey level (blurred like the frame when a blur was
-    matched), both with a linear illumination gradient removed, over the fitted pixels: the
-    false-alarm check (None when the alignment failed before it could be computed). ``ok``: the
+    matched), both with a linear illumination gradient removed, over the fitted pixels (weighted
+    by the robust weights with ``weighted_ecc``): the false-alarm check (None when the alignment
+    failed before it could be computed). ``inliers``: the mean robust weight of the fitted pixels
+    (1: the template explains them all; an occluder or a misalignment lowers it). ``ok``: the
     refinement converged to a plausible quad; the correlation is *not* gated here (threshold
     ``ecc``). ``reason``: why not ok. ``blur``: name of the matched blur kernel ('' = none).
     ``H``: ``(3, 3)`` homography, full-template px -> frame px, or None.
@@ -107,6 +112,7 @@ class RefineResult:
     blur: str = ""
     ms: float = 0.0
     H: np.ndarray | None = None
+    inliers: float | None = None
 
 
 def quad_problem(corners: np.ndarray, min_side: float) -> str:
@@ -179,19 +185,34 @@ class QuadRefiner:
         or a failed alignment gives ``ok=False`` with the reason.
         """
         t0 = time.perf_counter()
-        if not isinstance(gray, np.ndarray) or gray.dtype != np.uint8 or gray.ndim != 2:
-            raise InputError("gray: expected a uint8 (H, W) array, got "
-                             f"{getattr(gray, 'dtype', type(gray).__name__)} {getattr(gray, 'shape', '')}")
-        if min(gray.shape) < 8:
-            raise InputError(f"gray: {gray.shape[1]}x{gray.shape[0]} px is too small")
-        c0 = np.asarray(corners, dtype=np.float64)
-        if c0.shape != (4, 2):
-            raise InputError(f"corners: expected shape (4, 2), got {tuple(c0.shape)}")
-        if not np.all(np.isfinite(c0)):
-            raise InputError("corners: contains NaN or infinite values")
-        res = self._refine(gray, c0)
+        res = self._refine(gray, _check_inputs(gray, corners))
         res.ms = (time.perf_counter() - t0) * 1000.0
         return res
+
+    def screen(self, gray: np.ndarray, corners: np.ndarray) -> float | None:
+        """How well the template explains the frame at ``corners`` ``(4, 2)`` px as they are
+        (no alignment): the robustly weighted correlation (see :class:`RefineResult`'s ``ecc``)
+        of the coarse stage's smoothed template over ``coarse_pixels`` pixels, about a tenth of
+        the cost of :meth:`refine`. A cheap screen before refining a weak candidate; None when
+        the quad is implausible or too few pixels are usable. Same input errors as ``refine``."""
+        c0 = _check_inputs(gray, corners)
+        cfg = self.config
+        if quad_problem(c0, cfg.min_side_px) or not _overlaps(c0, gray.shape):
+            return None
+        work, to_work, H_w, size = self._setup(gray, c0)
+        sig = 2.0 * cfg.coarse_sigma
+        lvl, extra, ratio = self._level_for(size)
+        img = cv2.GaussianBlur(work, (0, 0), sig / ratio)
+        H_s = H_w @ np.linalg.inv(lvl.to_level)
+        sig_t = math.hypot(sig, extra)
+        idx = self._pixels(H_s, lvl, img.shape, cfg.rim_px * float(to_work[0, 0]) + 2.0 * sig, sig_t,
+                           cfg.coarse_pixels)
+        if idx.size < cfg.min_pixels:
+            return None
+        B = lvl.basis(lvl.prepared(sig_t)[0][idx], idx)
+        Iw = self._sample(_Stage(img, np.eye(3)), H_s, lvl, idx)
+        w = self._robust_appearance(B, Iw, max(cfg.prefit_iters, 2))[1]
+        return _correlation(B, Iw, lvl.C, w[:, 0])
 
     # ----------------------------------------------------------------- private
     def _refine(self, gray: np.ndarray, c0: np.ndarray) -> RefineResult:
@@ -199,17 +220,11 @@ class QuadRefiner:
         why = quad_problem(c0, cfg.min_side_px)
         if why:
             return RefineResult(None, None, False, "initial " + why)
-        Hh, Wh = gray.shape
-        if c0[:, 0].max() < 0 or c0[:, 1].max() < 0 or c0[:, 0].min() > Wh - 1 or c0[:, 1].min() > Hh - 1:
+        if not _overlaps(c0, gray.shape):
             return RefineResult(None, None, False, "initial quad outside the frame")
         sides = np.linalg.norm(np.roll(c0, -1, axis=0) - c0, axis=1)
-        work, to_work = self._working_frame(gray, c0, float(sides.max()))
-        fw = float(to_work[0, 0])  # working px per frame px
-        H_w = to_work @ homography_4pt(self.outline, c0)  # full-template px -> working px
-        wc = apply_h(H_w, self.outline)
-        ws = np.linalg.norm(np.roll(wc, -1, axis=0) - wc, axis=1)
-        size = math.sqrt(0.25 * (ws[0] + ws[2]) * (ws[1] + ws[3]))  # geometric-mean side, working px
-        rim = cfg.rim_px * fw
+        work, to_work, H_w, size = self._setup(gray, c0)
+        rim = cfg.rim_px * float(to_work[0, 0])  # frame px -> working px
         iters = 0
         # coarse: half resolution for markers big enough, else more smoothing
         if size >= cfg.coarse_min_side_px:
@@ -236,7 +251,7 @@ class QuadRefiner:
             kname, kernel, reach, sig_t = self._best_blur(stage, H_s, lvl, sig, sig_t, rim)
         else:
             kname, kernel, reach = "", None, 0.0
-        H_s, n, why, score = self._stage(stage, H_s, lvl, sig, sig_t, rim + reach / ratio, cfg.fine_iters,
+        H_s, n, why, (score, inliers) = self._stage(stage, H_s, lvl, sig, sig_t, rim + reach / ratio, cfg.fine_iters,
                                          cfg.fine_eps_px, kname, kernel)
         iters += n
         if why:
@@ -244,13 +259,13 @@ class QuadRefiner:
         if cfg.deblur and cfg.deblur_after_fine:
             kname, kernel, reach, sig_b = self._best_blur(stage, H_s, lvl, sig, sig_t, rim)
             if kname:  # again with the frame's blur matched and the rim widened by its reach
-                H_b, n, why_b, s_b = self._stage(stage, H_s, lvl, sig, sig_b, rim + reach / ratio, cfg.refit_iters,
+                H_b, n, why_b, (s_b, i_b) = self._stage(stage, H_s, lvl, sig, sig_b, rim + reach / ratio, cfg.refit_iters,
                                                  cfg.fine_eps_px, kname, kernel)
                 iters += n
                 if why_b:
                     kname = ""
                 else:
-                    H_s, score = H_b, s_b
+                    H_s, score, inliers = H_b, s_b, i_b
         H_f = np.linalg.inv(to_work) @ H_s @ lvl.to_level
         H_f /= H_f[2, 2]
         new = apply_h(H_f, self.outline)
@@ -263,7 +278,17 @@ class QuadRefiner:
         limit = max(cfg.max_shift_px, cfg.max_shift_frac * float(sides.min()))
         if moved > limit:
             return RefineResult(None, score, False, f"a corner moved {moved:.1f} px (limit {limit:.1f})", iters)
-        return RefineResult(new, score, True, "", iters, kname, H=H_f)
+        return RefineResult(new, score, True, "", iters, kname, H=H_f, inliers=inliers)
+
+    def _setup(self, gray: np.ndarray, c0: np.ndarray):
+        """``(working frame, frame px -> working px (3, 3), full-template px -> working px
+        (3, 3), the quad's geometric-mean side in working px)``."""
+        sides = np.linalg.norm(np.roll(c0, -1, axis=0) - c0, axis=1)
+        work, to_work = self._working_frame(gray, c0, float(sides.max()))
+        H_w = to_work @ homography_4pt(self.outline, c0)
+        wc = apply_h(H_w, self.outline)
+        ws = np.linalg.norm(np.roll(wc, -1, axis=0) - wc, axis=1)
+        return work, to_work, H_w, math.sqrt(0.25 * (ws[0] + ws[2]) * (ws[1] + ws[3]))
 
     def _working_frame(self, gray: np.ndarray, c0: np.ndarray, longest: float) -> tuple[np.ndarray, np.ndarray]:
         """The quad's neighbourhood as float32, area-downscaled by an integer factor ``d`` (exact
@@ -328,7 +353,7 @@ class QuadRefiner:
         T_all, Gx_all, Gy_all = lvl.prepared(sig_t, kname, kernel)
         idx = self._pixels(H_s, lvl, stage.img.shape, rim + 2.0 * sigma, sig_t, budget)
         if idx.size < cfg.min_pixels:
-            return H_s, 0, f"too few usable pixels ({idx.size})", None
+            return H_s, 0, f"too few usable pixels ({idx.size})", (None, 0.0)
         T, Gx, Gy = T_all[idx], Gx_all[idx], Gy_all[idx]
         GxT, GyT = Gx * T * 2.0, Gy * T * 2.0
         X1, X2 = lvl.X1[idx], lvl.X2[idx]
@@ -339,7 +364,7 @@ class QuadRefiner:
         J[:, 8:] = B
         w = np.ones((m, 1), np.float32)
         Iw = self._sample(stage, H_s, lvl, idx)
-        coef = lsq(B, Iw)
+        coef, w = self._robust_appearance(B, Iw, cfg.prefit_iters)
         q_old = apply_h(H_s, corners_l)
         max_step = cfg.max_step_frac * max(lvl.w, lvl.h)
         n = 0
@@ -353,7 +378,7 @@ class QuadRefiner:
             try:
                 sol = np.linalg.solve((Jw.T @ J).astype(np.float64), (Jw.T @ Iw).astype(np.float64))
             except np.linalg.LinAlgError:
-                return H_s, n, "singular normal equations (flat region)", None
+                return H_s, n, "singular normal equations (flat region)", (None, 0.0)
             sol32 = sol.astype(np.float32)
             coef = sol32[8:]
             ae = np.abs(Iw - J @ sol32)
@@ -367,12 +392,32 @@ class QuadRefiner:
             if step > max_step:  # a damped step (far from the optimum the linearisation overshoots)
                 H_new, q_new, step = self._compose(H_s, sol[:8] * (max_step / step), lvl, corners_l, q_old)
             if not np.all(np.isfinite(q_new)):
-                return H_s, n, "diverged", None
+                return H_s, n, "diverged", (None, 0.0)
             H_s, q_old = H_new, q_new
             if step < eps:
                 break
             Iw = self._sample(stage, H_s, lvl, idx)
-        return H_s, n, "", _correlation(B, Iw, C)
+        return H_s, n, "", (_correlation(B, Iw, C, w[:, 0] if cfg.weighted_ecc else None), float(w.mean()))
+
+    def _robust_appearance(self, B: np.ndarray, Iw: np.ndarray, iters: int):
+        """Appearance coefficients ``(k,)`` fitted to the samples ``Iw (n,)`` over the basis
+        ``B (n, k)`` at fixed geometry, by ``iters`` reweighted fits (Huber, then Tukey), and
+        the robust weights ``(n, 1)`` (ones when ``iters`` is 0): occluders and glare get weight
+        0 before the first geometric step."""
+        cfg = self.config
+        m = len(Iw)
+        coef, w = lsq(B, Iw), np.ones((m, 1), np.float32)
+        for k in range(iters):
+            ae = np.abs(Iw - B @ coef)
+            scale = float(np.partition(ae, m // 2)[m // 2]) * 1.4826 + 1e-6
+            if k == 0:
+                w = (1.0 / np.maximum(ae * np.float32(1.0 / (cfg.huber * scale)), 1.0))[:, None]
+            else:
+                r = np.minimum(ae * np.float32(1.0 / (cfg.tukey * scale)), 1.0)
+                w = ((1.0 - r * r) ** 2)[:, None]
+            Bw = B * w
+            coef = lsq_normal(Bw.T @ B, Bw.T @ Iw)
+        return coef, w
 
     @staticmethod
     def _compose(H_s: np.ndarray, dp: np.ndarray, lvl: Level, corners_l: np.ndarray, q_old: np.ndarray):
@@ -427,6 +472,8 @@ class QuadRefiner:
                 g_best = grid[k] + 0.6 * float(np.clip(0.5 * (c[k - 1] - c[k + 1]) / den, -0.5, 0.5))
         gauss = (f"gauss{g_best:.1f}" if g_best >= cfg.deblur_min_sigma else "", None, 2.0 * g_best,
                  math.hypot(sig_t, g_best))
+        if c_best >= cfg.motion_below:
+            return gauss
         scores = {j: corr(sig_t, *self._bank[j][:2]) for j in self._first_round}
         j = max(scores, key=scores.get)
         if scores[j] < c_best + cfg.deblur_min_gain:
@@ -438,10 +485,31 @@ class QuadRefiner:
         return name, ker, reach, sig_t
 
 
+def _check_inputs(gray: np.ndarray, corners) -> np.ndarray:
+    """Validate a refiner call's frame and corners; the corners as ``(4, 2)`` float64."""
+    if not isinstance(gray, np.ndarray) or gray.dtype != np.uint8 or gray.ndim != 2:
+        raise InputError("gray: expected a uint8 (H, W) array, got "
+                         f"{getattr(gray, 'dtype', type(gray).__name__)} {getattr(gray, 'shape', '')}")
+    if min(gray.shape) < 8:
+        raise InputError(f"gray: {gray.shape[1]}x{gray.shape[0]} px is too small")
+    c0 = np.asarray(corners, dtype=np.float64)
+    if c0.shape != (4, 2):
+        raise InputError(f"corners: expected shape (4, 2), got {tuple(c0.shape)}")
+    if not np.all(np.isfinite(c0)):
+        raise InputError("corners: contains NaN or infinite values")
+    return c0
+
+
+def _overlaps(c0: np.ndarray, shape) -> bool:
+    """Whether the quad's bounding box meets the ``(H, W)`` frame."""
+    Hh, Wh = shape
+    return not (c0[:, 0].max() < 0 or c0[:, 1].max() < 0 or c0[:, 0].min() > Wh - 1 or c0[:, 1].min() > Hh - 1)
+
+
 _LUMA_BGR = np.array([0.114, 0.587, 0.299], np.float32)  # OpenCV's BGR -> grey weights
 
 
-def _correlation(B: np.ndarray, Iw: np.ndarray, C: int) -> float:
+def _correlation(B: np.ndarray, Iw: np.ndarray, C: int, w: np.ndarray | None = None) -> float:
     """Zero-mean normalised correlation of the frame samples ``Iw (n,)`` with the template's grey
     level (from the appearance basis ``B (n, 2C + 3)``: channels first, then squares, offset and
     illumination gradient), both with the offset and the linear illumination gradient removed.
@@ -450,6 +518,9 @@ def _correlation(B: np.ndarray, Iw: np.ndarray, C: int) -> float:
     region cannot be explained by re-weighting the channels."""
     t = B[:, :C] @ (_LUMA_BGR if C == 3 else np.ones(C, np.float32))
     G = B[:, 2 * C:]
+    if w is not None:
+        sw = np.sqrt(np.maximum(w, 0.0)).astype(np.float32)
+        t, G, Iw = t * sw, G * sw[:, None], Iw * sw
     t = t - G @ lsq(G, t)
     res = Iw - G @ lsq(G, Iw)
     den = float(np.linalg.norm(t) * np.linalg.norm(res))
