@@ -51,7 +51,7 @@ class PerfectProposer:
     """Proposes each of ``quads`` (frame px) at its place: the proposer's output computed from
     the true corners (``make_targets``), optionally off by ``error`` px per corner."""
 
-    def __init__(self, quads, frame_size, error=0.0, seed=0):
+    def __init__(self, quads, frame_size, error=0.0, seed=0, scores=None):
         W, H = frame_size
         w, h, sx, sy = working_size(W, H)
         rng = np.random.default_rng(seed)
@@ -61,15 +61,16 @@ class PerfectProposer:
             c = np.stack([(c[:, 0] + 0.5) * sx - 0.5, (c[:, 1] + 0.5) * sy - 0.5], 1)
             self.quads.append(c)
         self.calls = 0
+        self.scores = list(scores) if scores is not None else [1.0] * len(quads)
 
     def __call__(self, x):
         self.calls += 1
         _, h, w, _ = x.shape
         out = np.zeros((12, h // 8, w // 8), np.float32)
-        for q in self.quads:
+        for q, sc in zip(self.quads, self.scores):
             heat, reg, _ = make_targets(torch.from_numpy(q[None].astype(np.float32)), torch.tensor([True]),
                                         h // 8, w // 8)
-            heat, reg = heat[0].numpy(), reg[0].numpy()
+            heat, reg = heat[0].numpy() * sc, reg[0].numpy()
             take = heat > out[0]
             out[0][take] = heat[take]
             out[1:, take] = reg[:, take]
@@ -112,6 +113,28 @@ def test_two_copies_best_returned_and_counted():
     best, other = (a, b) if _rms(det.corners, a) < _rms(det.corners, b) else (b, a)
     assert _rms(det.corners, best) < 0.3
     assert _rms(det.extra["others"][0], other) < 0.5
+
+
+def test_a_weak_second_peak_is_screened_not_refined():
+    """After the marker is found, a further peak strong enough to be a copy is first screened
+    (``QuadRefiner.screen``); on empty background it is dropped without a full refinement."""
+    q, decoy = _quad(200, 200, 180, 135, skew=6), _quad(470, 300, 120, 90)
+    img = _scene([q], seed=3)
+    calls = {}
+    for screen in (0.3, 0.0):
+        det = _detector(PerfectProposer([q, decoy], (640, 480), scores=[1.0, 0.8]), screen_min=screen)
+        real = det.refiner.refine
+        n = [0]
+
+        def counted(*a, _real=real, _n=n):
+            _n[0] += 1
+            return _real(*a)
+
+        det.refiner.refine = counted
+        out = det.detect(img)
+        assert out.found and out.extra["copies"] == 1 and _rms(out.corners, q) < 0.3
+        calls[screen] = n[0]
+    assert calls == {0.3: 1, 0.0: 2}
 
 
 def test_tracking_hint_skips_the_proposer():

@@ -29,11 +29,16 @@ from .refine import QuadRefiner, RefineConfig
 
 
 def default_refine_config() -> RefineConfig:
-    """The refiner settings the learned detector uses: its corners start within a few percent
-    of the truth, so no coarse stage; the frame's blur is matched before the fine stage; 600
-    sampled pixels (measured on 300 held-out scenes: 9.7 ms per frame instead of 12.2, corner
-    RMS median 0.33 px instead of 0.29)."""
-    return RefineConfig(coarse_min_side_px=1e9, deblur_after_fine=False, max_pixels=600)
+    """The refiner settings the learned detector uses. Its corners start within a few percent
+    of the truth: a short smoothed first stage at full resolution (no half-resolution step),
+    the frame's blur matched before the fine stage (motion streaks only when no Gaussian
+    explains it to 0.97), 600 sampled pixels. Occluders: robust appearance weights before the
+    first step and a correlation weighted by them; corners may move up to half the shortest
+    side (proposals of foreshortened markers are that far off). Measured on 300 held-out
+    scenes (``docs/detector.md``)."""
+    return RefineConfig(coarse_min_side_px=1e9, deblur_after_fine=False, max_pixels=600, prefit_iters=3,
+                        weighted_ecc=True, huber_iters=1, max_shift_frac=0.5, motion_below=0.97,
+                        coarse_iters=4, fine_iters=6)
 
 
 @dataclass
@@ -59,6 +64,8 @@ class ProposerConfig:
     track_min_ecc: float = 0.6   # a tracked quad (previous frame's) is kept at this correlation
     min_visible_frac: float = 0.5  # a quad mostly outside the frame is refused (extrapolated corners)
     fallback_classical: bool = False  # search the whole frame with keypoints when no proposal is confirmed (slow)
+    screen_min: float = 0.3      # proposals after the first are refined only when the quick screen reaches this
+    region_ecc_fallback: bool = False  # a keypoint quad the refiner refuses gets the keypoint detector's ECC (slow)
 
     @classmethod
     def from_dict(cls, d: dict | None) -> "ProposerConfig":
@@ -95,20 +102,28 @@ class LearnedDetector:
         """Candidate quads ``[(score, corners (4, 2) frame px)]``, best first: the proposer's
         peaks, each corrected by ``patch_iters`` passes of the patch network (no photometric
         refinement yet)."""
+        small, scale, props = self._peaks(bgr)
+        return [(s, self._corrected(small, scale, c)) for s, c in props]
+
+    def _peaks(self, bgr: np.ndarray):
+        """``(working frame, (sx, sy) frame px per working px, [(score, corners (4, 2)
+        working px)])``: the proposer's peaks as decoded, best first."""
         cfg = self.config
         H, W = bgr.shape[:2]
         w, h, sx, sy = working_size(W, H, cfg.stride, cfg.work_pixels)
         small = bgr if (w, h) == (W, H) else cv2.resize(
             bgr, (w, h), interpolation=cv2.INTER_AREA if w < W else cv2.INTER_LINEAR)
         out = self.run_proposer(small[None].astype(np.float32))
-        props = decode_proposals(out, cfg.stride, cfg.size_norm, cfg.min_score, cfg.max_candidates)
-        if not props:
-            return []
-        corners = np.stack([c for _, c in props])
-        for _ in range(cfg.patch_iters):
-            patches, Hs = extract_patches(small, corners)
-            corners = apply_patch_correction(Hs, self.run_patch(patches))
-        return [(s, to_frame_px(c, sx, sy)) for (s, _), c in zip(props, corners)]
+        return small, (sx, sy), decode_proposals(out, cfg.stride, cfg.size_norm, cfg.min_score, cfg.max_candidates)
+
+    def _corrected(self, small: np.ndarray, scale: tuple[float, float], corners: np.ndarray) -> np.ndarray:
+        """One peak's corners ``(4, 2)`` working px after ``patch_iters`` passes of the patch
+        network, in frame px (one peak at a time: most frames need only the first)."""
+        c = np.asarray(corners, np.float64)[None]
+        for _ in range(self.config.patch_iters):
+            patches, Hs = extract_patches(small, c)
+            c = apply_patch_correction(Hs, self.run_patch(patches))
+        return to_frame_px(c[0], *scale)
 
     def _refine_direct(self, gray: np.ndarray, corners: np.ndarray, min_ecc: float):
         """Refine ``corners``; ``(corners, ecc, '')`` when every gate passes, else ``(None, ecc, why)``."""
@@ -155,6 +170,8 @@ class LearnedDetector:
             c, ecc, why = self._refine_direct(gray, det.corners, cfg.min_ecc)
             if c is not None:
                 return c, ecc, "", "keypoints"
+            if not cfg.region_ecc_fallback:
+                return None, ecc, f"direct: {why_direct}; keypoints: {why}", ""
             # the sub-pixel refiner refused the keypoint quad (occlusion, a rough affine model):
             # the keypoint detector's own ECC, with its own gate, then the refiner from there
             kd = self.keypoints
@@ -183,14 +200,21 @@ class LearnedDetector:
             c, ecc, _ = self._refine_direct(gray, np.asarray(hint, np.float64).reshape(4, 2), self.config.track_min_ecc)
             if c is not None:
                 return self._found(c, ecc, 1.0, [], t0, "track")
-        props = self.propose(bgr)
+        small, scale, props = self._peaks(bgr)
         accepted, reasons = [], [] if props else ["no proposal above the score threshold"]
-        for score, corners in props:
+        for score, raw in props:
             if accepted and score < self.config.copy_min_score:
                 break  # one marker found; weaker peaks are not looked at as copies
+            corners = self._corrected(small, scale, raw)
             if any(np.linalg.norm(corners.mean(0) - a[1].mean(0)) < 0.3 * _size(a[1]) for a in accepted):
                 continue  # a second peak on the marker already found
-            c, ecc, why, how = self._confirm(gray, corners, keypoints=not reasons and not accepted)
+            first = not reasons and not accepted
+            if not first and self.config.screen_min > 0:
+                sc = self.refiner.screen(gray, corners)
+                if sc is None or sc < self.config.screen_min:
+                    reasons.append(f"screen {0.0 if sc is None else sc:.2f} < {self.config.screen_min:.2f}")
+                    continue
+            c, ecc, why, how = self._confirm(gray, corners, keypoints=first)
             if c is None:
                 reasons.append(why)
                 continue
