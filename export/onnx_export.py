@@ -1,10 +1,13 @@
 """Export a trained ``RangeRegressor`` to one self-contained ONNX file and verify it.
 
 The file holds the differentiable geometry and the MLP (opset 17, no external data) and a
-``markerdepth`` metadata entry (JSON, see ``markerdepth.model_file``). After export the file
-is checked with ``onnx.checker`` and ONNX Runtime's outputs are compared with torch's on
-random valid inputs at batch sizes 1 and 64. It is written atomically: an interrupted export
-leaves no file behind.
+``markerdepth`` metadata entry (JSON, see ``markerdepth.model_file``). With a learned
+detector it also holds the proposer and the patch network: each part is exported alone and
+the three become branches of one graph, selected by the ``part`` input
+(``export/onnx_compose.py``), so that a call runs only the part it needs. After export the
+file is checked with ``onnx.checker`` and ONNX Runtime's outputs are compared with torch's on
+random valid inputs at batch sizes 1 and 64 (and each detector part on random frames and
+patches). It is written atomically: an interrupted export leaves no file behind.
 """
 from __future__ import annotations
 
@@ -15,10 +18,12 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from markerdepth.models.regressor import OUTPUT_NAMES, RangeRegressor
 
 from markerdepth.atomic import atomic_write_bytes
 from markerdepth.model_file import METADATA_KEY, validate_metadata
-from markerdepth.models.regressor import OUTPUT_NAMES, RangeRegressor
+
+from .onnx_compose import PART_INPUT, compose_parts
 
 OPSET = 17
 # float32 graph vs float32 torch: relative tolerance on every output
@@ -28,7 +33,7 @@ ATOL = 1e-4
 
 PROPOSAL_OUTPUT = "proposal"
 PATCH_OUTPUT = "patch_delta"
-DUMMY_IMAGE_HW = (16, 16)  # the image fed when only the range outputs are wanted
+PARTS = {"range": 0, "proposal": 1, "patch": 2}  # values of the ``part`` input of a learned-detector file
 
 
 class _ExportWrapper(torch.nn.Module):
@@ -40,22 +45,30 @@ class _ExportWrapper(torch.nn.Module):
         return self.model(corners, intrinsics)
 
 
-class _CombinedWrapper(torch.nn.Module):
-    """Range model, proposer and patch network in one graph: inputs ``corners``,
-    ``intrinsics``, ``image``, ``patch``; outputs the range names, ``proposal``
-    ``(1, 12, h/8, w/8)`` (heat as a probability) and ``patch_delta`` ``(N, 8)``. The parts share
-    no node; the runtime feeds a small dummy to the parts it does not need."""
+class _ProposerWrapper(torch.nn.Module):
+    """The proposer with its heat as a probability: ``(1, H, W, 3)`` -> ``(1, 12, H/8, W/8)``."""
 
-    def __init__(self, model: RangeRegressor, proposer: torch.nn.Module, patch_net: torch.nn.Module):
+    def __init__(self, proposer: torch.nn.Module):
         super().__init__()
-        self.model = model
         self.proposer = proposer
-        self.patch_net = patch_net
 
-    def forward(self, corners, intrinsics, image, patch):
+    def forward(self, image):
         out = self.proposer(image)
-        proposal = torch.cat([torch.sigmoid(out[:, :1]), out[:, 1:]], dim=1)
-        return (*self.model(corners, intrinsics), proposal, self.patch_net(patch))
+        return torch.cat([torch.sigmoid(out[:, :1]), out[:, 1:]], dim=1)
+
+
+def _to_onnx(module: torch.nn.Module, args: tuple, names: list[str], outputs: list[str], dyn: dict):
+    """``module`` (in eval mode: a wrapper left in training mode exports batch norm wrongly)
+    exported alone, as an ``onnx.ModelProto``."""
+    import onnx
+
+    buf = io.BytesIO()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        torch.onnx.export(module.eval(), args, buf, input_names=names, output_names=outputs,
+                          dynamic_axes={k: v for k, v in dyn.items() if k in names + outputs},
+                          opset_version=OPSET, dynamo=False)
+    return onnx.load_from_string(buf.getvalue())
 
 
 def random_valid_inputs(n: int, width_m: float, height_m: float, image_size=(640, 480), hfov_deg=62.0,
@@ -64,7 +77,11 @@ def random_valid_inputs(n: int, width_m: float, height_m: float, image_size=(640
     import math
 
     from markerdepth.camera import intrinsics_from_hfov
-    from markerdepth.geometry import marker_object_points, project_points, rotation_from_angles
+    from markerdepth.geometry import (
+        marker_object_points,
+        project_points,
+        rotation_from_angles,
+    )
 
     rng = np.random.default_rng(seed)
     K = intrinsics_from_hfov(hfov_deg, *image_size)
@@ -95,42 +112,34 @@ def export_onnx(model: RangeRegressor, metadata: dict, path, proposer: torch.nn.
     metadata = dict(metadata)
     metadata.setdefault("io", {})
     inputs = {"corners": "(B, 4, 2) float32 px, TL TR BR BL", "intrinsics": "(B, 4) float32 fx, fy, cx, cy px"}
-    names = ["corners", "intrinsics"]
     outputs = list(OUTPUT_NAMES)
     dyn = {n: {0: "batch"} for n in ["corners", "intrinsics", *OUTPUT_NAMES]}
     c, k = random_valid_inputs(8, model.width_m, model.height_m)
     args = (torch.from_numpy(c), torch.from_numpy(k))
-    wrapper: torch.nn.Module = _ExportWrapper(model).eval()
     if (proposer is None) != (patch_net is None):
         raise ValueError("export_onnx: give both the proposer and the patch network, or neither")
     if proposer is not None:
         proposer, patch_net = proposer.eval(), patch_net.eval()
         inputs["image"] = "(1, H, W, 3) float32 BGR 0-255, H and W multiples of 8"
         inputs["patch"] = "(N, 64, 64, 3) float32 BGR 0-255 canonical patches"
-        names += ["image", "patch"]
         dyn["image"] = {1: "height", 2: "width"}
         dyn["patch"] = {0: "patches"}
         dyn[PROPOSAL_OUTPUT] = {2: "cells_y", 3: "cells_x"}
         dyn[PATCH_OUTPUT] = {0: "patches"}
         args = (*args, torch.zeros(1, 240, 320, 3), torch.zeros(2, 64, 64, 3))
-        # a wrapper left in training mode exports batch norm wrongly
-        wrapper = _CombinedWrapper(model, proposer, patch_net).eval()
+        inputs["part"] = "int64 scalar: which part runs (io.parts)"
     metadata["io"] = {"inputs": inputs, "outputs": outputs, "opset": OPSET}
     if proposer is not None:
-        metadata["io"]["proposal_output"] = PROPOSAL_OUTPUT
-        metadata["io"]["patch_output"] = PATCH_OUTPUT
+        metadata["io"].update(proposal_output=PROPOSAL_OUTPUT, patch_output=PATCH_OUTPUT, part_input=PART_INPUT,
+                              parts=dict(PARTS))
     validate_metadata(metadata, "export metadata")
     if (proposer is not None) != (metadata["detector"].get("kind") == "learned"):
         raise ValueError("export_onnx: a proposer needs a detector entry of kind 'learned', and only then")
-    buf = io.BytesIO()
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        torch.onnx.export(
-            wrapper, args, buf, input_names=names,
-            output_names=outputs + ([PROPOSAL_OUTPUT, PATCH_OUTPUT] if proposer is not None else []),
-            dynamic_axes=dyn, opset_version=OPSET, dynamo=False,
-        )
-    proto = onnx.load_from_string(buf.getvalue())
+    proto = _to_onnx(_ExportWrapper(model), args[:2], ["corners", "intrinsics"], outputs, dyn)
+    if proposer is not None:
+        parts = [proto, _to_onnx(_ProposerWrapper(proposer), args[2:3], ["image"], [PROPOSAL_OUTPUT], dyn),
+                 _to_onnx(patch_net, args[3:], ["patch"], [PATCH_OUTPUT], dyn)]
+        proto = compose_parts(parts, part_defaults(), OPSET)
     entry = proto.metadata_props.add()
     entry.key = METADATA_KEY
     entry.value = json.dumps(metadata, allow_nan=False)
@@ -144,9 +153,15 @@ def export_onnx(model: RangeRegressor, metadata: dict, path, proposer: torch.nn.
     return report
 
 
-def dummy_feeds() -> dict:
-    """What a combined graph is fed for the parts whose outputs are not wanted."""
-    return {"image": np.zeros((1, *DUMMY_IMAGE_HW, 3), np.float32), "patch": np.zeros((1, 64, 64, 3), np.float32)}
+def part_defaults() -> dict[str, np.ndarray]:
+    """The inputs a learned-detector graph uses when the caller does not feed them: empty
+    batches, and an 8 x 8 image (the proposer's batch is fixed at 1)."""
+    return {"corners": np.zeros((0, 4, 2), np.float32), "intrinsics": np.zeros((0, 4), np.float32),
+            "image": np.zeros((1, 8, 8, 3), np.float32), "patch": np.zeros((0, 64, 64, 3), np.float32)}
+
+
+def _part(name: str) -> dict:
+    return {PART_INPUT: np.array(PARTS[name], np.int64)}
 
 
 def verify_against_torch(model: RangeRegressor, onnx_bytes: bytes, proposer: torch.nn.Module | None = None,
@@ -155,7 +170,9 @@ def verify_against_torch(model: RangeRegressor, onnx_bytes: bytes, proposer: tor
     detector's networks, on random frames of two sizes and 5 random patches); raise on mismatch."""
     import onnxruntime as ort
 
-    sess = ort.InferenceSession(onnx_bytes, providers=["CPUExecutionProvider"])
+    so = ort.SessionOptions()
+    so.log_severity_level = 3  # not ORT's notice that the defaulted inputs are not constants
+    sess = ort.InferenceSession(onnx_bytes, sess_options=so, providers=["CPUExecutionProvider"])
     worst = 0.0
     pairs = []
     for n, seed in ((1, 1), (64, 2)):
@@ -164,7 +181,7 @@ def verify_against_torch(model: RangeRegressor, onnx_bytes: bytes, proposer: tor
             ref = [t.numpy() for t in model(torch.from_numpy(c), torch.from_numpy(k))]
         feed = {"corners": c, "intrinsics": k}
         if proposer is not None:
-            feed.update(dummy_feeds())
+            feed.update(_part("range"))
         got = sess.run(list(OUTPUT_NAMES), feed)
         pairs += [(name, a, b, n) for name, a, b in zip(OUTPUT_NAMES, ref, got)]
     if proposer is not None:
@@ -175,14 +192,12 @@ def verify_against_torch(model: RangeRegressor, onnx_bytes: bytes, proposer: tor
             with torch.no_grad():
                 out = proposer(torch.from_numpy(img))
                 ref = torch.cat([torch.sigmoid(out[:, :1]), out[:, 1:]], dim=1).numpy()
-            got = sess.run([PROPOSAL_OUTPUT], {"corners": c, "intrinsics": k, "image": img,
-                                               "patch": dummy_feeds()["patch"]})[0]
+            got = sess.run([PROPOSAL_OUTPUT], {**_part("proposal"), "image": img})[0]
             pairs.append((PROPOSAL_OUTPUT, ref, got, 1))
         patch = rng.uniform(0, 255, (5, 64, 64, 3)).astype(np.float32)
         with torch.no_grad():
             ref = patch_net(torch.from_numpy(patch)).numpy()
-        got = sess.run([PATCH_OUTPUT], {"corners": c, "intrinsics": k, "patch": patch, **{
-            "image": dummy_feeds()["image"]}})[0]
+        got = sess.run([PATCH_OUTPUT], {**_part("patch"), "patch": patch})[0]
         pairs.append((PATCH_OUTPUT, ref, got, 5))
     for name, a, b, n in pairs:
         if a.shape != b.shape:

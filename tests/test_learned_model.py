@@ -26,12 +26,32 @@ def test_the_file_carries_the_learned_detector(tiny_learned_model):
 
     r = Ranger(tiny_learned_model, hfov_deg=62)
     assert r.detector_kind == "learned"
-    assert r.metadata["schema_version"] == 2 and r.metadata["detector"]["kind"] == "learned"
-    assert {"image", "patch"} <= set(r.metadata["io"]["inputs"])
+    assert r.metadata["schema_version"] == 3 and r.metadata["detector"]["kind"] == "learned"
+    assert {"image", "patch", "part"} <= set(r.metadata["io"]["inputs"])
     report = json.loads((tiny_learned_model.parent / "report.json").read_text())
     assert report["export"]["checked_proposer"] is True
     assert report["validation"]["detector"] == "learned"
     assert report["proposer"]["validation"]["recall_top3"] > 0.5
+
+
+def test_one_call_runs_only_the_part_asked_for(tiny_learned_model):
+    """Version 3: the `part` input picks one branch; the outputs of the others come back empty,
+    and the inputs not fed take their (empty) defaults."""
+    r = Ranger(tiny_learned_model, hfov_deg=62)
+    io, sess = r.metadata["io"], r.session
+    names = [o.name for o in sess.get_outputs()]
+    rng = np.random.default_rng(0)
+    img = rng.uniform(0, 255, (1, 48, 64, 3)).astype(np.float32)
+    out = dict(zip(names, sess.run(names, {io["part_input"]: np.array(io["parts"]["proposal"], np.int64), "image": img})))
+    assert out[io["proposal_output"]].shape == (1, 12, 6, 8)
+    assert out[io["patch_output"]].shape[0] == 0 and out["range_m"].shape[0] == 0
+    patches = rng.uniform(0, 255, (2, 64, 64, 3)).astype(np.float32)
+    out = dict(zip(names, sess.run(names, {io["part_input"]: np.array(io["parts"]["patch"], np.int64), "patch": patches})))
+    assert out[io["patch_output"]].shape == (2, 8) and np.all(np.isfinite(out[io["patch_output"]]))
+    assert out[io["proposal_output"]].shape[0] == 0
+    c = np.array([[[200, 150], [440, 150], [440, 330], [200, 330]]], np.float32)
+    res = r.regress(c, r.intrinsics(640, 480)[None])
+    assert res["range_m"].shape == (1,) and 0.3 < res["range_m"][0] < 3.0
 
 
 def test_learned_detector_finds_near_markers_to_subpixel(tiny_learned_model):

@@ -1,10 +1,11 @@
 """The model file contract: one ONNX file whose metadata (key ``markerdepth``, JSON) carries
 everything the runtime needs. Torch-free; validated on load, schema version first.
 
-Metadata schema, version 2 (version 1 files, which have no proposer, still load)::
+Metadata schema, version 3 (version 1 files, which have no proposer, and version 2 files still
+load)::
 
     {
-      "schema_version": 2,
+      "schema_version": 3,
       "format": "markerdepth-range-model",
       "package_version": "0.1.0",
       "created_utc": "...",
@@ -18,15 +19,19 @@ Metadata schema, version 2 (version 1 files, which have no proposer, still load)
                         "image": "(1, H, W, 3) float32 BGR", "patch": "(N, 64, 64, 3) float32 BGR"
                         # these two: learned detector only},
              "outputs": [names...],
-             "proposal_output": "proposal", "patch_output": "patch_delta"  # learned detector only},
+             "proposal_output": "proposal", "patch_output": "patch_delta",
+             "part_input": "part", "parts": {"range": 0, "proposal": 1, "patch": 2}  # learned detector only},
       "power_fit": {"a", "b", "c", "area": "box", "unit": "m", "n": int} | null,
       "training": {...summary: sizes, seconds, validation errors}
     }
 
-With a learned detector the graph holds three parts that share no node: the range model
-(``corners``, ``intrinsics`` -> the range outputs), the proposer network (``image`` ->
-``proposal``) and the patch network (``patch`` -> ``patch_delta``); the runtime feeds a small
-dummy to the parts it does not need. Version 2 added the learned detector.
+With a learned detector the graph holds three parts: the range model (``corners``,
+``intrinsics`` -> the range outputs), the proposer network (``image`` -> ``proposal``) and the
+patch network (``patch`` -> ``patch_delta``). Since version 3 they are branches of ``If`` nodes
+chosen by the int64 scalar input ``part`` (``io.parts``), every other input has a default, and
+a call runs only the chosen part; the other outputs come back empty. In version 2 (which added
+the learned detector) they sat side by side, and the runtime feeds a small dummy to the parts it
+does not need.
 """
 from __future__ import annotations
 
@@ -40,7 +45,7 @@ import numpy as np
 from .errors import ModelFileError
 
 METADATA_KEY = "markerdepth"
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 DETECTOR_KINDS = ("sift-magsac-ecc", "learned")
 FORMAT = "markerdepth-range-model"
 REQUIRED = ("marker", "template", "detector", "camera", "io")
@@ -100,6 +105,11 @@ def validate_metadata(meta, source: str = "model") -> dict:
                 or not io.get("proposal_output") or not io.get("patch_output"):
             raise ModelFileError(f"{source}: a learned detector needs detector.proposer, 'image' and 'patch' "
                                  "inputs, io.proposal_output and io.patch_output")
+        parts = io.get("parts")
+        if version >= 3 and (not io.get("part_input") or not isinstance(parts, dict)
+                             or set(parts) != {"range", "proposal", "patch"}):
+            raise ModelFileError(f"{source}: a version-3 learned detector needs io.part_input and io.parts "
+                                 "(range, proposal, patch)")
     cam = meta["camera"]
     if cam.get("mode") not in ("hfov", "calibrated"):
         raise ModelFileError(f"{source}: camera mode {cam.get('mode')!r} is not 'hfov' or 'calibrated'")

@@ -64,13 +64,19 @@ class Ranger:
         if detector == "learned" and kind != "learned":
             raise InputError(f"{self.model_path}: this model has no learned detector (kind {kind!r}); "
                              "retrain it with this markerdepth, or use the classical detector")
-        self._feeds: dict = {}
         self.learned: LearnedDetector | None = None
+        self._part: dict[str, dict] = {}
         if kind == "learned":
-            # the graph's two parts share no node: feed a dummy to the part not wanted
-            # (zero-sized batches where the graph allows it: ORT then skips most of that part's work)
-            self._feeds = {"image": np.zeros((1, 16, 16, 3), np.float32), "patch": np.zeros((0, 64, 64, 3), np.float32),
-                           "corners": np.zeros((0, 4, 2), np.float32), "intrinsics": np.zeros((0, 4), np.float32)}
+            io = self.metadata["io"]
+            if io.get("part_input"):  # version 3: the graph runs only the part named by the `part` input
+                self._part = {k: {io["part_input"]: np.array(v, np.int64)} for k, v in io["parts"].items()}
+            else:  # version 2: the parts sit side by side; dummies for those not wanted (zero-sized batches
+                # where the graph allows it: ORT then skips most of that part's work)
+                dummy = {"image": np.zeros((1, 16, 16, 3), np.float32), "patch": np.zeros((0, 64, 64, 3), np.float32),
+                         "corners": np.zeros((0, 4, 2), np.float32), "intrinsics": np.zeros((0, 4), np.float32)}
+                self._part = {"range": {k: dummy[k] for k in ("image", "patch")},
+                              "proposal": {k: dummy[k] for k in ("patch", "corners", "intrinsics")},
+                              "patch": {k: dummy[k] for k in ("image", "corners", "intrinsics")}}
             if detector != "classical":
                 pcfg = ProposerConfig.from_dict(self.metadata["detector"].get("proposer"))
                 tpl = template if template.shape[:2] == self.detector.template.shape else cv2.resize(
@@ -86,11 +92,11 @@ class Ranger:
         return self.learned is not None
 
     def _run_proposer(self, x: np.ndarray) -> np.ndarray:
-        out = self.session.run([self.metadata["io"]["proposal_output"]], {**self._feeds, "image": x})
+        out = self.session.run([self.metadata["io"]["proposal_output"]], {**self._part["proposal"], "image": x})
         return out[0][0]
 
     def _run_patch(self, patches: np.ndarray) -> np.ndarray:
-        return self.session.run([self.metadata["io"]["patch_output"]], {**self._feeds, "patch": patches})[0]
+        return self.session.run([self.metadata["io"]["patch_output"]], {**self._part["patch"], "patch": patches})[0]
 
     # -------------------------------------------------------------- camera
     def intrinsics(self, width: int, height: int) -> np.ndarray:
@@ -131,9 +137,7 @@ class Ranger:
         k = np.asarray(intrinsics, np.float32).reshape(-1, 4)
         if len(c) != len(k):
             raise InputError(f"regress: {len(c)} corner sets but {len(k)} intrinsics rows")
-        feed = {"corners": c, "intrinsics": k}
-        if self._feeds:
-            feed["image"], feed["patch"] = self._feeds["image"], self._feeds["patch"]
+        feed = {"corners": c, "intrinsics": k, **self._part.get("range", {})}
         outs = self.session.run(self.output_names, feed)
         return {n: np.asarray(v, np.float64) for n, v in zip(self.output_names, outs)}
 
