@@ -8,7 +8,10 @@ up to 55 deg, roll up to 20 deg, clutter, blur, noise, JPEG 60-95), range 0.6-6 
 the marker's width / 0.40 m, at ``--hfov`` (default: the model's camera; another value tests
 another lens); ``--absent`` scenes without the marker. Each frame is decoded once; the whole
 runtime path (``Ranger.range`` on the decoded array: detection, refinement, the ONNX range
-model) is timed per frame, the two detectors alternating, on one core.
+model) is timed per frame, the two detectors alternating, on one core. Each frame is ranged
+``--repeat`` times (default 3) and its time is the fastest of them: on a shared machine other
+processes' interruptions otherwise dominate the tail (the first pass's times are reported
+too, as ``ms_first_pass``). Detection is deterministic, so the repeats return the same result.
 
 Reports, per detector: detection rate overall, by the marker's shortest side and by view
 angle; RMS corner error (median, p90) on the correctly detected frames; range error (median,
@@ -87,12 +90,13 @@ def main(argv=None) -> int:
     ap.add_argument("--frames", type=int, default=300, help="scenes with the marker (default 300)")
     ap.add_argument("--absent", type=int, default=1000, help="scenes without it (default 1000)")
     ap.add_argument("--seed", type=int, default=0, help="offset added to the scene seeds (default 0)")
+    ap.add_argument("--repeat", type=int, default=3, help="time each frame this many times, keep the fastest (default 3)")
     ap.add_argument("--only-learned", action="store_true", help="skip the classical detector (quick tuning runs)")
     ap.add_argument("--refine", metavar="JSON", help='override refiner settings, e.g. \'{"max_pixels": 600}\'')
     ap.add_argument("--json", help="also write the numbers as JSON here")
     args = ap.parse_args(argv)
-    if args.frames < 1 or args.absent < 0:
-        ap.error("--frames must be >= 1 and --absent >= 0")
+    if args.frames < 1 or args.absent < 0 or args.repeat < 1:
+        ap.error("--frames and --repeat must be >= 1 and --absent >= 0")
     import torch
 
     from markerdepth.model_file import decode_template
@@ -135,23 +139,32 @@ def main(argv=None) -> int:
     names = list(rangers)
     res = {n: [] for n in names}
     ms = {n: [] for n in names}
+    first = {n: [] for n in names}
     for i, f in enumerate(frames + absent):
         order = names if i % 2 == 0 else names[::-1]
-        for n in order:
-            a = time.perf_counter()
-            out = rangers[n].range(f)
-            ms[n].append((time.perf_counter() - a) * 1000.0)
-            res[n].append(out)
+        best = {n: math.inf for n in names}
+        for rep in range(args.repeat):
+            for n in order:
+                a = time.perf_counter()
+                out = rangers[n].range(f)
+                t = (time.perf_counter() - a) * 1000.0
+                best[n] = min(best[n], t)
+                if rep == 0:
+                    first[n].append(t)
+                    res[n].append(out)
+        for n in names:
+            ms[n].append(best[n])
     nf = len(frames)
     scores = {n: score(res[n][:nf], labels, res[n][nf:], np.asarray(ms[n][:nf])) for n in names}
     for n in names:
         scores[n]["ms_absent"] = summary_ms(ms[n][nf:])
+        scores[n]["ms_first_pass"] = summary_ms(first[n][:nf])
         if "classical" in ms:
             scores[n]["per_frame_ratio_vs_classical"] = float(np.median(np.asarray(ms[n][:nf]) /
                                                                        np.asarray(ms["classical"][:nf])))
     out = {"benchmark": "bench_detector", "model": str(args.model), "marker": m, "hfov_deg": hfov,
            "range_m": [0.6 * k, 6.0 * k], "frames": nf, "absent": len(absent), "targets_issue4": TARGETS,
-           "seeds": [SEED_FRAMES + args.seed, SEED_ABSENT + args.seed], "detectors": scores,
+           "seeds": [SEED_FRAMES + args.seed, SEED_ABSENT + args.seed], "repeat": args.repeat, "detectors": scores,
            "training": {"seconds": meta.get("training", {}).get("seconds")}, "host": host_info(),
            "total_s": round(time.perf_counter() - t0, 1)}
     if args.json:
@@ -178,11 +191,15 @@ def report(out: dict) -> None:
         re = v["range_error"]
         rows.append([n, num(v["corner_rms_px"]["median"]), num(v["corner_rms_px"]["p90"]), pct(re["median"], 2),
                      pct(re["p90"], 2), num(v["ms"]["median"], 1), num(v["ms"]["p90"], 1), num(v["ms"]["p99"], 1),
-                     num(v["ms_absent"]["median"], 1), num(v.get("per_frame_ratio_vs_classical"), 3)])
-    rows.append(["target", "<= 0.5", "", "<= 0.5 %", "<= 2 %", "<= 10", "", "<= 20", "", ""])
+                     num(v["ms_absent"]["median"], 1), num(v.get("per_frame_ratio_vs_classical"), 3),
+                     f"{num(v['ms_first_pass']['median'], 1)} / {num(v['ms_first_pass']['p99'], 1)}"
+                     if "ms_first_pass" in v else ""])
+    rows.append(["target", "<= 0.5", "", "<= 0.5 %", "<= 2 %", "<= 10", "", "<= 20", "", "", ""])
     print()
     print(md_table(["detector", "corner RMS median px", "p90 px", "range err median", "p90", "ms median",
-                    "ms p90", "ms p99", "ms absent median", "per-frame ratio vs classical"], rows))
+                    "ms p90", "ms p99", "ms absent median", "per-frame ratio vs classical",
+                    "first pass ms median / p99"], rows))
+    print(f"\n(times: the fastest of {out.get('repeat', 1)} passes per frame; the first pass's in the last column)")
     print(f"\n(training of this model: {out['training']['seconds']} s; this run {out['total_s']} s)")
 
 
