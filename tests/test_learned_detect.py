@@ -193,3 +193,47 @@ def test_bad_image_is_refused():
         _detector(PerfectProposer([], (64, 64))).detect(np.zeros((64, 64, 3), np.float32))
     with pytest.raises(InputError, match="shape"):
         _detector(PerfectProposer([], (64, 64))).detect(np.zeros((64, 64, 2), np.uint8))
+
+
+def _tag_template():
+    """A tag36h11 tag with one white cell of quiet zone all round (as printed), 400 px, BGR."""
+    d = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_APRILTAG_36h11)
+    tag = cv2.aruco.generateImageMarker(d, 0, 320)
+    return cv2.cvtColor(cv2.copyMakeBorder(tag, 40, 40, 40, 40, cv2.BORDER_CONSTANT, value=255), cv2.COLOR_GRAY2BGR)
+
+
+def test_self_similar_turns():
+    """A tag looks alike under every quarter turn (its border), a photograph under none."""
+    from markerdepth.detect.learned import self_similar_turns
+
+    assert self_similar_turns(_tag_template()) == (1, 2, 3)
+    assert self_similar_turns(TPL) == ()
+    assert self_similar_turns(np.full((40, 40), 128, np.uint8)) == ()
+
+
+def test_a_turned_tag_proposed_with_relabelled_corners_is_found():
+    """The proposer (trained on small rolls) proposes a tag seen upside down with its corners in
+    the wrong order: the direct refinement fails, the relabelled corners are screened, and the
+    right turn is refined to the true corners (`learned/turned`). Without the turns the wrong
+    labelling is refined instead (measured on rendered tags at any roll: 73 % correct corners
+    without, 92 % with)."""
+    global TPL
+    tag, saved = _tag_template(), TPL
+    try:
+        TPL = tag
+        q = _quad(320, 240, 170, 170, skew=6)
+        img = cv2.GaussianBlur(_scene([q], seed=4), (0, 0), 0.8)  # a camera's blur: a pasted two-level
+        # template is a degenerate fit (its tone curve is its offset)
+        wrong = np.roll(q, 2, axis=0)  # as if turned by 180 deg
+        det = _detector(PerfectProposer([wrong], (640, 480)), region_keypoints=False)
+        assert det.turns == (1, 2, 3)
+        out = det.detect(img)
+        assert out.found, out.reason
+        # the right labelling (a wrong one is ~170 px off); on this pasted two-level tag the fit
+        # itself drifts by a few px (rendered tags: 0.19 px median, benchmarks/README.md)
+        assert out.extra["model"] == "learned/turned" and _rms(out.corners, q) < 17
+        off = _detector(PerfectProposer([wrong], (640, 480)), region_keypoints=False, try_rotations=False)
+        res = off.detect(img)
+        assert not res.found or _rms(res.corners, q) > 100
+    finally:
+        TPL = saved

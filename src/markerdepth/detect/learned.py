@@ -57,7 +57,7 @@ class ProposerConfig:
     region_keypoints: bool = True  # try keypoints near a proposal the direct refinement did not confirm
     region_pad: float = 0.5      # keypoint region: the proposal's box grown by this times its size
     region_marker_px: float = 96.0  # the region is shrunk so the marker spans at most this
-    region_level_match: bool = False  # match only the template scales near the proposal's (faster, finds less)
+    region_level_match: bool = True  # match only the template scales near the proposal's (measured: faster, and finds as many)
     small_side_px: float = 30.0  # quads with a shorter side need more correlation (few pixels fit by chance) ...
     small_min_ecc: float = 0.9   # ... rising linearly to this at min_side_px (0.7 -> 0.9 over 30 -> 8 px)
     min_side_px: float = 8.0
@@ -66,6 +66,8 @@ class ProposerConfig:
     fallback_classical: bool = False  # search the whole frame with keypoints when no proposal is confirmed (slow)
     screen_min: float = 0.3      # proposals after the first are refined only when the quick screen reaches this
     region_ecc_fallback: bool = False  # a keypoint quad the refiner refuses gets the keypoint detector's ECC (slow)
+    try_rotations: bool = True   # a refused first proposal is screened with its corners relabelled by the
+    # quarter turns under which the template looks alike (a tag: its border), see ``self_similar_turns``
 
     @classmethod
     def from_dict(cls, d: dict | None) -> "ProposerConfig":
@@ -97,6 +99,7 @@ class LearnedDetector:
         self.keypoints = keypoints
         self.refiner = refiner
         self.config = config or ProposerConfig()
+        self.turns = self_similar_turns(refiner.template)
 
     def propose(self, bgr: np.ndarray) -> list[tuple[float, np.ndarray]]:
         """Candidate quads ``[(score, corners (4, 2) frame px)]``, best first: the proposer's
@@ -159,9 +162,20 @@ class LearnedDetector:
         """The proposal refined directly, else (``keypoints``: the first proposal only, which
         bounds the time per frame) keypoints near it."""
         cfg = self.config
-        c, ecc, why_direct = self._refine_direct(gray, corners, cfg.min_ecc_direct)
-        if c is not None:
-            return c, ecc, "", "direct"
+        turns = [0]
+        if cfg.try_rotations and self.turns:
+            # the proposer was trained on rolls up to --max-roll: a marker that looks alike turned by
+            # 90 / 180 deg further round is proposed with its corners relabelled. The relabellings
+            # are screened without robust weights (with them, a tag's wrong turn refines to a
+            # correlation of 0.99: the differing code cells are weighted out) and the best two refined
+            sc = {k: self.refiner.screen(gray, np.roll(corners, -k, axis=0), weighted=False) for k in (0, *self.turns)}
+            turns = sorted(sc, key=lambda k: -(-1.0 if sc[k] is None else sc[k]))[:2]
+        why_direct = ""
+        for k in turns:
+            c, ecc, why = self._refine_direct(gray, np.roll(corners, -k, axis=0), cfg.min_ecc_direct)
+            if c is not None:
+                return c, ecc, "", "direct" if k == 0 else "turned"
+            why_direct = why_direct or why
         if not (cfg.region_keypoints and keypoints):
             return None, ecc, f"direct: {why_direct}", ""
         det = self.keypoints.detect_near(gray, corners, pad=cfg.region_pad, max_marker_px=cfg.region_marker_px,
@@ -243,6 +257,28 @@ class LearnedDetector:
             extra["others"] = [np.round(o, 3).tolist() for o in others]
         return Detection(True, corners=np.asarray(corners, np.float64), score=conf, ecc=float(ecc),
                          ms=(time.perf_counter() - t0) * 1000, extra=extra)
+
+
+def self_similar_turns(template: np.ndarray, min_corr: float = 0.3) -> tuple[int, ...]:
+    """The quarter turns ``k`` (1, 2, 3: 90, 180, 270 deg clockwise relabellings of the corners)
+    under which ``template`` (grey or BGR uint8) correlates with itself at ``min_corr`` or more
+    (zero-mean normalised, on a 64 px copy): 1 and 3 only for a square-ish template (aspect
+    within 10 %). A tag's border makes it alike under every turn; a photograph under none."""
+    g = template if template.ndim == 2 else cv2.cvtColor(template, cv2.COLOR_BGR2GRAY)
+    h, w = g.shape[:2]
+    square = abs(w / h - 1.0) <= 0.1
+    small = cv2.resize(g, (64, 64) if square else (64, max(8, round(64 * h / w))),
+                       interpolation=cv2.INTER_AREA).astype(np.float64)
+    small -= small.mean()
+    norm = float((small * small).sum())
+    if norm <= 0:
+        return ()
+    out = []
+    for k in ((1, 2, 3) if square else (2,)):
+        rot = np.rot90(small, -k)  # clockwise: the template's corner k lands where TL was
+        if float((small * rot).sum()) / norm >= min_corr:
+            out.append(k)
+    return tuple(out)
 
 
 def visible_fraction(corners: np.ndarray, size: tuple[int, int]) -> float:

@@ -158,6 +158,8 @@ class QuadRefiner:
             raise InputError("template: the template is flat (no texture to align)")
         self.config = config or RefineConfig()
         self.template = t
+        if t.ndim == 3 and np.array_equal(t[..., 0], t[..., 1]) and np.array_equal(t[..., 0], t[..., 2]):
+            t = t[..., 0]  # a grey template stored as BGR: one channel (three equal ones make the fit singular)
         self.th, self.tw = t.shape[:2]
         self.outline = outline(self.tw, self.th)
         self.levels: list[Level] = []
@@ -189,12 +191,14 @@ class QuadRefiner:
         res.ms = (time.perf_counter() - t0) * 1000.0
         return res
 
-    def screen(self, gray: np.ndarray, corners: np.ndarray) -> float | None:
+    def screen(self, gray: np.ndarray, corners: np.ndarray, weighted: bool = True) -> float | None:
         """How well the template explains the frame at ``corners`` ``(4, 2)`` px as they are
-        (no alignment): the robustly weighted correlation (see :class:`RefineResult`'s ``ecc``)
-        of the coarse stage's smoothed template over ``coarse_pixels`` pixels, about a tenth of
-        the cost of :meth:`refine`. A cheap screen before refining a weak candidate; None when
-        the quad is implausible or too few pixels are usable. Same input errors as ``refine``."""
+        (no alignment): the robustly weighted correlation (see :class:`RefineResult`'s ``ecc``;
+        ``weighted=False``: every pixel counts alike) of the coarse stage's smoothed template over
+        ``coarse_pixels`` pixels, about a third of the cost of :meth:`refine`. A cheap screen
+        before refining a weak candidate, and (unweighted) the way to tell the turns of a
+        self-similar marker apart: robust weights would drop the cells that differ. None when the
+        quad is implausible or too few pixels are usable. Same input errors as ``refine``."""
         c0 = _check_inputs(gray, corners)
         cfg = self.config
         if quad_problem(c0, cfg.min_side_px) or not _overlaps(c0, gray.shape):
@@ -211,6 +215,8 @@ class QuadRefiner:
             return None
         B = lvl.basis(lvl.prepared(sig_t)[0][idx], idx)
         Iw = self._sample(_Stage(img, np.eye(3)), H_s, lvl, idx)
+        if not weighted:
+            return _correlation(B, Iw, lvl.C)
         w = self._robust_appearance(B, Iw, max(cfg.prefit_iters, 2))[1]
         return _correlation(B, Iw, lvl.C, w[:, 0])
 
@@ -375,10 +381,15 @@ class QuadRefiner:
             gy = (Gy @ a + GyT @ q)[:, None]
             J[:, :8] = gx * X1 + gy * X2
             Jw = J * w
+            M, rhs = (Jw.T @ J).astype(np.float64), (Jw.T @ Iw).astype(np.float64)
             try:
-                sol = np.linalg.solve((Jw.T @ J).astype(np.float64), (Jw.T @ Iw).astype(np.float64))
-            except np.linalg.LinAlgError:
-                return H_s, n, "singular normal equations (flat region)", (None, 0.0)
+                sol = np.linalg.solve(M, rhs)
+            except np.linalg.LinAlgError:  # e.g. a binary template, whose T^2 is its offset: a trace of ridge
+                M.flat[::M.shape[0] + 1] += 1e-9 * (np.trace(M) + 1.0)
+                try:
+                    sol = np.linalg.solve(M, rhs)
+                except np.linalg.LinAlgError:
+                    return H_s, n, "singular normal equations (flat region)", (None, 0.0)
             sol32 = sol.astype(np.float32)
             coef = sol32[8:]
             ae = np.abs(Iw - J @ sol32)
