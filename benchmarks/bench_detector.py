@@ -93,6 +93,8 @@ def main(argv=None) -> int:
     ap.add_argument("--repeat", type=int, default=3, help="time each frame this many times, keep the fastest (default 3)")
     ap.add_argument("--only-learned", action="store_true", help="skip the classical detector (quick tuning runs)")
     ap.add_argument("--refine", metavar="JSON", help='override refiner settings, e.g. \'{"max_pixels": 600}\'')
+    ap.add_argument("--proposer", metavar="JSON", help='override the learned detector\'s settings (ProposerConfig), '
+                    'e.g. \'{"region_level_match": true}\'')
     ap.add_argument("--json", help="also write the numbers as JSON here")
     args = ap.parse_args(argv)
     if args.frames < 1 or args.absent < 0 or args.repeat < 1:
@@ -117,6 +119,13 @@ def main(argv=None) -> int:
         lrn = rangers["learned"].learned
         base = lrn.refiner.config.to_dict()
         lrn.refiner = QuadRefiner(lrn.refiner.template, RefineConfig.from_dict({**base, **json.loads(args.refine)}))
+    if args.proposer:
+        import json
+
+        from markerdepth.detect.learned import ProposerConfig
+
+        lrn = rangers["learned"].learned
+        lrn.config = ProposerConfig.from_dict({**lrn.config.to_dict(), **json.loads(args.proposer)})
     if args.only_learned:
         del rangers["classical"]
     meta = rangers["learned"].metadata
@@ -164,7 +173,8 @@ def main(argv=None) -> int:
                                                                        np.asarray(ms["classical"][:nf])))
     out = {"benchmark": "bench_detector", "model": str(args.model), "marker": m, "hfov_deg": hfov,
            "range_m": [0.6 * k, 6.0 * k], "frames": nf, "absent": len(absent), "targets_issue4": TARGETS,
-           "seeds": [SEED_FRAMES + args.seed, SEED_ABSENT + args.seed], "repeat": args.repeat, "detectors": scores,
+           "seeds": [SEED_FRAMES + args.seed, SEED_ABSENT + args.seed], "repeat": args.repeat,
+           "overrides": {"refine": args.refine, "proposer": args.proposer}, "detectors": scores,
            "training": {"seconds": meta.get("training", {}).get("seconds")}, "host": host_info(),
            "total_s": round(time.perf_counter() - t0, 1)}
     if args.json:

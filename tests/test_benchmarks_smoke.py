@@ -31,11 +31,13 @@ def test_bench_detector_smoke(tiny_learned_model, tmp_path):
     quotes."""
     out = tmp_path / "d.json"
     r = subprocess.run([sys.executable, str(REPO / "benchmarks" / "bench_detector.py"), "--model",
-                        str(tiny_learned_model), "--frames", "4", "--absent", "2", "--repeat", "2", "--json", str(out)],
+                        str(tiny_learned_model), "--frames", "4", "--absent", "2", "--repeat", "2", "--json", str(out),
+                        "--proposer", '{"region_level_match": false}', "--refine", '{"fine_iters": 5}'],
                        capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-2000:]
     data = json.loads(out.read_text())
     assert data["repeat"] == 2 and set(data["detectors"]) == {"learned", "classical"}
+    assert data["overrides"]["proposer"] == '{"region_level_match": false}'
     for v in data["detectors"].values():
         assert v["n"] == 4 and v["n_absent"] == 2
         assert v["ms"]["median"] <= v["ms_first_pass"]["median"] + 1e-9

@@ -51,7 +51,10 @@ def register(sub) -> None:
     p.add_argument("--patch-steps", type=int, default=1000,
                    help="training steps of the patch network, 128 patches each (default 1000)")
     p.add_argument("--max-roll", type=float, default=45.0,
-                   help="largest camera roll the proposer is trained for, degrees (default 45)")
+                   help="largest camera roll the proposer is trained for, degrees (default 45). Large values "
+                        "suit only markers that look different when turned by 90 degrees: the proposer "
+                        "predicts the corners in the template's order, and for a tag36h11 tag trained with "
+                        "180 it found nothing (measured)")
     p.set_defaults(func=run)
 
 
