@@ -89,7 +89,10 @@ class LearnedDetector:
     passes on the working frame). Each proposal's corners are then refined photometrically at
     full resolution (``QuadRefiner``) and must reach ``min_ecc_direct``; a proposal that fails
     is tried once more with keypoints in its region (``keypoints.detect_near``), refined the
-    same way and held to ``min_ecc``.
+    same way and held to ``min_ecc``. For a template that looks alike under quarter turns
+    (``turns``, from :func:`self_similar_turns`) the first proposal's corner labellings are
+    screened first and the best two refined. Later proposals are screened
+    (``QuadRefiner.screen``) before they are refined.
     """
 
     def __init__(self, run_proposer, run_patch, keypoints: TemplateDetector, refiner: QuadRefiner,
