@@ -18,12 +18,17 @@ Method: inverse-compositional Gauss-Newton (Baker & Matthews) on the template, c
 * appearance: per pixel ``frame = sum_c (a_c T_c + q_c T_c^2) + b + c x + d y`` over the
   template's channels (grey, or BGR so that a colour cast cannot bias the fit), i.e. gain, tone
   curve and a linear illumination gradient, solved jointly with the geometry each iteration
-  (appearance cannot leak into the geometry); Huber, then Tukey weights (occluders, glare);
+  (appearance cannot leak into the geometry); Huber, then Tukey weights (occluders, glare),
+  optionally fitted on the appearance alone before the first step (``prefit_iters``) and used
+  to weight the final correlation (``weighted_ecc``): the learned detector's settings;
 * blur: after the fine stage the frame's blur is estimated (a Gaussian of continuous sigma,
   folded into the template's smoothing, or a linear motion streak from a small bank) by the
   correlation it gives, and the fit is repeated with the template blurred alike and the rim
   widened by the blur's reach (a symmetric blur mismatch otherwise biases the fit at the mask's
   border, and the motion-blurred edge is contaminated over half the streak).
+
+:meth:`QuadRefiner.screen` scores corners as given (no alignment), for a cheap look at a weak
+candidate or at the turns of a self-similar marker.
 
 Pixel convention (the project's): the marker's physical outline is the template's outer pixel
 boundary, template pixel coordinates ``(-0.5, -0.5) .. (w - 0.5, h - 0.5)``, mapped into the
