@@ -18,6 +18,8 @@ import cv2
 import numpy as np
 import torch
 
+from markerdepth.kernels import motion_kernel
+
 
 @dataclass
 class PhotometricParams:
@@ -81,24 +83,6 @@ def light_field(rng: np.random.Generator, w: int, h: int, illumination: float, v
     field = np.clip(field, 0.05, 3.0)
     field3 = field[..., None] * np.asarray(scale, np.float32)[None, None, :]
     return cv2.resize(field3, (w, h), interpolation=cv2.INTER_LINEAR)
-
-
-def motion_kernel(length: float, angle_deg: float) -> np.ndarray:
-    """Normalised linear motion-blur kernel ``(k, k)`` float32: a centred streak ``length`` px
-    long at ``angle_deg`` (0 = horizontal), splatted bilinearly from dense samples so
-    sub-pixel lengths and any angle are honoured."""
-    k = int(math.ceil(length)) | 1
-    c = (k - 1) / 2.0
-    a = math.radians(angle_deg)
-    s = np.linspace(-length / 2.0, length / 2.0, max(16, int(8 * length)))
-    x, y = c + s * math.cos(a), c + s * math.sin(a)
-    x0, y0 = np.floor(x).astype(int), np.floor(y).astype(int)
-    fx, fy = x - x0, y - y0
-    ker = np.zeros((k + 3, k + 3), np.float64)  # one spare pixel each side; trimmed below
-    for dx, dy, wgt in ((0, 0, (1 - fx) * (1 - fy)), (1, 0, fx * (1 - fy)), (0, 1, (1 - fx) * fy), (1, 1, fx * fy)):
-        np.add.at(ker, (np.clip(y0 + dy + 1, 0, k + 2), np.clip(x0 + dx + 1, 0, k + 2)), wgt)
-    ker = ker[1:k + 1, 1:k + 1]
-    return (ker / ker.sum()).astype(np.float32)
 
 
 def gaussian_blur(img: np.ndarray, sigma: float) -> np.ndarray:

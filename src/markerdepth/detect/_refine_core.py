@@ -3,10 +3,10 @@ the blur-kernel bank, and the template pyramid levels with their cached appearan
 bases and steepest-descent images."""
 from __future__ import annotations
 
-import math
-
 import cv2
 import numpy as np
+
+from ..kernels import motion_kernel
 
 _CACHE_PER_LEVEL = 40  # prepared (smoothing, kernel) versions kept per pyramid level
 
@@ -40,30 +40,13 @@ def lsq(A: np.ndarray, y: np.ndarray) -> np.ndarray:
     return lsq_normal(A.T @ A, A.T @ y)
 
 
-def motion_kernel(length: float, angle_deg: float) -> np.ndarray:
-    """Normalised centred linear streak ``length`` px long at ``angle_deg`` (bilinear splats),
-    ``(k, k)`` float32 with ``k`` odd."""
-    k = (math.ceil(length) | 1) + 2
-    c = (k - 1) / 2.0
-    a = math.radians(angle_deg)
-    s = np.linspace(-length / 2.0, length / 2.0, max(16, int(8 * length)))
-    x, y = c + s * math.cos(a), c + s * math.sin(a)
-    x0, y0 = np.floor(x).astype(int), np.floor(y).astype(int)
-    fx, fy = x - x0, y - y0
-    ker = np.zeros((k + 1, k + 1), np.float64)
-    for dx, dy, wgt in ((0, 0, (1 - fx) * (1 - fy)), (1, 0, fx * (1 - fy)), (0, 1, (1 - fx) * fy), (1, 1, fx * fy)):
-        np.add.at(ker, (y0 + dy, x0 + dx), wgt)
-    ker = ker[:k, :k]
-    return (ker / ker.sum()).astype(np.float32)
-
-
 def blur_bank() -> list[tuple[str, np.ndarray, float]]:
     """Candidate linear motion-blur kernels ``(name, kernel (k, k) float32, reach px)``,
     template pixels: 4 directions x 3 lengths."""
     out = []
     for length in (3.0, 5.5, 8.5):
         for ang in (0, 45, 90, 135):
-            out.append((f"motion{length:g}@{ang}", motion_kernel(length, ang), 0.5 * length + 0.5))
+            out.append((f"motion{length:g}@{ang}", motion_kernel(length, ang, margin=1), 0.5 * length + 0.5))
     return out
 
 
