@@ -397,13 +397,7 @@ class QuadRefiner:
                     return H_s, n, "singular normal equations (flat region)", (None, 0.0)
             sol32 = sol.astype(np.float32)
             coef = sol32[8:]
-            ae = np.abs(Iw - J @ sol32)
-            scale = float(np.partition(ae, m // 2)[m // 2]) * 1.4826 + 1e-6
-            if n <= cfg.huber_iters or cfg.tukey <= 0:
-                w = (1.0 / np.maximum(ae * np.float32(1.0 / (cfg.huber * scale)), 1.0))[:, None]
-            else:
-                r = np.minimum(ae * np.float32(1.0 / (cfg.tukey * scale)), 1.0)
-                w = ((1.0 - r * r) ** 2)[:, None]
+            w = self._weights(np.abs(Iw - J @ sol32), huber=n <= cfg.huber_iters)
             H_new, q_new, step = self._compose(H_s, sol[:8], lvl, corners_l, q_old)
             if step > max_step:  # a damped step (far from the optimum the linearisation overshoots)
                 H_new, q_new, step = self._compose(H_s, sol[:8] * (max_step / step), lvl, corners_l, q_old)
@@ -420,20 +414,25 @@ class QuadRefiner:
         ``B (n, k)`` at fixed geometry, by ``iters`` reweighted fits (Huber, then Tukey), and
         the robust weights ``(n, 1)`` (ones when ``iters`` is 0): occluders and glare get weight
         0 before the first geometric step."""
-        cfg = self.config
         m = len(Iw)
         coef, w = lsq(B, Iw), np.ones((m, 1), np.float32)
         for k in range(iters):
-            ae = np.abs(Iw - B @ coef)
-            scale = float(np.partition(ae, m // 2)[m // 2]) * 1.4826 + 1e-6
-            if k == 0:
-                w = (1.0 / np.maximum(ae * np.float32(1.0 / (cfg.huber * scale)), 1.0))[:, None]
-            else:
-                r = np.minimum(ae * np.float32(1.0 / (cfg.tukey * scale)), 1.0)
-                w = ((1.0 - r * r) ** 2)[:, None]
+            w = self._weights(np.abs(Iw - B @ coef), huber=k == 0)
             Bw = B * w
             coef = lsq_normal(Bw.T @ B, Bw.T @ Iw)
         return coef, w
+
+    def _weights(self, ae: np.ndarray, huber: bool) -> np.ndarray:
+        """Robust weights ``(n, 1)`` for absolute residuals ``ae (n,)``, in units of their robust
+        standard deviation (1.4826 x the median): Huber at ``huber`` (or when ``tukey`` is 0), else
+        Tukey's biweight."""
+        cfg = self.config
+        m = len(ae)
+        scale = float(np.partition(ae, m // 2)[m // 2]) * 1.4826 + 1e-6
+        if huber or cfg.tukey <= 0:
+            return (1.0 / np.maximum(ae * np.float32(1.0 / (cfg.huber * scale)), 1.0))[:, None]
+        r = np.minimum(ae * np.float32(1.0 / (cfg.tukey * scale)), 1.0)
+        return ((1.0 - r * r) ** 2)[:, None]
 
     @staticmethod
     def _compose(H_s: np.ndarray, dp: np.ndarray, lvl: Level, corners_l: np.ndarray, q_old: np.ndarray):
