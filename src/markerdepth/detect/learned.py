@@ -66,7 +66,7 @@ class ProposerConfig:
     fallback_classical: bool = False  # search the whole frame with keypoints when no proposal is confirmed (slow)
     screen_min: float = 0.3      # proposals after the first are refined only when the quick screen reaches this
     region_ecc_fallback: bool = False  # a keypoint quad the refiner refuses gets the keypoint detector's ECC (slow)
-    try_rotations: bool = True   # a refused first proposal is screened with its corners relabelled by the
+    try_rotations: bool = True   # each proposal refined is first screened with its corners relabelled by the
     # quarter turns under which the template looks alike (a tag: its border), see ``self_similar_turns``
 
     @classmethod
@@ -90,8 +90,8 @@ class LearnedDetector:
     full resolution (``QuadRefiner``) and must reach ``min_ecc_direct``; a proposal that fails
     is tried once more with keypoints in its region (``keypoints.detect_near``), refined the
     same way and held to ``min_ecc``. For a template that looks alike under quarter turns
-    (``turns``, from :func:`self_similar_turns`) the first proposal's corner labellings are
-    screened first and the best two refined. Later proposals are screened
+    (``turns``, from :func:`self_similar_turns`) each proposal's corner labellings are screened
+    first (unweighted) and the best two refined. Later proposals are screened
     (``QuadRefiner.screen``) before they are refined.
     """
 
@@ -162,8 +162,9 @@ class LearnedDetector:
         return cfg.min_ecc_direct + min(1.0, t) * (cfg.small_min_ecc - cfg.min_ecc_direct)
 
     def _confirm(self, gray: np.ndarray, corners: np.ndarray, keypoints: bool = True):
-        """The proposal refined directly, else (``keypoints``: the first proposal only, which
-        bounds the time per frame) keypoints near it."""
+        """The proposal refined directly (for a self-similar template: its two best-screened
+        corner labellings), else (``keypoints``: the first proposal only, which bounds the time
+        per frame) keypoints near it."""
         cfg = self.config
         turns = [0]
         if cfg.try_rotations and self.turns:
