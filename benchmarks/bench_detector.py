@@ -23,6 +23,7 @@ per-frame time ratio against the classical detector.
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import os
 import sys
@@ -99,6 +100,14 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args.frames < 1 or args.absent < 0 or args.repeat < 1:
         ap.error("--frames and --repeat must be >= 1 and --absent >= 0")
+    overrides = {}
+    for name in ("refine", "proposer"):
+        try:
+            overrides[name] = json.loads(getattr(args, name) or "{}")
+        except json.JSONDecodeError as e:
+            ap.error(f"--{name}: not JSON ({e.msg})")
+        if not isinstance(overrides[name], dict):
+            ap.error(f"--{name}: expected a JSON object of settings")
     import torch
 
     from markerdepth.model_file import decode_template
@@ -111,21 +120,16 @@ def main(argv=None) -> int:
                "classical": Ranger(args.model, hfov_deg=args.hfov, threads=1, detector="classical")}
     if rangers["learned"].detector_kind != "learned":
         ap.error(f"{args.model} has no learned detector")
+    lrn = rangers["learned"].learned
     if args.refine:
-        import json
-
         from markerdepth.detect.refine import QuadRefiner, RefineConfig
 
-        lrn = rangers["learned"].learned
         base = lrn.refiner.config.to_dict()
-        lrn.refiner = QuadRefiner(lrn.refiner.template, RefineConfig.from_dict({**base, **json.loads(args.refine)}))
+        lrn.refiner = QuadRefiner(lrn.refiner.template, RefineConfig.from_dict({**base, **overrides["refine"]}))
     if args.proposer:
-        import json
-
         from markerdepth.detect.learned import ProposerConfig
 
-        lrn = rangers["learned"].learned
-        lrn.config = ProposerConfig.from_dict({**lrn.config.to_dict(), **json.loads(args.proposer)})
+        lrn.config = ProposerConfig.from_dict({**lrn.config.to_dict(), **overrides["proposer"]})
     if args.only_learned:
         del rangers["classical"]
     meta = rangers["learned"].metadata
