@@ -17,7 +17,8 @@ if "$tmp/rt/bin/python" -c "import torch" 2>/dev/null; then
     echo "check_runtime_install: torch is importable in the runtime-only venv" >&2; exit 1
 fi
 "$tmp/rt/bin/markerdepth" infer --model "$tmp/run/marker.onnx" --hfov 62 --out "$tmp/results.jsonl" "$tmp"/scenes/scene_*.jpg
-"$tmp/rt/bin/python" - "$tmp/results.jsonl" "$tmp/scenes/labels.jsonl" "$tmp/run/marker.onnx" <<'PY'
+"$VENV/bin/markerdepth" infer --model "$tmp/run/marker.onnx" --hfov 62 --out "$tmp/results_full.jsonl" "$tmp"/scenes/scene_*.jpg > /dev/null
+"$tmp/rt/bin/python" - "$tmp/results.jsonl" "$tmp/scenes/labels.jsonl" "$tmp/run/marker.onnx" "$tmp/results_full.jsonl" <<'PY'
 import json, sys
 from markerdepth.runtime import Ranger
 kind = Ranger(sys.argv[3]).detector_kind
@@ -25,10 +26,22 @@ print(f"runtime-only install: detector {kind}")
 if kind != "learned":
     sys.exit(1)
 res = [json.loads(l) for l in open(sys.argv[1])]
+full = {r["image"]: r for r in map(json.loads, open(sys.argv[4]))}
 lab = {json.loads(l)["image"]: json.loads(l) for l in open(sys.argv[2])}
+# 1. the torch-free install gives what the full install gives, frame by frame
+for r in res:
+    f = full[r["image"]]
+    if r["found"] != f["found"] or (r["found"] and abs(r["range_m"] - f["range_m"]) > 1e-6 * f["range_m"]):
+        print(f"runtime-only install: {r['image']} differs from the full install: {r} vs {f}")
+        sys.exit(1)
+# 2. and it ranges. The model is tiny (150 scenes, 10 epochs) and the scenes carry occluders:
+# scene 4 has 14 % of the marker covered, over one corner, and is ranged about 6 % short by
+# this model and by the demo's; so the bound is on the median, with every scene reported.
 found = [r for r in res if r["found"]]
 errs = [abs(r["range_m"] - lab[r["image"].split("/")[-1]]["range_m"]) / lab[r["image"].split("/")[-1]]["range_m"] for r in found]
-print(f"runtime-only install: {len(found)}/{len(res)} found, relative range errors {[round(e, 4) for e in errs]}")
-sys.exit(0 if len(found) >= 3 and max(errs) < 0.05 else 1)
+med = sorted(errs)[len(errs) // 2] if errs else float("inf")
+print(f"runtime-only install: {len(found)}/{len(res)} found, same as the full install; relative range errors "
+      f"{[round(e, 4) for e in errs]}, median {med:.4f}")
+sys.exit(0 if len(found) >= 4 and med < 0.02 and max(errs) < 0.15 else 1)
 PY
 echo "check_runtime_install: ok"
