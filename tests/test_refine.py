@@ -252,3 +252,80 @@ def test_screen_scores_without_refining(refiner):
         refiner.screen(frame, true[:3])
     with pytest.raises(InputError, match="gray"):
         refiner.screen(frame.astype(np.float32), true)
+
+
+# ----------------------------------------------------------------------------- corner covariance
+def _noisy(frame: np.ndarray, sigma: float, seed: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    return np.clip(frame + rng.normal(0, sigma, frame.shape), 0, 255).astype(np.uint8)
+
+
+def test_corner_covariance_matches_the_scatter_over_noise():
+    """The raw corner covariance (``cov_scale`` 1) against the truth it estimates: the same
+    pasted marker under 24 draws of white pixel noise (sigma 6 grey levels), refined from
+    perturbed corners. The reported per-corner sigma (median over draws) is within a factor 1.6
+    of the corners' actual scatter about the truth, per corner; a symmetric positive definite
+    (8, 8) every time. (Rendered scenes' noise is blurred, JPEG-coded and resampled, hence
+    correlated: there the default ``cov_scale`` of 2.5 is what matches, see docs/detector.md.)"""
+    from markerdepth.detect.learned import default_refine_config
+
+    frame, true = pasted(120)
+    ref = QuadRefiner(default_template(), RefineConfig(**{**default_refine_config().to_dict(), "deblur": False,
+                                                          "cov_scale": 1.0}))
+    rng = np.random.default_rng(7)
+    errs, sig = [], []
+    for s in range(24):
+        r = ref.refine(_noisy(frame, 6.0, s), perturb(true, rng, 1.5, 0.01))
+        assert r.ok, r.reason
+        C = r.corner_cov
+        assert C.shape == (8, 8) and np.allclose(C, C.T) and np.all(np.linalg.eigvalsh(C) > 0)
+        errs.append(r.corners - true)
+        sig.append(np.sqrt(np.diag(C).reshape(4, 2).sum(1)))
+    scatter = np.sqrt((np.asarray(errs) ** 2).sum(2).mean(0))  # (4,) rms distance per corner
+    reported = np.median(np.asarray(sig), 0)
+    assert np.all(reported > scatter / 1.6) and np.all(reported < scatter * 1.6), (reported, scatter)
+
+
+def test_corner_covariance_grows_where_a_corner_is_covered():
+    """A flat patch over the lower right corner (BR, index 2): that corner's reported sigma is the
+    largest and at least twice what it is on the uncovered marker; more noise, more sigma."""
+    from markerdepth.detect.learned import default_refine_config
+
+    frame, true = pasted(170)
+    ref = QuadRefiner(default_template(), RefineConfig(**{**default_refine_config().to_dict(), "deblur": False}))
+
+    def sig(img):
+        r = ref.refine(img, true + 0.7)
+        assert r.ok, r.reason
+        return np.sqrt(np.diag(r.corner_cov).reshape(4, 2).sum(1))
+
+    clean = sig(_noisy(frame, 3.0, 1))
+    covered = sig(_noisy(_occluded(frame, true, 0.12, 0), 3.0, 1))
+    assert int(np.argmax(covered)) == 2 and covered[2] > 2.0 * clean[2], (clean, covered)
+    assert np.all(sig(_noisy(frame, 9.0, 1)) > 1.5 * clean)
+
+
+def test_refused_refinements_carry_no_covariance(refiner):
+    frame, true = pasted(170)
+    r = refiner.refine(frame, true + 1000)
+    assert not r.ok and r.corner_cov is None
+
+
+def test_corner_jacobian_matches_finite_differences(refiner):
+    """The analytic d corners / d warp parameters of the inverse-compositional update against
+    central differences through ``_compose`` itself, on a foreshortened homography (float64)."""
+    from markerdepth.geometry import picture_outline
+
+    lvl = refiner.levels[1]
+    corners_l = picture_outline(lvl.w, lvl.h)
+    H = np.array([[1.3, 0.2, 40.0], [-0.1, 0.9, 25.0], [4e-4, -6e-4, 1.0]])
+    G = QuadRefiner._corner_jacobian(H, lvl, corners_l)
+    q = QuadRefiner._compose(H, np.zeros(8), lvl, corners_l, np.zeros((4, 2)))[1]
+    num = np.empty((8, 8))
+    for k in range(8):
+        dp = np.zeros(8)
+        dp[k] = 1e-6
+        up = QuadRefiner._compose(H, dp, lvl, corners_l, q)[1]
+        down = QuadRefiner._compose(H, -dp, lvl, corners_l, q)[1]
+        num[:, k] = ((up - down) / 2e-6).ravel()
+    assert np.allclose(G, num, rtol=1e-5, atol=1e-6 * np.abs(num).max())

@@ -83,6 +83,8 @@ class RefineConfig:
     max_shift_frac: float = 0.15   # ... or this share of the marker's shortest side, whichever is larger
     min_side_px: float = 6.0       # initial / refined quads with a shorter side are refused
     min_pixels: int = 40           # fewer usable template pixels than this: refused
+    cov_scale: float = 2.5         # the corner covariance's standard deviations are multiplied by this (measured:
+    # the median Mahalanobis distance of the learned detector's corners on 2 x 300 held-out scenes: 2.64 and 2.30)
 
     @classmethod
     def from_dict(cls, d: dict | None) -> RefineConfig:
@@ -106,7 +108,13 @@ class RefineResult:
     (1: the template explains them all; an occluder or a misalignment lowers it). ``ok``: the
     refinement converged to a plausible quad; the correlation is *not* gated here (threshold
     ``ecc``). ``reason``: why not ok. ``blur``: name of the matched blur kernel ('' = none).
-    ``H``: ``(3, 3)`` homography, full-template px -> frame px, or None.
+    ``H``: ``(3, 3)`` homography, full-template px -> frame px, or None. ``corner_cov``:
+    ``(8, 8)`` covariance (frame px^2) of the corners flattened as ``x0, y0, x1, ..., y3``: the
+    robustly weighted Gauss-Newton normal equations of the last stage, inverted, with the
+    appearance parameters marginalised out and the residuals' weighted variance, its standard
+    deviations times ``RefineConfig.cov_scale`` (samples of a smoothed, interpolated frame are
+    correlated, so the raw figure is too small; the factor is measured on held-out scenes). Large
+    where the template is plain or covered near a corner. None when refused.
     """
 
     corners: np.ndarray | None
@@ -118,6 +126,7 @@ class RefineResult:
     ms: float = 0.0
     H: np.ndarray | None = None
     inliers: float | None = None
+    corner_cov: np.ndarray | None = None
 
 
 def quad_problem(corners: np.ndarray, min_side: float) -> str:
@@ -262,21 +271,23 @@ class QuadRefiner:
             kname, kernel, reach, sig_t = self._best_blur(stage, H_s, lvl, sig, sig_t, rim)
         else:
             kname, kernel, reach = "", None, 0.0
-        H_s, n, why, (score, inliers) = self._stage(stage, H_s, lvl, sig, sig_t, rim + reach / ratio, cfg.fine_iters,
-                                         cfg.fine_eps_px, kname, kernel)
+        H_s, n, why, (score, inliers, cov) = self._stage(stage, H_s, lvl, sig, sig_t, rim + reach / ratio,
+                                                         cfg.fine_iters, cfg.fine_eps_px, kname, kernel,
+                                                         want_cov=True)
         iters += n
         if why:
             return RefineResult(None, None, False, "fine: " + why, iters)
         if cfg.deblur and cfg.deblur_after_fine:
             kname, kernel, reach, sig_b = self._best_blur(stage, H_s, lvl, sig, sig_t, rim)
             if kname:  # again with the frame's blur matched and the rim widened by its reach
-                H_b, n, why_b, (s_b, i_b) = self._stage(stage, H_s, lvl, sig, sig_b, rim + reach / ratio, cfg.refit_iters,
-                                                 cfg.fine_eps_px, kname, kernel)
+                H_b, n, why_b, (s_b, i_b, c_b) = self._stage(stage, H_s, lvl, sig, sig_b, rim + reach / ratio,
+                                                              cfg.refit_iters, cfg.fine_eps_px, kname, kernel,
+                                                              want_cov=True)
                 iters += n
                 if why_b:
                     kname = ""
                 else:
-                    H_s, score, inliers = H_b, s_b, i_b
+                    H_s, score, inliers, cov = H_b, s_b, i_b, c_b
         H_f = np.linalg.inv(to_work) @ H_s @ lvl.to_level
         H_f /= H_f[2, 2]
         new = apply_h(H_f, self.outline)
@@ -289,7 +300,9 @@ class QuadRefiner:
         limit = max(cfg.max_shift_px, cfg.max_shift_frac * float(sides.min()))
         if moved > limit:
             return RefineResult(None, score, False, f"a corner moved {moved:.1f} px (limit {limit:.1f})", iters)
-        return RefineResult(new, score, True, "", iters, kname, H=H_f, inliers=inliers)
+        if cov is not None:  # stage px (the fine stage works in working px) -> frame px
+            cov = cov * (cfg.cov_scale / float(to_work[0, 0])) ** 2
+        return RefineResult(new, score, True, "", iters, kname, H=H_f, inliers=inliers, corner_cov=cov)
 
     def _setup(self, gray: np.ndarray, c0: np.ndarray):
         """``(working frame, frame px -> working px (3, 3), full-template px -> working px
@@ -352,10 +365,13 @@ class QuadRefiner:
         return cv2.remap(stage.img, p, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).ravel()
 
     def _stage(self, stage: _Stage, H_s, lvl: Level, sigma: float, sig_t: float, rim: float, iters: int,
-               eps: float, kname: str = "", kernel: np.ndarray | None = None, budget: int | None = None):
+               eps: float, kname: str = "", kernel: np.ndarray | None = None, budget: int | None = None,
+               want_cov: bool = False):
         """Gauss-Newton iterations (``sigma``: smoothing of the frame, ``sig_t``: of the template,
-        template px; ``rim``: stage px); ``(H_s, iterations, '' or why it failed, correlation)``
-        (the correlation of the last iteration's samples, see :func:`_correlation`).
+        template px; ``rim``: stage px); ``(H_s, iterations, '' or why it failed, (correlation,
+        mean robust weight, corner covariance (8, 8) stage px^2 or None))`` (the correlation of
+        the last iteration's samples, see :func:`_correlation`; with ``want_cov``, the covariance
+        from the last iteration's normal equations, see :class:`RefineResult`).
 
         The model is linearised in the warp with the previous iteration's tone-curve slopes and
         solved jointly for the warp update and the appearance.
@@ -364,7 +380,7 @@ class QuadRefiner:
         T_all, Gx_all, Gy_all = lvl.prepared(sig_t, kname, kernel)
         idx = self._pixels(H_s, lvl, stage.img.shape, rim + 2.0 * sigma, sig_t, budget)
         if idx.size < cfg.min_pixels:
-            return H_s, 0, f"too few usable pixels ({idx.size})", (None, 0.0)
+            return H_s, 0, f"too few usable pixels ({idx.size})", (None, 0.0, None)
         T, Gx, Gy = T_all[idx], Gx_all[idx], Gy_all[idx]
         GxT, GyT = Gx * T * 2.0, Gy * T * 2.0
         X1, X2 = lvl.X1[idx], lvl.X2[idx]
@@ -374,6 +390,7 @@ class QuadRefiner:
         J = np.empty((m, 8 + B.shape[1]), np.float32)
         J[:, 8:] = B
         w = np.ones((m, 1), np.float32)
+        M = res = w_used = None
         Iw = self._sample(stage, H_s, lvl, idx)
         coef, w = self._robust_appearance(B, Iw, cfg.prefit_iters)
         q_old = apply_h(H_s, corners_l)
@@ -394,20 +411,46 @@ class QuadRefiner:
                 try:
                     sol = np.linalg.solve(M, rhs)
                 except np.linalg.LinAlgError:
-                    return H_s, n, "singular normal equations (flat region)", (None, 0.0)
+                    return H_s, n, "singular normal equations (flat region)", (None, 0.0, None)
             sol32 = sol.astype(np.float32)
             coef = sol32[8:]
-            w = self._weights(np.abs(Iw - J @ sol32), huber=n <= cfg.huber_iters)
+            res = Iw - J @ sol32
+            w_used = w
+            w = self._weights(np.abs(res), huber=n <= cfg.huber_iters)
             H_new, q_new, step = self._compose(H_s, sol[:8], lvl, corners_l, q_old)
             if step > max_step:  # a damped step (far from the optimum the linearisation overshoots)
                 H_new, q_new, step = self._compose(H_s, sol[:8] * (max_step / step), lvl, corners_l, q_old)
             if not np.all(np.isfinite(q_new)):
-                return H_s, n, "diverged", (None, 0.0)
+                return H_s, n, "diverged", (None, 0.0, None)
             H_s, q_old = H_new, q_new
             if step < eps:
                 break
             Iw = self._sample(stage, H_s, lvl, idx)
-        return H_s, n, "", (_correlation(B, Iw, C, w[:, 0] if cfg.weighted_ecc else None), float(w.mean()))
+        cov = None if M is None or not want_cov else self._corner_cov(M, res, w_used, H_s, lvl, corners_l)
+        return H_s, n, "", (_correlation(B, Iw, C, w[:, 0] if cfg.weighted_ecc else None), float(w.mean()), cov)
+
+    @staticmethod
+    def _corner_cov(M: np.ndarray, res: np.ndarray, w: np.ndarray, H_s: np.ndarray, lvl: Level,
+                    corners_l: np.ndarray) -> np.ndarray | None:
+        """Covariance ``(8, 8)`` (stage px^2) of the corners of ``H_s`` (the level's corners
+        ``corners_l (4, 2)`` mapped) from the last Gauss-Newton iteration: its weighted normal
+        matrix ``M`` (warp parameters first, then appearance), residuals ``res (n,)`` and weights
+        ``w (n, 1)``. The warp block of ``M^-1`` (appearance marginalised out) times the weighted
+        residual variance, mapped to the corners by :meth:`_corner_jacobian`. None when ``M`` is
+        singular or too few pixels carry weight."""
+        wv = w[:, 0].astype(np.float64)
+        dof = float(wv.sum()) - M.shape[0]
+        if dof < 1.0:
+            return None
+        s2 = float(wv @ (res.astype(np.float64) ** 2)) / dof
+        try:
+            cov_p = s2 * np.linalg.inv(M)[:8, :8]
+        except np.linalg.LinAlgError:
+            return None
+        G = QuadRefiner._corner_jacobian(H_s, lvl, corners_l)
+        cov = G @ cov_p @ G.T
+        cov = 0.5 * (cov + cov.T)
+        return cov if np.all(np.isfinite(cov)) else None
 
     def _robust_appearance(self, B: np.ndarray, Iw: np.ndarray, iters: int):
         """Appearance coefficients ``(k,)`` fitted to the samples ``Iw (n,)`` over the basis
@@ -433,6 +476,18 @@ class QuadRefiner:
             return (1.0 / np.maximum(ae * np.float32(1.0 / (cfg.huber * scale)), 1.0))[:, None]
         r = np.minimum(ae * np.float32(1.0 / (cfg.tukey * scale)), 1.0)
         return ((1.0 - r * r) ** 2)[:, None]
+
+    @staticmethod
+    def _corner_jacobian(H_s: np.ndarray, lvl: Level, corners_l: np.ndarray) -> np.ndarray:
+        """``(8, 8)``: d (corners of :meth:`_compose`'s ``H``, flattened x0, y0, x1, ..., y3) /
+        d ``dp`` at ``dp = 0``. The update is ``H_s N^-1 D^-1 N`` with ``D^-1 = I - Delta(dp)`` to
+        first order, so each corner's homogeneous point moves by ``-H_s N^-1 E_k N c``."""
+        A = H_s @ lvl.N_inv
+        b = lvl.N @ np.vstack([corners_l.T, np.ones(4)])  # (3, 4)
+        h = A @ b
+        dh = -A[:, _DP_ROW][:, :, None] * b[_DP_COL][None]  # (3, 8, 4)
+        dq = (dh[:2] - (h[:2] / h[2])[:, None, :] * dh[2][None]) / h[2][None, None, :]  # (2, 8, 4)
+        return dq.transpose(2, 0, 1).reshape(8, 8)
 
     @staticmethod
     def _compose(H_s: np.ndarray, dp: np.ndarray, lvl: Level, corners_l: np.ndarray, q_old: np.ndarray):
@@ -521,6 +576,8 @@ def _overlaps(c0: np.ndarray, shape) -> bool:
     return not (c0[:, 0].max() < 0 or c0[:, 1].max() < 0 or c0[:, 0].min() > Wh - 1 or c0[:, 1].min() > Hh - 1)
 
 
+_DP_ROW = np.array([0, 0, 0, 1, 1, 1, 2, 2])  # where each of the 8 warp parameters sits in the update
+_DP_COL = np.array([0, 1, 2, 0, 1, 2, 0, 1])  # matrix (see ``QuadRefiner._compose``)
 _LUMA_BGR = np.array([0.114, 0.587, 0.299], np.float32)  # OpenCV's BGR -> grey weights
 
 
