@@ -19,7 +19,9 @@ from markerdepth.labels import read_labels
 
 @dataclass
 class DetectionSet:
-    """Detected corners with ground truth. corners: (N, 4, 2); intrinsics: (N, 4); range_m: (N,)."""
+    """Detected corners with ground truth. corners: (N, 4, 2); intrinsics: (N, 4); range_m: (N,);
+    corner_cov: (N, 8, 8) px^2, the detector's corner covariance (zeros where it gives none), or
+    None for no covariance at all."""
 
     corners: np.ndarray
     intrinsics: np.ndarray
@@ -29,19 +31,25 @@ class DetectionSet:
     n_absent: int = 0
     false_alarms: int = 0
     misses: list = field(default_factory=list)  # labels of present-but-missed scenes
+    corner_cov: np.ndarray | None = None
 
     @property
     def n(self) -> int:
         return len(self.range_m)
+
+    def covariances(self) -> np.ndarray:
+        """``corner_cov``, or zeros ``(N, 8, 8)`` when there is none."""
+        return np.zeros((self.n, 8, 8)) if self.corner_cov is None else self.corner_cov
 
     @staticmethod
     def concat(sets: list["DetectionSet"]) -> "DetectionSet":
         sets = [s for s in sets if s is not None and s.n]
         if not sets:
             return DetectionSet(np.zeros((0, 4, 2)), np.zeros((0, 4)), np.zeros(0))
+        cov = None if all(s.corner_cov is None for s in sets) else np.concatenate([s.covariances() for s in sets])
         return DetectionSet(np.concatenate([s.corners for s in sets]), np.concatenate([s.intrinsics for s in sets]),
                             np.concatenate([s.range_m for s in sets]), sum((s.labels for s in sets), []),
-                            sum(s.n_scenes for s in sets))
+                            sum(s.n_scenes for s in sets), corner_cov=cov)
 
 
 # ----------------------------------------------------------------- workers
@@ -74,10 +82,10 @@ def _init_worker(template_bgr, width_m, height_m, config, seed, det_cfg):
     _STATE["detect"] = make_detect(template_bgr, det_cfg)
 
 
-def _render_detect(index: int) -> tuple[dict, np.ndarray | None]:
+def _render_detect(index: int) -> tuple[dict, np.ndarray | None, np.ndarray | None]:
     img, label = _STATE["renderer"].render_index(index)
     det = _STATE["detect"](img)
-    return label, (det.corners if det.found else None)
+    return label, (det.corners if det.found else None), (det.extra.get("corner_cov") if det.found else None)
 
 
 def synthetic_detections(template_bgr: np.ndarray, width_m: float, height_m: float, config, n: int, seed: int,
@@ -104,9 +112,9 @@ def synthetic_detections(template_bgr: np.ndarray, width_m: float, height_m: flo
 
 
 def _collect(results) -> DetectionSet:
-    corners, intr, rng, labels, misses = [], [], [], [], []
+    corners, intr, rng, labels, misses, covs = [], [], [], [], [], []
     n_absent = false_alarms = 0
-    for label, c in results:
+    for label, c, cov in results:
         if label.get("absent"):
             n_absent += 1
             false_alarms += c is not None
@@ -115,11 +123,14 @@ def _collect(results) -> DetectionSet:
             misses.append(label)
             continue
         corners.append(c)
+        covs.append(cov)
         intr.append([label["fx"], label["fy"], label["cx"], label["cy"]])
         rng.append(label["range_m"])
         labels.append(label)
     ds = DetectionSet(np.asarray(corners, np.float64).reshape(-1, 4, 2), np.asarray(intr, np.float64).reshape(-1, 4),
                       np.asarray(rng, np.float64), labels, len(results), n_absent, false_alarms, misses)
+    if any(c is not None for c in covs):
+        ds.corner_cov = np.stack([np.zeros((8, 8)) if c is None else np.asarray(c, np.float64) for c in covs])
     return ds
 
 

@@ -10,6 +10,7 @@ import numpy as np
 import torch
 
 from markerdepth.models.regressor import RangeRegressor, gaussian_nll_log_range
+from markerdepth.uncertainty import perturbed_corners, propagated_variance
 
 
 @dataclass
@@ -37,14 +38,35 @@ def _tensors(corners, intr, rng):
 
 
 @torch.no_grad()
-def predict(model: RangeRegressor, corners, intr) -> dict:
-    """Range, sigma and analytic range of (N, 4, 2) corners, as NumPy arrays."""
+def predict(model: RangeRegressor, corners, intr, corner_cov=None) -> dict:
+    """Range, sigma and analytic range of (N, 4, 2) corners, as NumPy arrays. With the corners'
+    covariance ``corner_cov (N, 8, 8)`` px^2 the sigma also holds the corners' share, as the
+    runtime computes it (``markerdepth.uncertainty``)."""
     model.eval()
     c, k, _ = _tensors(corners, intr, np.ones(len(corners)))
     pose, _, corr, log_sigma = model.raw(c, k)  # one geometry pass for both answers
     out = model.outputs(pose, corr, log_sigma)
-    return {"range_m": out[0].numpy().astype(np.float64), "range_sigma_m": out[5].numpy().astype(np.float64),
-            "analytic_range_m": pose["range"].numpy().astype(np.float64)}
+    res = {"range_m": out[0].numpy().astype(np.float64), "range_sigma_m": out[5].numpy().astype(np.float64),
+           "analytic_range_m": pose["range"].numpy().astype(np.float64)}
+    if corner_cov is not None:
+        res["range_sigma_m"] = np.hypot(res["range_sigma_m"], corner_range_sigma(model, corners, intr, corner_cov))
+    return res
+
+
+@torch.no_grad()
+def corner_range_sigma(model: RangeRegressor, corners, intr, corner_cov) -> np.ndarray:
+    """The corners' share ``(N,)`` m of the range's sigma: ``corner_cov (N, 8, 8)`` px^2
+    propagated through the model (``markerdepth.uncertainty``, as the runtime does)."""
+    n = len(corners)
+    if n == 0:
+        return np.zeros(0)
+    model.eval()
+    pc = perturbed_corners(np.asarray(corners, np.float64)).reshape(n * 9, 4, 2)
+    pk = np.repeat(np.asarray(intr, np.float64), 9, axis=0)
+    c, k, _ = _tensors(pc, pk, np.ones(n * 9))
+    pose, _, corr, log_sigma = model.raw(c, k)
+    rng = model.outputs(pose, corr, log_sigma)[0].numpy().astype(np.float64).reshape(n, 9)
+    return np.sqrt(propagated_variance(rng, corner_cov))
 
 
 def fit(model: RangeRegressor, train, val, cfg: FitConfig = FitConfig(), sample_weight=None, progress=None) -> dict:
@@ -115,8 +137,9 @@ def keep_correction_if_better(model: RangeRegressor, val) -> dict:
 
 
 def sigma_coverage(model: RangeRegressor, val) -> dict:
-    """Share of validation estimates within 1 and 2 sigma of the truth (ideal 0.683, 0.954)."""
-    pred = predict(model, val.corners, val.intrinsics)
+    """Share of validation estimates within 1 and 2 sigma of the truth (ideal 0.683, 0.954),
+    the corners' share of the sigma included where ``val`` has their covariance."""
+    pred = predict(model, val.corners, val.intrinsics, getattr(val, "corner_cov", None))
     z = np.abs(pred["range_m"] - val.range_m) / np.maximum(pred["range_sigma_m"], 1e-12)
     return {"within_1_sigma": float(np.mean(z <= 1)), "within_2_sigma": float(np.mean(z <= 2)),
             "median_sigma_rel": float(np.median(pred["range_sigma_m"] / pred["range_m"]))}
@@ -127,16 +150,27 @@ def calibrate_sigma(model: RangeRegressor, val) -> float:
     """Rescale the predicted sigmas so that 68.3 % of validation errors fall within 1 sigma.
 
     Gaussian NLL on heavy-tailed detector errors (a few bad corner sets) inflates every sigma;
-    one scale factor, folded into the sigma head's bias, restores the 1-sigma meaning.
-    Returns the factor applied.
+    one scale factor, folded into the sigma head's bias, restores the 1-sigma meaning. Where
+    ``val`` has the corners' covariance, their share of the sigma (added in quadrature at run
+    time) is part of the sigma the factor is chosen for. Returns the factor applied.
     """
     model.eval()
     c, k, y = _tensors(val.corners, val.intrinsics, val.range_m)
     pose, _, corr, log_sigma = model.raw(c, k)
-    z = (torch.abs(y - (torch.log(pose["range"].clamp_min(1e-9)) + corr)) * torch.exp(-log_sigma)).numpy()
-    if z.size < 10:
+    log_pred = (torch.log(pose["range"].clamp_min(1e-9)) + corr).numpy().astype(np.float64)
+    e = np.abs(y.numpy().astype(np.float64) - log_pred)
+    sm = torch.exp(log_sigma).numpy().astype(np.float64)
+    if e.size < 10:
         return 1.0
-    factor = float(np.quantile(z, 0.6827))
-    factor = float(np.clip(factor, 1e-3, 1e3))
+    cov = getattr(val, "corner_cov", None)
+    g = np.zeros_like(e) if cov is None else (corner_range_sigma(model, val.corners, val.intrinsics, cov)
+                                              / np.exp(log_pred))
+    # log-range errors against sqrt((s sm)^2 + g^2): the 68.3 % quantile falls as s grows; bisect on log s
+    lo, hi = math.log(1e-3), math.log(1e3)
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        q = float(np.quantile(e / np.sqrt((math.exp(mid) * sm) ** 2 + g ** 2 + 1e-30), 0.6827))
+        lo, hi = (mid, hi) if q > 1.0 else (lo, mid)
+    factor = math.exp(0.5 * (lo + hi))
     model.mlp[-1].bias[1] += math.log(factor)
     return factor

@@ -21,6 +21,7 @@ from .errors import InputError, MarkerDepthError
 from .imageio import read_image, to_bgr_u8, to_gray_u8
 from .labels import MarkerSpec
 from .model_file import decode_template, load_session_and_metadata
+from .uncertainty import corner_sigmas, perturbed_corners, propagated_variance
 
 NUMERIC_FIELDS = ("range_m", "depth_m", "view_angle_deg", "tilt_deg", "pan_deg", "range_sigma_m")
 
@@ -29,7 +30,7 @@ def empty_result(name: str | None, **extra) -> dict:
     """A result for a frame where the marker was not found: numeric fields are null."""
     r = {"image": name, "found": False}
     r.update({k: None for k in NUMERIC_FIELDS})
-    r.update({"corners_px": None, "score": 0.0, "position_m": None, "rotation": None})
+    r.update({"corners_px": None, "corner_sigma_px": None, "score": 0.0, "position_m": None, "rotation": None})
     r.update(extra)
     return r
 
@@ -160,10 +161,19 @@ class Ranger:
         if not det.found:
             return empty_result(name, ms=round((time.perf_counter() - t0) * 1000, 2), reason=det.reason)
         intr = self.intrinsics(w, h)
-        est = self.regress(det.corners[None], intr[None])
+        cov = det.extra.get("corner_cov")
+        if cov is None:
+            est = self.regress(det.corners[None], intr[None])
+        else:  # the quad and its 8 one-coordinate nudges in one call: the corners' share of the sigma
+            est = self.regress(perturbed_corners(det.corners[None])[0], np.repeat(intr[None], 9, axis=0))
         res = {"image": name, "found": True}
         for k in NUMERIC_FIELDS:
             res[k] = float(est[k][0])
+        res["corner_sigma_px"] = None
+        if cov is not None:
+            var = float(propagated_variance(est["range_m"][None], cov[None])[0])
+            res["range_sigma_m"] = float(np.hypot(res["range_sigma_m"], np.sqrt(var)))
+            res["corner_sigma_px"] = np.round(corner_sigmas(cov), 3).tolist()
         res["corners_px"] = np.round(det.corners, 3).tolist()
         res["score"] = round(float(det.score), 4)
         res["position_m"] = [float(v) for v in est["position_m"][0]]

@@ -8,7 +8,9 @@ from pathlib import Path
 
 HELP = """Find the marker in each image, measure its quadrilateral and range it with the
 ONNX model. Writes one JSON line per image (fields: image, found, range_m, depth_m,
-view_angle_deg, tilt_deg, pan_deg, corners_px, score, range_sigma_m, position_m, rotation).
+view_angle_deg, tilt_deg, pan_deg, corners_px, corner_sigma_px, score, range_sigma_m,
+position_m, rotation; range_sigma_m includes the corners' own uncertainty, corner_sigma_px, where
+the learned detector fixed them).
 An image that cannot be read gets an "error" field and the run goes on.
 Needs only numpy, opencv and onnxruntime."""
 

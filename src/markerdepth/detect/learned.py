@@ -132,23 +132,24 @@ class LearnedDetector:
         return to_frame_px(c[0], *scale)
 
     def _refine_direct(self, gray: np.ndarray, corners: np.ndarray, min_ecc: float):
-        """Refine ``corners``; ``(corners, ecc, '')`` when every gate passes, else ``(None, ecc, why)``."""
+        """Refine ``corners``; ``(corners, ecc, '', corner covariance (8, 8) or None)`` when every
+        gate passes, else ``(None, ecc, why, None)``."""
         size = (gray.shape[1], gray.shape[0])
         why = quad_ok(corners, size, self.config.min_side_px)
         if why:
-            return None, None, why
+            return None, None, why, None
         res = self.refiner.refine(gray, corners)
         if not res.ok or res.corners is None or res.ecc is None:
-            return None, res.ecc, res.reason or "refinement failed"
+            return None, res.ecc, res.reason or "refinement failed", None
         need = max(min_ecc, self._small_quad_ecc(res.corners))
         if res.ecc < need:
-            return None, res.ecc, f"photometric check failed (ecc {res.ecc:.3f} < {need:.3f})"
+            return None, res.ecc, f"photometric check failed (ecc {res.ecc:.3f} < {need:.3f})", None
         why = quad_ok(res.corners, size, self.config.min_side_px)
         if not why:
             vis = visible_fraction(res.corners, size)
             if vis < self.config.min_visible_frac:
                 why = f"marker mostly outside the frame ({100 * vis:.0f} % inside)"
-        return (None, res.ecc, why) if why else (res.corners, res.ecc, "")
+        return (None, res.ecc, why, None) if why else (res.corners, res.ecc, "", res.corner_cov)
 
     def _small_quad_ecc(self, corners: np.ndarray) -> float:
         """The correlation a quad this small needs: ``small_min_ecc`` at ``min_side_px``,
@@ -164,7 +165,7 @@ class LearnedDetector:
     def _confirm(self, gray: np.ndarray, corners: np.ndarray, keypoints: bool = True):
         """The proposal refined directly (for a self-similar template: its two best-screened
         corner labellings), else (``keypoints``: the first proposal only, which bounds the time
-        per frame) keypoints near it."""
+        per frame) keypoints near it. ``(corners or None, ecc, why, how, corner covariance or None)``."""
         cfg = self.config
         turns = [0]
         if cfg.try_rotations and self.turns:
@@ -176,20 +177,20 @@ class LearnedDetector:
             turns = sorted(sc, key=lambda k: -(-1.0 if sc[k] is None else sc[k]))[:2]
         why_direct = ""
         for k in turns:
-            c, ecc, why = self._refine_direct(gray, np.roll(corners, -k, axis=0), cfg.min_ecc_direct)
+            c, ecc, why, cov = self._refine_direct(gray, np.roll(corners, -k, axis=0), cfg.min_ecc_direct)
             if c is not None:
-                return c, ecc, "", "direct" if k == 0 else "turned"
+                return c, ecc, "", "direct" if k == 0 else "turned", cov
             why_direct = why_direct or why
         if not (cfg.region_keypoints and keypoints):
-            return None, ecc, f"direct: {why_direct}", ""
+            return None, ecc, f"direct: {why_direct}", "", None
         det = self.keypoints.detect_near(gray, corners, pad=cfg.region_pad, max_marker_px=cfg.region_marker_px,
                                          refine=False, level_match=cfg.region_level_match)
         if det.found:
-            c, ecc, why = self._refine_direct(gray, det.corners, cfg.min_ecc)
+            c, ecc, why, cov = self._refine_direct(gray, det.corners, cfg.min_ecc)
             if c is not None:
-                return c, ecc, "", "keypoints"
+                return c, ecc, "", "keypoints", cov
             if not cfg.region_ecc_fallback:
-                return None, ecc, f"direct: {why_direct}; keypoints: {why}", ""
+                return None, ecc, f"direct: {why_direct}; keypoints: {why}", "", None
             # the sub-pixel refiner refused the keypoint quad (occlusion, a rough affine model):
             # the keypoint detector's own ECC, with its own gate, then the refiner from there
             kd = self.keypoints
@@ -197,9 +198,9 @@ class LearnedDetector:
             rc, recc = kd._refine(gray, H.astype(np.float64), det.corners)
             need = kd.config.min_ecc_fallback if det.extra.get("model") == "affine+ecc" else kd.config.min_ecc
             if rc is not None and recc is not None and recc >= need:
-                c, ecc, _ = self._refine_direct(gray, rc, cfg.min_ecc)
-                return (c, ecc, "", "keypoints") if c is not None else (rc, recc, "", "keypoints+ecc")
-        return None, ecc, f"direct: {why_direct}; keypoints: {det.reason or 'refinement refused'}", ""
+                c, ecc, _, cov = self._refine_direct(gray, rc, cfg.min_ecc)
+                return (c, ecc, "", "keypoints", cov) if c is not None else (rc, recc, "", "keypoints+ecc", None)
+        return None, ecc, f"direct: {why_direct}; keypoints: {det.reason or 'refinement refused'}", "", None
 
     def detect(self, image: np.ndarray, hint: np.ndarray | None = None) -> Detection:
         """Detect the marker in a BGR (or grey) frame. ``hint``: the previous frame's corners
@@ -215,9 +216,10 @@ class LearnedDetector:
         if img.dtype != np.uint8:
             raise InputError(f"image: expected uint8 pixels, got {img.dtype}")
         if hint is not None:
-            c, ecc, _ = self._refine_direct(gray, np.asarray(hint, np.float64).reshape(4, 2), self.config.track_min_ecc)
+            c, ecc, _, cov = self._refine_direct(gray, np.asarray(hint, np.float64).reshape(4, 2),
+                                                 self.config.track_min_ecc)
             if c is not None:
-                return self._found(c, ecc, 1.0, [], t0, "track")
+                return self._found(c, ecc, 1.0, [], t0, "track", cov)
         small, scale, props = self._peaks(bgr)
         accepted, reasons = [], [] if props else ["no proposal above the score threshold"]
         for score, raw in props:
@@ -232,31 +234,33 @@ class LearnedDetector:
                 if sc is None or sc < self.config.screen_min:
                     reasons.append(f"screen {0.0 if sc is None else sc:.2f} < {self.config.screen_min:.2f}")
                     continue
-            c, ecc, why, how = self._confirm(gray, corners, keypoints=first)
+            c, ecc, why, how, cov = self._confirm(gray, corners, keypoints=first)
             if c is None:
                 reasons.append(why)
                 continue
             if any(np.linalg.norm(c.mean(0) - a[1].mean(0)) < 0.5 * _size(a[1]) for a in accepted):
                 continue  # the same marker proposed twice
-            accepted.append((ecc * score, c, ecc, score, how))
+            accepted.append((ecc * score, c, ecc, score, how, cov))
         if not accepted and self.config.fallback_classical:
             det = self.keypoints.detect(gray)
             if det.found:
-                c, ecc, _ = self._refine_direct(gray, det.corners, self.config.min_ecc)
+                c, ecc, _, cov = self._refine_direct(gray, det.corners, self.config.min_ecc)
                 if c is None:
                     c, ecc = det.corners, det.ecc
-                return self._found(c, ecc, det.score, [], t0, "classical")
+                return self._found(c, ecc, det.score, [], t0, "classical", cov)
             reasons.append(f"classical: {det.reason}")
         if not accepted:
             return Detection(False, reason="; ".join(reasons[:2]), ecc=None, ms=(time.perf_counter() - t0) * 1000)
         accepted.sort(key=lambda a: -a[0])
-        _, c, ecc, score, how = accepted[0]
-        return self._found(c, ecc, score, [a[1] for a in accepted[1:]], t0, how)
+        _, c, ecc, score, how, cov = accepted[0]
+        return self._found(c, ecc, score, [a[1] for a in accepted[1:]], t0, how, cov)
 
     @staticmethod
-    def _found(corners, ecc, score, others, t0, mode) -> Detection:
+    def _found(corners, ecc, score, others, t0, mode, cov=None) -> Detection:
         conf = float(score) * float(np.clip((ecc - 0.3) / 0.6, 0.0, 1.0))
         extra = {"model": f"learned/{mode}", "copies": 1 + len(others)}
+        if cov is not None:
+            extra["corner_cov"] = cov  # (8, 8) frame px^2, see RefineResult.corner_cov
         if others:
             extra["others"] = [np.round(o, 3).tolist() for o in others]
         return Detection(True, corners=np.asarray(corners, np.float64), score=conf, ecc=float(ecc),

@@ -1,0 +1,49 @@
+"""Range uncertainty from the corners' own uncertainty (torch-free).
+
+The range model's sigma says how well range follows from corners of this shape and size; the
+refiner's corner covariance (``RefineResult.corner_cov``) says how well this frame fixes the
+corners (plain template, blur, an occluder over a corner). The range's variance from the
+corners is ``J C J^T``, with ``J = d range / d corners`` taken by forward differences through the
+range estimator itself: the runtime's ONNX model, or the torch model while training, so both
+give the same figure. The two parts add in quadrature.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .errors import InputError
+
+STEP_PX = 0.25  # forward-difference step of the corners, px
+
+
+def perturbed_corners(corners, step: float = STEP_PX) -> np.ndarray:
+    """``corners (N, 4, 2)`` px -> ``(N, 9, 4, 2)``: each quad, then it with one of its 8
+    coordinates (x0, y0, x1, ..., y3) moved by ``step`` px."""
+    c = np.asarray(corners, np.float64)
+    if c.ndim != 3 or c.shape[1:] != (4, 2):
+        raise InputError(f"corners: expected shape (N, 4, 2), got {tuple(c.shape)}")
+    out = np.repeat(c[:, None], 9, axis=1)
+    flat = out.reshape(len(c), 9, 8)
+    flat[:, np.arange(1, 9), np.arange(8)] += step
+    return out
+
+
+def propagated_variance(values, corner_cov, step: float = STEP_PX) -> np.ndarray:
+    """Variance ``(N,)`` of a quantity from its ``values (N, 9)`` at :func:`perturbed_corners`
+    and the corners' covariance ``corner_cov (N, 8, 8)`` (px^2; zeros where unknown)."""
+    v = np.asarray(values, np.float64)
+    cov = np.asarray(corner_cov, np.float64)
+    if v.ndim != 2 or v.shape[1] != 9:
+        raise InputError(f"values: expected shape (N, 9), got {tuple(v.shape)}")
+    if cov.shape != (len(v), 8, 8):
+        raise InputError(f"corner_cov: expected shape ({len(v)}, 8, 8), got {tuple(cov.shape)}")
+    J = (v[:, 1:] - v[:, :1]) / step
+    return np.maximum(np.einsum("ni,nij,nj->n", J, cov, J), 0.0)
+
+
+def corner_sigmas(corner_cov) -> np.ndarray:
+    """Per-corner 1-sigma position error ``(..., 4)`` px (root of the trace of each corner's
+    2 x 2 block) from ``corner_cov (..., 8, 8)``."""
+    cov = np.asarray(corner_cov, np.float64)
+    d = np.diagonal(cov, axis1=-2, axis2=-1).reshape(*cov.shape[:-2], 4, 2)
+    return np.sqrt(np.maximum(d.sum(-1), 0.0))
