@@ -152,7 +152,9 @@ def calibrate_sigma(model: RangeRegressor, val) -> float:
     Gaussian NLL on heavy-tailed detector errors (a few bad corner sets) inflates every sigma;
     one scale factor, folded into the sigma head's bias, restores the 1-sigma meaning. Where
     ``val`` has the corners' covariance, their share of the sigma (added in quadrature at run
-    time) is part of the sigma the factor is chosen for. Returns the factor applied.
+    time) is part of the sigma the factor is chosen for. The model's log sigma is clamped at -7
+    (``RangeRegressor.raw``), so where the factor would take it lower the coverage ends up above
+    68.3 %. Returns the factor applied.
     """
     model.eval()
     c, k, y = _tensors(val.corners, val.intrinsics, val.range_m)
