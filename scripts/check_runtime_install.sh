@@ -17,7 +17,9 @@ if "$tmp/rt/bin/python" -c "import torch" 2>/dev/null; then
     echo "check_runtime_install: torch is importable in the runtime-only venv" >&2; exit 1
 fi
 "$tmp/rt/bin/markerdepth" infer --model "$tmp/run/marker.onnx" --hfov 62 --out "$tmp/results.jsonl" "$tmp"/scenes/scene_*.jpg
-"$VENV/bin/markerdepth" infer --model "$tmp/run/marker.onnx" --hfov 62 --out "$tmp/results_full.jsonl" "$tmp"/scenes/scene_*.jpg > /dev/null
+# the same frames with the full install, for the comparison below (its output shown only if it fails)
+"$VENV/bin/markerdepth" infer --model "$tmp/run/marker.onnx" --hfov 62 --out "$tmp/results_full.jsonl" \
+    "$tmp"/scenes/scene_*.jpg > "$tmp/full.log" 2>&1 || { cat "$tmp/full.log" >&2; exit 1; }
 "$tmp/rt/bin/python" - "$tmp/results.jsonl" "$tmp/scenes/labels.jsonl" "$tmp/run/marker.onnx" "$tmp/results_full.jsonl" <<'PY'
 import json, sys
 from markerdepth.runtime import Ranger
@@ -35,7 +37,7 @@ for r in res:
         print(f"runtime-only install: {r['image']} differs from the full install: {r} vs {f}")
         sys.exit(1)
 # 2. and it ranges. The model is tiny (150 scenes, 10 epochs) and the scenes carry occluders:
-# scene 4 has 14 % of the marker covered, over one corner, and is ranged about 6 % short by
+# scene 4 has 14 % of the marker covered, over one corner, and is ranged 6-7 % short by
 # this model and by the demo's; so the bound is on the median, with every scene reported.
 found = [r for r in res if r["found"]]
 errs = [abs(r["range_m"] - lab[r["image"].split("/")[-1]]["range_m"]) / lab[r["image"].split("/")[-1]]["range_m"] for r in found]
