@@ -51,19 +51,9 @@ def corner_rms(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.sqrt(((np.asarray(a) - np.asarray(b)) ** 2).sum(1).mean()))
 
 
-def sigma_summary(est: np.ndarray, true: np.ndarray, sigma: np.ndarray) -> dict:
-    """How well ``range_sigma_m`` describes the errors: shares within 1, 2 and 3 sigma (ideal
-    68.3, 95.4, 99.7 %), how many beyond 5 sigma, the median sigma relative to the range."""
-    if not len(est):
-        return {"n": 0}
-    z = np.abs(est - true) / np.maximum(sigma, 1e-12)
-    return {"n": int(len(z)), "within_1": float(np.mean(z <= 1)), "within_2": float(np.mean(z <= 2)),
-            "within_3": float(np.mean(z <= 3)), "beyond_5": int(np.sum(z > 5)),
-            "median_rel": float(np.median(sigma / est))}
-
-
 def score(results: list[dict], labels: list[dict], absent_results: list[dict], ms: np.ndarray) -> dict:
     from markerdepth.evaluate import is_wrong_region
+    from markerdepth.uncertainty import sigma_coverage
 
     correct, rms, est, true, sig = [], [], [], [], []
     for r, lab in zip(results, labels):
@@ -92,7 +82,7 @@ def score(results: list[dict], labels: list[dict], absent_results: list[dict], m
             "by_side": bins(side, SIDE_BINS), "by_view_angle": bins(angle, ANGLE_BINS),
             "corner_rms_px": {"median": float(np.median(rms_a)), "p90": float(np.percentile(rms_a, 90))},
             "range_error": rel_err_summary(np.asarray(est), np.asarray(true)),
-            "sigma": sigma_summary(np.asarray(est), np.asarray(true), np.asarray(sig)),
+            "sigma": sigma_coverage(est, true, sig),  # how well range_sigma_m describes the errors
             "false_alarms": int(sum(bool(r["found"]) for r in absent_results)), "n_absent": len(absent_results),
             "ms": summary_ms(ms)}
 
@@ -226,8 +216,8 @@ def report(out: dict) -> None:
     print(md_table(["detector", "corner RMS median px", "p90 px", "range err median", "p90", "ms median",
                     "ms p90", "ms p99", "ms absent median", "per-frame ratio vs classical",
                     "first pass ms median / p99"], rows))
-    rows = [[n, pct(v["sigma"].get("within_1"), 1), pct(v["sigma"].get("within_2"), 1), pct(v["sigma"].get("within_3"), 1),
-             str(v["sigma"].get("beyond_5", "")), pct(v["sigma"].get("median_rel"), 2)] for n, v in s.items()]
+    rows = [[n, *[pct(v["sigma"].get(f"within_{k}_sigma"), 1) for k in (1, 2, 3)], str(v["sigma"].get("beyond_5_sigma", "")),
+             pct(v["sigma"].get("median_sigma_rel"), 2)] for n, v in s.items()]
     rows.append(["ideal", "68.3 %", "95.4 %", "99.7 %", "", ""])
     print()
     print(md_table(["detector", "range within 1 sigma", "2 sigma", "3 sigma", "beyond 5 sigma", "median sigma"], rows))

@@ -105,3 +105,15 @@ def test_calibration_accounts_for_the_corners_share():
     assert sigma_coverage(m, val)["within_1_sigma"] == pytest.approx(0.683, abs=0.01)
     assert sigma_coverage(m_plain, SimpleNamespace(corners=c, intrinsics=k, range_m=truth,
                                                    corner_cov=None))["within_1_sigma"] == pytest.approx(0.683, abs=0.01)
+
+
+def test_sigma_coverage_counts_against_known_z():
+    """Errors of 0.5, 1.5, 2.5 and 6 sigma: a quarter within each of 1, 2, 3 sigma cumulatively,
+    one beyond 5; the median sigma relative to the estimate."""
+    from markerdepth.uncertainty import sigma_coverage
+
+    est = np.full(4, 10.0)
+    s = sigma_coverage(est, est - np.array([0.5, 1.5, 2.5, 6.0]) * 0.1, np.full(4, 0.1))
+    assert s["n"] == 4 and s["beyond_5_sigma"] == 1 and s["median_sigma_rel"] == pytest.approx(0.01)
+    assert (s["within_1_sigma"], s["within_2_sigma"], s["within_3_sigma"]) == (0.25, 0.5, 0.75)
+    assert sigma_coverage([], [], []) == {"n": 0}

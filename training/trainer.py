@@ -11,6 +11,7 @@ import torch
 
 from markerdepth.models.regressor import RangeRegressor, gaussian_nll_log_range
 from markerdepth.uncertainty import perturbed_corners, propagated_variance
+from markerdepth.uncertainty import sigma_coverage as _coverage
 
 
 @dataclass
@@ -137,12 +138,11 @@ def keep_correction_if_better(model: RangeRegressor, val) -> dict:
 
 
 def sigma_coverage(model: RangeRegressor, val) -> dict:
-    """Share of validation estimates within 1 and 2 sigma of the truth (ideal 0.683, 0.954),
-    the corners' share of the sigma included where ``val`` has their covariance."""
+    """Share of validation estimates within 1, 2 and 3 sigma of the truth (ideal 0.683, 0.954,
+    0.997; ``markerdepth.uncertainty.sigma_coverage``), the corners' share of the sigma included
+    where ``val`` has their covariance."""
     pred = predict(model, val.corners, val.intrinsics, getattr(val, "corner_cov", None))
-    z = np.abs(pred["range_m"] - val.range_m) / np.maximum(pred["range_sigma_m"], 1e-12)
-    return {"within_1_sigma": float(np.mean(z <= 1)), "within_2_sigma": float(np.mean(z <= 2)),
-            "median_sigma_rel": float(np.median(pred["range_sigma_m"] / pred["range_m"]))}
+    return _coverage(pred["range_m"], val.range_m, pred["range_sigma_m"])
 
 
 @torch.no_grad()

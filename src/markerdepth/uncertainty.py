@@ -41,6 +41,19 @@ def propagated_variance(values, corner_cov, step: float = STEP_PX) -> np.ndarray
     return np.maximum(np.einsum("ni,nij,nj->n", J, cov, J), 0.0)
 
 
+def sigma_coverage(est, true, sigma) -> dict:
+    """How well 1-sigma figures ``sigma (N,)`` describe the errors of estimates ``est (N,)``
+    against ``true (N,)``: the shares within 1, 2 and 3 sigma (ideal 0.683, 0.954, 0.997), how
+    many lie beyond 5 sigma, and the median sigma relative to the estimate."""
+    est, true, sigma = (np.asarray(a, np.float64) for a in (est, true, sigma))
+    if not len(est):
+        return {"n": 0}
+    z = np.abs(est - true) / np.maximum(sigma, 1e-12)
+    return {"n": int(len(z)), "within_1_sigma": float(np.mean(z <= 1)), "within_2_sigma": float(np.mean(z <= 2)),
+            "within_3_sigma": float(np.mean(z <= 3)), "beyond_5_sigma": int(np.sum(z > 5)),
+            "median_sigma_rel": float(np.median(sigma / est))}
+
+
 def corner_sigmas(corner_cov) -> np.ndarray:
     """Per-corner 1-sigma position error ``(..., 4)`` px (root of the trace of each corner's
     2 x 2 block) from ``corner_cov (..., 8, 8)``."""
