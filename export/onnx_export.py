@@ -18,10 +18,10 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from markerdepth.models.regressor import OUTPUT_NAMES, RangeRegressor
 
 from markerdepth.atomic import atomic_write_bytes
 from markerdepth.model_file import METADATA_KEY, validate_metadata
+from markerdepth.models.regressor import OUTPUT_NAMES, RangeRegressor
 
 from .onnx_compose import PART_INPUT, compose_parts
 
@@ -77,11 +77,7 @@ def random_valid_inputs(n: int, width_m: float, height_m: float, image_size=(640
     import math
 
     from markerdepth.camera import intrinsics_from_hfov
-    from markerdepth.geometry import (
-        marker_object_points,
-        project_points,
-        rotation_from_angles,
-    )
+    from markerdepth.geometry import marker_object_points, project_points, rotation_from_angles
 
     rng = np.random.default_rng(seed)
     K = intrinsics_from_hfov(hfov_deg, *image_size)
