@@ -126,9 +126,9 @@ def test_a_weak_second_peak_is_screened_not_refined():
         real = det.refiner.refine
         n = [0]
 
-        def counted(*a, _real=real, _n=n):
+        def counted(*a, _real=real, _n=n, **kw):
             _n[0] += 1
-            return _real(*a)
+            return _real(*a, **kw)
 
         det.refiner.refine = counted
         out = det.detect(img)

@@ -13,7 +13,7 @@ from typing import Iterable, Iterator
 
 import numpy as np
 
-from .camera import check_hfov, intrinsics_from_hfov, scale_intrinsics
+from .camera import Camera, camera_from_metadata, check_hfov, load_camera_file
 from .detect import Detection, DetectorConfig, TemplateDetector
 from .detect.learned import LearnedDetector, ProposerConfig, default_refine_config
 from .detect.refine import QuadRefiner, RefineConfig
@@ -38,22 +38,32 @@ def empty_result(name: str | None, **extra) -> dict:
 class Ranger:
     """Range one marker in images with a markerdepth ONNX file.
 
-    ``hfov_deg`` overrides the model's camera (horizontal angle of view of the whole image).
-    ``threads`` is the ONNX Runtime / OpenCV thread budget (1 suits small CPUs).
+    The camera: ``camera`` (a :class:`~markerdepth.camera.Camera` or a camera file: ROS
+    ``camera_info`` YAML, OpenCV FileStorage YAML / JSON / XML), else ``hfov_deg`` (horizontal
+    angle of view of the whole image, no distortion, principal point at the centre), else the
+    model's own camera. With lens distortion the detector refines the marker in the ideal
+    camera's pixels and the range uses them; ``corners_px`` stay raw (where the image shows
+    them). Frames of another size than the camera's are handled by scaling its intrinsics (the
+    same aspect only). ``threads`` is the ONNX Runtime / OpenCV thread budget (1 suits small CPUs).
     ``detector``: ``"auto"`` (the model's: the learned proposer when the file has one),
     ``"learned"`` or ``"classical"`` (keypoints over the whole frame).
     """
 
     def __init__(self, model_path, hfov_deg: float | None = None, threads: int = 1,
-                 detector_config: DetectorConfig | None = None, detector: str = "auto"):
+                 detector_config: DetectorConfig | None = None, detector: str = "auto", camera=None):
         import cv2
 
         cv2.setNumThreads(max(1, int(threads)))
+        if camera is not None and hfov_deg is not None:
+            raise InputError("give a camera (file) or an angle of view (--hfov), not both")
+        self.camera = camera if camera is None or isinstance(camera, Camera) else load_camera_file(camera)
         self.model_path = Path(model_path)
         self.session, self.metadata = load_session_and_metadata(model_path, threads)
         m = self.metadata["marker"]
         self.marker = MarkerSpec(str(m.get("name", "marker")), float(m["width_m"]), float(m["height_m"]))
         self.hfov_deg = None if hfov_deg is None else check_hfov(hfov_deg)
+        self._model_camera = camera_from_metadata(self.metadata["camera"], str(self.model_path))
+        self._cameras: dict[tuple[int, int], Camera] = {}
         template = decode_template(self.metadata["template"], str(self.model_path))
         cfg = detector_config or DetectorConfig.from_dict(self.metadata["detector"].get("config"))
         self.detector = TemplateDetector(template, cfg, name=f"{self.model_path} template")
@@ -100,29 +110,60 @@ class Ranger:
         return self.session.run([self.metadata["io"]["patch_output"]], {**self._part["patch"], "patch": patches})[0]
 
     # -------------------------------------------------------------- camera
+    def camera_for(self, width: int, height: int) -> Camera:
+        """The :class:`Camera` of a ``width`` x ``height`` frame (see the class docstring)."""
+        key = (int(width), int(height))
+        cam = self._cameras.get(key)
+        if cam is None:
+            meta = self.metadata["camera"]
+            if self.camera is not None:
+                cam = self.camera.scaled(*key)
+            elif self.hfov_deg is not None:
+                cam = Camera.from_hfov(self.hfov_deg, *key)
+            elif meta["mode"] == "hfov" and meta.get("hfov_deg"):
+                cam = Camera.from_hfov(float(meta["hfov_deg"]), *key)
+            elif self._model_camera is not None:
+                cam = self._model_camera.scaled(*key)
+            else:
+                raise InputError(f"{self.model_path}: the model knows no camera; pass --camera FILE or --hfov DEG")
+            self._cameras[key] = cam
+        return cam
+
     def intrinsics(self, width: int, height: int) -> np.ndarray:
         """``(fx, fy, cx, cy)`` for a ``width`` x ``height`` frame of this camera."""
-        if self.hfov_deg is not None:
-            return intrinsics_from_hfov(self.hfov_deg, width, height)
-        cam = self.metadata["camera"]
-        if cam["mode"] == "hfov" and cam.get("hfov_deg"):
-            return intrinsics_from_hfov(float(cam["hfov_deg"]), width, height)
-        if cam.get("intrinsics"):
-            return scale_intrinsics(np.asarray(cam["intrinsics"], float), tuple(cam["image_size"]), (width, height))
-        raise InputError(f"{self.model_path}: the model knows no camera; pass --hfov DEG")
+        return self.camera_for(width, height).intrinsics
 
     # ------------------------------------------------------------ pieces
     def set_track_hint(self, corners) -> None:
         """Search near ``corners`` ((4, 2) px of the previous frame) first; None clears it."""
         self._hint = None if corners is None else np.asarray(corners, np.float64).reshape(4, 2)
 
+    def _lens(self, width: int, height: int) -> Camera | None:
+        """The frame's camera when its lens distorts (None otherwise, or when no camera is known:
+        detection needs none)."""
+        try:
+            cam = self.camera_for(width, height)
+        except InputError:
+            return None
+        return cam if cam.has_distortion else None
+
     def detect(self, image) -> Detection:
-        """Detect the marker in a grey or BGR array (tracking hint first, if set)."""
+        """Detect the marker in a grey or BGR array (tracking hint first, if set).
+        ``Detection.extra["ideal_corners"]`` holds the corners in the ideal camera's pixels."""
         if self.learned is not None:
             img = np.asarray(image)
             if not (img.dtype == np.uint8 and (img.ndim == 2 or (img.ndim == 3 and img.shape[2] == 3))):
                 img = to_bgr_u8(img)
-            return self.learned.detect(np.ascontiguousarray(img), hint=self._hint)
+            return self.learned.detect(np.ascontiguousarray(img), hint=self._hint,
+                                       lens=self._lens(img.shape[1], img.shape[0]))
+        img = np.asarray(image)
+        det = self._detect_classical(img)
+        if det.found:  # keypoints and ECC on the raw frame; the geometry wants ideal px
+            lens = self._lens(img.shape[1], img.shape[0])
+            det.extra["ideal_corners"] = det.corners if lens is None else lens.undistort_points(det.corners)
+        return det
+
+    def _detect_classical(self, image) -> Detection:
         gray = to_gray_u8(np.asarray(image))
         if self._hint is not None:
             lo, hi = self._hint.min(0), self._hint.max(0)
@@ -160,12 +201,16 @@ class Ranger:
         det = self.detect(img)
         if not det.found:
             return empty_result(name, ms=round((time.perf_counter() - t0) * 1000, 2), reason=det.reason)
-        intr = self.intrinsics(w, h)
-        cov = det.extra.get("corner_cov")
+        cam = self.camera_for(w, h)
+        intr = cam.intrinsics
+        ideal = det.extra.get("ideal_corners")
+        if ideal is None:
+            ideal = cam.undistort_points(det.corners)
+        cov = det.extra.get("ideal_corner_cov", det.extra.get("corner_cov"))
         if cov is None:
-            est = self.regress(det.corners[None], intr[None])
+            est = self.regress(ideal[None], intr[None])
         else:  # the quad and its 8 one-coordinate nudges in one call: the corners' share of the sigma
-            est = self.regress(perturbed_corners(det.corners[None])[0], np.repeat(intr[None], 9, axis=0))
+            est = self.regress(perturbed_corners(ideal[None])[0], np.repeat(intr[None], 9, axis=0))
         res = {"image": name, "found": True}
         for k in NUMERIC_FIELDS:
             res[k] = float(est[k][0])
@@ -173,7 +218,7 @@ class Ranger:
         if cov is not None:
             var = float(propagated_variance(est["range_m"][None], cov[None])[0])
             res["range_sigma_m"] = float(np.hypot(res["range_sigma_m"], np.sqrt(var)))
-            res["corner_sigma_px"] = np.round(corner_sigmas(cov), 3).tolist()
+            res["corner_sigma_px"] = np.round(corner_sigmas(det.extra.get("corner_cov", cov)), 3).tolist()
         res["corners_px"] = np.round(det.corners, 3).tolist()
         res["score"] = round(float(det.score), 4)
         res["position_m"] = [float(v) for v in est["position_m"][0]]

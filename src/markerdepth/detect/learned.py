@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import asdict, dataclass
+from typing import NamedTuple
 
 import cv2
 import numpy as np
@@ -25,6 +26,7 @@ import numpy as np
 from ..errors import InputError
 from .classical import Detection, TemplateDetector, quad_ok
 from .proposals import apply_patch_correction, decode_proposals, extract_patches, to_frame_px, working_size
+from ..geometry import apply_homography, homography_4pt
 from .refine import QuadRefiner, RefineConfig
 
 
@@ -68,6 +70,11 @@ class ProposerConfig:
     region_ecc_fallback: bool = False  # a keypoint quad the refiner refuses gets the keypoint detector's ECC (slow)
     try_rotations: bool = True   # each proposal refined is first screened with its corners relabelled by the
     # quarter turns under which the template looks alike (a tag: its border), see ``self_similar_turns``
+    any_roll: bool = False       # the networks were trained at any roll to find the outline whatever its
+    # labelling: every quarter turn is screened (models before this flag: False)
+    check_slips: bool = True     # a fit must beat the template's slipped copies of itself (``self_similar_moves``)
+    slip_min_corr: float = 0.8   # ... the copies that correlate with the template at least this much
+    slip_margin: float = 0.02    # ... by at least this much unweighted correlation
 
     @classmethod
     def from_dict(cls, d: dict | None) -> "ProposerConfig":
@@ -77,6 +84,20 @@ class ProposerConfig:
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+
+class Fit(NamedTuple):
+    """One refined candidate: ``corners`` (4, 2) raw frame px (as the image stores them) or None
+    when refused, ``ecc`` its correlation, ``why`` the refusal, ``cov`` the corners' (8, 8)
+    covariance (raw px^2) or None, ``ideal`` / ``ideal_cov`` the same in the ideal (undistorted)
+    camera's pixels (the same arrays without a lens): what the geometry uses."""
+
+    corners: np.ndarray | None
+    ecc: float | None
+    why: str
+    cov: np.ndarray | None = None
+    ideal: np.ndarray | None = None
+    ideal_cov: np.ndarray | None = None
 
 
 class LearnedDetector:
@@ -89,10 +110,18 @@ class LearnedDetector:
     passes on the working frame). Each proposal's corners are then refined photometrically at
     full resolution (``QuadRefiner``) and must reach ``min_ecc_direct``; a proposal that fails
     is tried once more with keypoints in its region (``keypoints.detect_near``), refined the
-    same way and held to ``min_ecc``. For a template that looks alike under quarter turns
-    (``turns``, from :func:`self_similar_turns`) each proposal's corner labellings are screened
-    first (unweighted) and the best two refined. Later proposals are screened
-    (``QuadRefiner.screen``) before they are refined.
+    same way and held to ``min_ecc``. The corner labellings to try (``turns``) are screened
+    first (unweighted) and the best two refined: every quarter turn for a model trained at any
+    roll (``config.any_roll``: its networks find the outline, not which corner is which), else
+    those under which the template looks alike (:func:`self_similar_turns`). Later proposals are
+    screened (``QuadRefiner.screen``) before they are refined. A fit is finally checked against
+    the template's own repeats (:func:`self_similar_moves`: a chessboard shifted by two squares,
+    a tiled poster by a tile): it must explain the frame better than every such slipped copy of
+    itself, or the slip is followed (once) and checked again, or the candidate is refused.
+
+    With a ``lens`` (a :class:`~markerdepth.camera.Camera` with distortion) the networks run
+    on the raw frame and the refiner in the ideal camera's pixels, sampling the frame through
+    the lens; results carry both (``Fit``).
     """
 
     def __init__(self, run_proposer, run_patch, keypoints: TemplateDetector, refiner: QuadRefiner,
@@ -102,7 +131,16 @@ class LearnedDetector:
         self.keypoints = keypoints
         self.refiner = refiner
         self.config = config or ProposerConfig()
-        self.turns = self_similar_turns(refiner.template)
+        self.turns = (1, 2, 3) if self.config.any_roll else self_similar_turns(refiner.template)
+        self._moves: list | None = None  # self_similar_moves, made on first use
+
+    @property
+    def moves(self) -> list:
+        """The template's slipped copies of itself (``self_similar_moves``), computed once."""
+        if self._moves is None:
+            self._moves = self_similar_moves(self.refiner.template, self.config.slip_min_corr) \
+                if self.config.check_slips else []
+        return self._moves
 
     def propose(self, bgr: np.ndarray) -> list[tuple[float, np.ndarray]]:
         """Candidate quads ``[(score, corners (4, 2) frame px)]``, best first: the proposer's
@@ -131,25 +169,65 @@ class LearnedDetector:
             c = apply_patch_correction(Hs, self.run_patch(patches))
         return to_frame_px(c[0], *scale)
 
-    def _refine_direct(self, gray: np.ndarray, corners: np.ndarray, min_ecc: float):
-        """Refine ``corners``; ``(corners, ecc, '', corner covariance (8, 8) or None)`` when every
-        gate passes, else ``(None, ecc, why, None)``."""
+    def _screen(self, gray: np.ndarray, raw: np.ndarray, lens, weighted: bool = True) -> float:
+        """``QuadRefiner.screen`` of raw-px corners (-1 where it gives none)."""
+        sc = self.refiner.screen(gray, _to_ideal(raw, lens), weighted=weighted, lens=lens)
+        return -1.0 if sc is None else float(sc)
+
+    def _refine_direct(self, gray: np.ndarray, corners: np.ndarray, min_ecc: float, lens=None) -> Fit:
+        """Refine raw-px ``corners``; a ``Fit`` with corners when every gate passes."""
         size = (gray.shape[1], gray.shape[0])
         why = quad_ok(corners, size, self.config.min_side_px)
         if why:
-            return None, None, why, None
-        res = self.refiner.refine(gray, corners)
+            return Fit(None, None, why)
+        res = self.refiner.refine(gray, _to_ideal(corners, lens), lens=lens)
         if not res.ok or res.corners is None or res.ecc is None:
-            return None, res.ecc, res.reason or "refinement failed", None
-        need = max(min_ecc, self._small_quad_ecc(res.corners))
+            return Fit(None, res.ecc, res.reason or "refinement failed")
+        raw = _to_raw(res.corners, lens)
+        need = max(min_ecc, self._small_quad_ecc(raw))
         if res.ecc < need:
-            return None, res.ecc, f"photometric check failed (ecc {res.ecc:.3f} < {need:.3f})", None
-        why = quad_ok(res.corners, size, self.config.min_side_px)
+            return Fit(None, res.ecc, f"photometric check failed (ecc {res.ecc:.3f} < {need:.3f})")
+        why = quad_ok(raw, size, self.config.min_side_px)
         if not why:
-            vis = visible_fraction(res.corners, size)
+            vis = visible_fraction(raw, size)
             if vis < self.config.min_visible_frac:
                 why = f"marker mostly outside the frame ({100 * vis:.0f} % inside)"
-        return (None, res.ecc, why, None) if why else (res.corners, res.ecc, "", res.corner_cov)
+        if why:
+            return Fit(None, res.ecc, why)
+        return Fit(raw, res.ecc, "", _cov_to_raw(res.corner_cov, res.corners, lens), res.corners, res.corner_cov)
+
+    def _verified(self, gray: np.ndarray, fit: Fit, min_ecc: float, lens=None) -> Fit:
+        """``fit`` checked against the template's slipped copies (``moves``): the unweighted
+        correlation at the fit must beat every slipped copy's by ``slip_margin``. A better
+        copy is refined and checked once more; a tie refuses the candidate (a repetitive
+        marker whose true place cannot be told)."""
+        if fit.corners is None or not self.moves:
+            return fit
+        for attempt in range(2):
+            own, best, alt = self._slip_scores(gray, fit.ideal, lens)
+            if best < own - self.config.slip_margin:
+                return fit
+            if attempt == 0 and best > own:  # the fit slipped: follow the better copy
+                moved = self._refine_direct(gray, _to_raw(alt, lens), min_ecc, lens)
+                if moved.corners is not None:
+                    fit = moved
+                    continue
+            break
+        return Fit(None, fit.ecc, f"repetitive pattern: a slipped copy fits as well (correlation "
+                                  f"{best:.3f} against {own:.3f})")
+
+    def _slip_scores(self, gray: np.ndarray, ideal: np.ndarray, lens):
+        """``(unweighted correlation at the fit, the best slipped copy's, that copy's ideal corners)``."""
+        H = homography_4pt(self.refiner.outline, ideal)
+        own = self.refiner.screen(gray, ideal, weighted=False, lens=lens)
+        own = -1.0 if own is None else own
+        best, alt = -1.0, ideal
+        for move in self.moves:
+            c = apply_homography(H, move)
+            sc = self.refiner.screen(gray, c, weighted=False, lens=lens)
+            if sc is not None and sc > best:
+                best, alt = sc, c
+        return own, best, alt
 
     def _small_quad_ecc(self, corners: np.ndarray) -> float:
         """The correlation a quad this small needs: ``small_min_ecc`` at ``min_side_px``,
@@ -162,49 +240,52 @@ class LearnedDetector:
         t = (cfg.small_side_px - side) / max(cfg.small_side_px - cfg.min_side_px, 1e-9)
         return cfg.min_ecc_direct + min(1.0, t) * (cfg.small_min_ecc - cfg.min_ecc_direct)
 
-    def _confirm(self, gray: np.ndarray, corners: np.ndarray, keypoints: bool = True):
-        """The proposal refined directly (for a self-similar template: its two best-screened
-        corner labellings), else (``keypoints``: the first proposal only, which bounds the time
-        per frame) keypoints near it. ``(corners or None, ecc, why, how, corner covariance or None)``."""
+    def _confirm(self, gray: np.ndarray, corners: np.ndarray, keypoints: bool = True, lens=None):
+        """The proposal refined directly (its two best-screened corner labellings, see ``turns``),
+        else (``keypoints``: the first proposal only, which bounds the time per frame) keypoints
+        near it; each accepted fit verified against slips. ``(Fit, how)``."""
         cfg = self.config
         turns = [0]
         if cfg.try_rotations and self.turns:
-            # the proposer was trained on rolls up to --max-roll: a marker that looks alike turned by
-            # 90 / 180 deg further round is proposed with its corners relabelled. The relabellings
-            # are screened without robust weights (with them, a tag's wrong turn refines to a
-            # correlation of 0.99: the differing code cells are weighted out) and the best two refined
-            sc = {k: self.refiner.screen(gray, np.roll(corners, -k, axis=0), weighted=False) for k in (0, *self.turns)}
-            turns = sorted(sc, key=lambda k: -(-1.0 if sc[k] is None else sc[k]))[:2]
-        why_direct = ""
+            # relabellings screened without robust weights (with them, a tag's wrong turn refines to
+            # a correlation of 0.99: the differing code cells are weighted out); the best two refined
+            sc = {k: self._screen(gray, np.roll(corners, -k, axis=0), lens, weighted=False) for k in (0, *self.turns)}
+            turns = sorted(sc, key=lambda k: -sc[k])[:2]
+        why_direct, ecc = "", None
         for k in turns:
-            c, ecc, why, cov = self._refine_direct(gray, np.roll(corners, -k, axis=0), cfg.min_ecc_direct)
-            if c is not None:
-                return c, ecc, "", "direct" if k == 0 else "turned", cov
-            why_direct = why_direct or why
+            fit = self._refine_direct(gray, np.roll(corners, -k, axis=0), cfg.min_ecc_direct, lens)
+            fit = self._verified(gray, fit, cfg.min_ecc_direct, lens)
+            if fit.corners is not None:
+                return fit, "direct" if k == 0 else "turned"
+            why_direct, ecc = why_direct or fit.why, fit.ecc
         if not (cfg.region_keypoints and keypoints):
-            return None, ecc, f"direct: {why_direct}", "", None
+            return Fit(None, ecc, f"direct: {why_direct}"), ""
         det = self.keypoints.detect_near(gray, corners, pad=cfg.region_pad, max_marker_px=cfg.region_marker_px,
                                          refine=False, level_match=cfg.region_level_match)
-        if det.found:
-            c, ecc, why, cov = self._refine_direct(gray, det.corners, cfg.min_ecc)
-            if c is not None:
-                return c, ecc, "", "keypoints", cov
-            if not cfg.region_ecc_fallback:
-                return None, ecc, f"direct: {why_direct}; keypoints: {why}", "", None
-            # the sub-pixel refiner refused the keypoint quad (occlusion, a rough affine model):
-            # the keypoint detector's own ECC, with its own gate, then the refiner from there
-            kd = self.keypoints
-            H = cv2.getPerspectiveTransform(kd.outline.astype(np.float32), det.corners.astype(np.float32))
-            rc, recc = kd._refine(gray, H.astype(np.float64), det.corners)
-            need = kd.config.min_ecc_fallback if det.extra.get("model") == "affine+ecc" else kd.config.min_ecc
-            if rc is not None and recc is not None and recc >= need:
-                c, ecc, _, cov = self._refine_direct(gray, rc, cfg.min_ecc)
-                return (c, ecc, "", "keypoints", cov) if c is not None else (rc, recc, "", "keypoints+ecc", None)
-        return None, ecc, f"direct: {why_direct}; keypoints: {det.reason or 'refinement refused'}", "", None
+        if not det.found:
+            return Fit(None, ecc, f"direct: {why_direct}; keypoints: {det.reason or 'refinement refused'}"), ""
+        fit = self._verified(gray, self._refine_direct(gray, det.corners, cfg.min_ecc, lens), cfg.min_ecc, lens)
+        if fit.corners is not None or not cfg.region_ecc_fallback:
+            return (fit, "keypoints") if fit.corners is not None else \
+                (Fit(None, fit.ecc, f"direct: {why_direct}; keypoints: {fit.why}"), "")
+        # the sub-pixel refiner refused the keypoint quad (occlusion, a rough affine model): the
+        # keypoint detector's own ECC (raw px, no lens model), with its own gate, then the refiner from there
+        kd = self.keypoints
+        H = cv2.getPerspectiveTransform(kd.outline.astype(np.float32), det.corners.astype(np.float32))
+        rc, recc = kd._refine(gray, H.astype(np.float64), det.corners)
+        need = kd.config.min_ecc_fallback if det.extra.get("model") == "affine+ecc" else kd.config.min_ecc
+        if rc is not None and recc is not None and recc >= need:
+            fit = self._verified(gray, self._refine_direct(gray, rc, cfg.min_ecc, lens), cfg.min_ecc, lens)
+            if fit.corners is not None:
+                return fit, "keypoints"
+            if not self.moves:
+                return Fit(rc, recc, "", None, _to_ideal(rc, lens), None), "keypoints+ecc"
+        return Fit(None, ecc, f"direct: {why_direct}; keypoints: refinement refused"), ""
 
-    def detect(self, image: np.ndarray, hint: np.ndarray | None = None) -> Detection:
+    def detect(self, image: np.ndarray, hint: np.ndarray | None = None, lens=None) -> Detection:
         """Detect the marker in a BGR (or grey) frame. ``hint``: the previous frame's corners
-        ``(4, 2)``, refined first (tracking); the proposer runs when that fails."""
+        ``(4, 2)`` (raw px), refined first (tracking); the proposer runs when that fails.
+        ``lens``: the frame's camera when it has distortion (see the class docstring)."""
         t0 = time.perf_counter()
         img = np.asarray(image)
         if img.ndim == 2:
@@ -216,55 +297,79 @@ class LearnedDetector:
         if img.dtype != np.uint8:
             raise InputError(f"image: expected uint8 pixels, got {img.dtype}")
         if hint is not None:
-            c, ecc, _, cov = self._refine_direct(gray, np.asarray(hint, np.float64).reshape(4, 2),
-                                                 self.config.track_min_ecc)
-            if c is not None:
-                return self._found(c, ecc, 1.0, [], t0, "track", cov)
+            fit = self._refine_direct(gray, np.asarray(hint, np.float64).reshape(4, 2), self.config.track_min_ecc, lens)
+            fit = self._verified(gray, fit, self.config.track_min_ecc, lens)
+            if fit.corners is not None:
+                return self._found(fit, 1.0, [], t0, "track")
         small, scale, props = self._peaks(bgr)
         accepted, reasons = [], [] if props else ["no proposal above the score threshold"]
         for score, raw in props:
             if accepted and score < self.config.copy_min_score:
                 break  # one marker found; weaker peaks are not looked at as copies
             corners = self._corrected(small, scale, raw)
-            if any(np.linalg.norm(corners.mean(0) - a[1].mean(0)) < 0.3 * _size(a[1]) for a in accepted):
+            if any(np.linalg.norm(corners.mean(0) - a[1].corners.mean(0)) < 0.3 * _size(a[1].corners) for a in accepted):
                 continue  # a second peak on the marker already found
             first = not reasons and not accepted
             if not first and self.config.screen_min > 0:
-                sc = self.refiner.screen(gray, corners)
-                if sc is None or sc < self.config.screen_min:
-                    reasons.append(f"screen {0.0 if sc is None else sc:.2f} < {self.config.screen_min:.2f}")
+                sc = self._screen(gray, corners, lens)
+                if sc < self.config.screen_min:
+                    reasons.append(f"screen {max(sc, 0.0):.2f} < {self.config.screen_min:.2f}")
                     continue
-            c, ecc, why, how, cov = self._confirm(gray, corners, keypoints=first)
-            if c is None:
-                reasons.append(why)
+            fit, how = self._confirm(gray, corners, keypoints=first, lens=lens)
+            if fit.corners is None:
+                reasons.append(fit.why)
                 continue
-            if any(np.linalg.norm(c.mean(0) - a[1].mean(0)) < 0.5 * _size(a[1]) for a in accepted):
+            c = fit.corners
+            if any(np.linalg.norm(c.mean(0) - a[1].corners.mean(0)) < 0.5 * _size(a[1].corners) for a in accepted):
                 continue  # the same marker proposed twice
-            accepted.append((ecc * score, c, ecc, score, how, cov))
+            accepted.append((fit.ecc * score, fit, score, how))
         if not accepted and self.config.fallback_classical:
             det = self.keypoints.detect(gray)
             if det.found:
-                c, ecc, _, cov = self._refine_direct(gray, det.corners, self.config.min_ecc)
-                if c is None:
-                    c, ecc = det.corners, det.ecc
-                return self._found(c, ecc, det.score, [], t0, "classical", cov)
-            reasons.append(f"classical: {det.reason}")
+                fit = self._verified(gray, self._refine_direct(gray, det.corners, self.config.min_ecc, lens),
+                                     self.config.min_ecc, lens)
+                if fit.corners is None and not self.moves:
+                    fit = Fit(det.corners, det.ecc, "", None, _to_ideal(det.corners, lens), None)
+                if fit.corners is not None:
+                    return self._found(fit, det.score, [], t0, "classical")
+            reasons.append(f"classical: {det.reason or 'refused'}")
         if not accepted:
             return Detection(False, reason="; ".join(reasons[:2]), ecc=None, ms=(time.perf_counter() - t0) * 1000)
         accepted.sort(key=lambda a: -a[0])
-        _, c, ecc, score, how, cov = accepted[0]
-        return self._found(c, ecc, score, [a[1] for a in accepted[1:]], t0, how, cov)
+        _, fit, score, how = accepted[0]
+        return self._found(fit, score, [a[1].corners for a in accepted[1:]], t0, how)
 
     @staticmethod
-    def _found(corners, ecc, score, others, t0, mode, cov=None) -> Detection:
+    def _found(fit: Fit, score, others, t0, mode) -> Detection:
+        ecc = float(fit.ecc)
         conf = float(score) * float(np.clip((ecc - 0.3) / 0.6, 0.0, 1.0))
-        extra = {"model": f"learned/{mode}", "copies": 1 + len(others)}
-        if cov is not None:
-            extra["corner_cov"] = cov  # (8, 8) frame px^2, see RefineResult.corner_cov
+        extra = {"model": f"learned/{mode}", "copies": 1 + len(others), "ideal_corners": fit.ideal}
+        if fit.cov is not None:
+            extra["corner_cov"] = fit.cov  # (8, 8) raw frame px^2, see RefineResult.corner_cov
+            extra["ideal_corner_cov"] = fit.ideal_cov
         if others:
             extra["others"] = [np.round(o, 3).tolist() for o in others]
-        return Detection(True, corners=np.asarray(corners, np.float64), score=conf, ecc=float(ecc),
+        return Detection(True, corners=np.asarray(fit.corners, np.float64), score=conf, ecc=ecc,
                          ms=(time.perf_counter() - t0) * 1000, extra=extra)
+
+
+def _to_ideal(raw: np.ndarray, lens) -> np.ndarray:
+    return raw if lens is None else lens.undistort_points(raw)
+
+
+def _to_raw(ideal: np.ndarray, lens) -> np.ndarray:
+    return ideal if lens is None else lens.distort_points(ideal)
+
+
+def _cov_to_raw(cov: np.ndarray | None, ideal: np.ndarray, lens) -> np.ndarray | None:
+    """A corner covariance ``(8, 8)`` in ideal px^2 carried through the lens (its Jacobian at
+    each corner) to raw px^2."""
+    if cov is None or lens is None:
+        return cov
+    J = np.zeros((8, 8))
+    for k, Jk in enumerate(lens.distortion_jacobian(ideal)):
+        J[2 * k:2 * k + 2, 2 * k:2 * k + 2] = Jk
+    return J @ cov @ J.T
 
 
 def self_similar_turns(template: np.ndarray, min_corr: float = 0.3) -> tuple[int, ...]:
@@ -287,6 +392,98 @@ def self_similar_turns(template: np.ndarray, min_corr: float = 0.3) -> tuple[int
         if float((small * rot).sum()) / norm >= min_corr:
             out.append(k)
     return tuple(out)
+
+
+def self_similar_moves(template: np.ndarray, min_corr: float = 0.8, side: int = 128,
+                       max_moves: int = 12) -> list[np.ndarray]:
+    """The template's slipped copies of itself: ``[(4, 2) corners, full-template px]``, each the
+    outline moved by a shift (and quarter turn) under which the template matches itself at
+    ``min_corr`` or more zero-mean normalised correlation over the overlap (at least half the
+    template). A chessboard gives its two-square shifts (and one-square diagonals), a tiled
+    poster its tiles; a photograph usually nothing.
+
+    If the refiner settles on such a copy, the frame's true outline is the fit's homography
+    applied to these corners. Moves that only relabel the same outline (a tag's quarter turns)
+    are left out: they are told apart by screening the labellings, not here. Computed on a
+    ``side`` px copy by FFT (masked correlation), best ``max_moves`` first."""
+    g = template if template.ndim == 2 else cv2.cvtColor(template, cv2.COLOR_BGR2GRAY)
+    H0, W0 = g.shape[:2]
+    square = abs(W0 / H0 - 1.0) <= 0.1
+    w, h = (side, side) if square else ((side, max(8, round(side * H0 / W0))) if W0 >= H0
+                                        else (max(8, round(side * W0 / H0)), side))
+    a = cv2.resize(g, (w, h), interpolation=cv2.INTER_AREA).astype(np.float64)
+    if a.std() < 1e-6:
+        return []
+    ys, xs = np.mgrid[0:h, 0:w].astype(np.float64)
+    outline_s = np.array([[-0.5, -0.5], [w - 0.5, -0.5], [w - 0.5, h - 0.5], [-0.5, h - 0.5]])
+    to_full = np.array([W0 / w, H0 / h])
+    found = []
+    for k in ((0, 1, 2, 3) if square else (0, 2)):
+        b = np.rot90(a, -k)
+        # r: rotated-image px -> template px (affine), read off the rotated coordinate grids
+        rx, ry = np.rot90(xs, -k), np.rot90(ys, -k)
+        A = _affine_from_grids(rx, ry)
+        ncc, overlap = _masked_ncc(a, b)
+        ncc = ncc.astype(np.float32)
+        peaks = (ncc >= cv2.dilate(ncc, np.ones((5, 5), np.uint8))) & (ncc >= min_corr) \
+            & (overlap >= 0.5 * w * h)
+        for iy, ix in zip(*np.nonzero(peaks)):
+            sy, sx = (iy if iy < h else iy - 2 * h), (ix if ix < w else ix - 2 * w)  # T(p) ~ R_k(p - s)
+            sx, sy = sx + _vertex(ncc[iy, ix - 1], ncc[iy, ix], ncc[iy, (ix + 1) % ncc.shape[1]]), \
+                sy + _vertex(ncc[iy - 1, ix], ncc[iy, ix], ncc[(iy + 1) % ncc.shape[0], ix])
+            # the true outline is g^-1(outline), g(p) = r(p - s): g^-1(q) = r^-1(q) + s
+            q = (outline_s - A[:, 2]) @ np.linalg.inv(A[:, :2]).T + [sx, sy]
+            corners = (q + 0.5) * to_full - 0.5
+            full_outline = (outline_s + 0.5) * to_full - 0.5
+            same_set = max(float(np.min(np.linalg.norm(full_outline - c, axis=1))) for c in corners)
+            if same_set < 0.08 * min(W0, H0):
+                continue  # the same outline relabelled, or the template itself (its correlation peak's flank)
+            found.append((round(float(ncc[iy, ix]) * 20) / 20, float(np.abs(q - outline_s).max()) / max(w, h),
+                          corners))
+    found.sort(key=lambda f: (-f[0], f[1]))  # the best copies first, the nearest of equals first
+    return [c for _, _, c in found[:max_moves]]
+
+
+def _vertex(a: float, b: float, c: float) -> float:
+    """Offset (-0.5..0.5) of the vertex of the parabola through ``(-1, a), (0, b), (1, c)``."""
+    den = a - 2.0 * b + c
+    return float(np.clip(0.5 * (a - c) / den, -0.5, 0.5)) if den < 0 else 0.0
+
+
+def _affine_from_grids(rx: np.ndarray, ry: np.ndarray) -> np.ndarray:
+    """``(2, 3)`` affine map from a rotated image's px to the source's, given the source
+    coordinates ``rx, ry`` at each rotated pixel (an exact quarter-turn map)."""
+    h, w = rx.shape
+    src = np.array([[0, 0], [w - 1, 0], [0, h - 1]], np.float64)
+    dst = np.array([[rx[0, 0], ry[0, 0]], [rx[0, w - 1], ry[0, w - 1]], [rx[h - 1, 0], ry[h - 1, 0]]])
+    M = np.linalg.solve(np.c_[src, np.ones(3)], dst)  # (3, 2)
+    return M.T
+
+
+def _masked_ncc(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Zero-mean normalised correlation of ``a (h, w)`` with ``b (h', w')`` shifted by ``s``,
+    over their overlap, for every shift: ``(ncc, overlap px)``, each ``(2h, 2w)`` with shift
+    ``s`` at index ``s mod (2h, 2w)`` (``a(p)`` against ``b(p - s)``)."""
+    h, w = a.shape
+    shape = (2 * max(h, b.shape[0]), 2 * max(w, b.shape[1]))
+
+    def F(x):
+        return np.fft.rfft2(x, shape)
+
+    def corr(fa, fb):  # sum_p f(p) g(p - s)
+        return np.fft.irfft2(fa * np.conj(fb), shape)
+
+    ma, mb = np.ones_like(a), np.ones_like(b)
+    Fa, Fb, Fma, Fmb = F(a), F(b), F(ma), F(mb)
+    n = np.maximum(corr(Fma, Fmb), 0.0)
+    safe = np.maximum(n, 1.0)
+    sa, sb = corr(Fa, Fmb), corr(Fma, Fb)
+    saa, sbb, sab = corr(F(a * a), Fmb), corr(Fma, F(b * b)), corr(Fa, Fb)
+    va = np.maximum(saa - sa * sa / safe, 0.0)
+    vb = np.maximum(sbb - sb * sb / safe, 0.0)
+    den = np.sqrt(va * vb)
+    ncc = np.where((den > 1e-6 * safe * (a.var() + 1e-12)) & (n > 8), (sab - sa * sb / safe) / np.maximum(den, 1e-12), 0.0)
+    return ncc[:shape[0] // 2 * 2, :shape[1] // 2 * 2][:2 * h, :2 * w] if shape == (2 * h, 2 * w) else ncc, n
 
 
 def visible_fraction(corners: np.ndarray, size: tuple[int, int]) -> float:

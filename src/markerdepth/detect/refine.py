@@ -193,31 +193,34 @@ class QuadRefiner:
                             for k, (n, _, _) in enumerate(self._bank)}
 
     # ------------------------------------------------------------------ public
-    def refine(self, gray: np.ndarray, corners: np.ndarray) -> RefineResult:
+    def refine(self, gray: np.ndarray, corners: np.ndarray, lens=None) -> RefineResult:
         """Refine ``corners`` ``(4, 2)`` px (TL, TR, BR, BL) in the grey ``(H, W)`` uint8 frame.
 
-        Raises ``InputError`` for a frame that is not 2-D uint8 or corners that are not a
+        ``lens``: the frame's :class:`~markerdepth.camera.Camera` when it has distortion; then
+        ``corners`` (in and out) are *ideal* pixels (the same camera without distortion) and the
+        frame is sampled through the lens (``Camera.distort_points``), so the homography model
+        stays exact for a real lens. Raises ``InputError`` for a frame that is not 2-D uint8 or corners that are not a
         finite ``(4, 2)`` array; an implausible quad (not convex, too small, outside the frame)
         or a failed alignment gives ``ok=False`` with the reason.
         """
         t0 = time.perf_counter()
-        res = self._refine(gray, _check_inputs(gray, corners))
+        res = self._refine(gray, _check_inputs(gray, corners), lens)
         res.ms = (time.perf_counter() - t0) * 1000.0
         return res
 
-    def screen(self, gray: np.ndarray, corners: np.ndarray, weighted: bool = True) -> float | None:
+    def screen(self, gray: np.ndarray, corners: np.ndarray, weighted: bool = True, lens=None) -> float | None:
         """How well the template explains the frame at ``corners`` ``(4, 2)`` px as they are
         (no alignment): the robustly weighted correlation (see :class:`RefineResult`'s ``ecc``;
         ``weighted=False``: every pixel counts alike) of the coarse stage's smoothed template over
         ``coarse_pixels`` pixels, about a third of the cost of :meth:`refine`. A cheap screen
         before refining a weak candidate, and (unweighted) the way to tell the turns of a
         self-similar marker apart: robust weights would drop the cells that differ. None when the
-        quad is implausible or too few pixels are usable. Same input errors as ``refine``."""
+        quad is implausible or too few pixels are usable. ``lens`` and input errors as ``refine``."""
         c0 = _check_inputs(gray, corners)
         cfg = self.config
         if quad_problem(c0, cfg.min_side_px) or not _overlaps(c0, gray.shape):
             return None
-        work, to_work, H_w, size = self._setup(gray, c0)
+        work, to_work, H_w, size = self._setup(gray, c0, lens)
         sig = 2.0 * cfg.coarse_sigma
         lvl, extra, ratio = self._level_for(size)
         img = cv2.GaussianBlur(work, (0, 0), sig / ratio)
@@ -235,7 +238,7 @@ class QuadRefiner:
         return _correlation(B, Iw, lvl.C, w[:, 0])
 
     # ----------------------------------------------------------------- private
-    def _refine(self, gray: np.ndarray, c0: np.ndarray) -> RefineResult:
+    def _refine(self, gray: np.ndarray, c0: np.ndarray, lens=None) -> RefineResult:
         cfg = self.config
         why = quad_problem(c0, cfg.min_side_px)
         if why:
@@ -243,7 +246,7 @@ class QuadRefiner:
         if not _overlaps(c0, gray.shape):
             return RefineResult(None, None, False, "initial quad outside the frame")
         sides = np.linalg.norm(np.roll(c0, -1, axis=0) - c0, axis=1)
-        work, to_work, H_w, size = self._setup(gray, c0)
+        work, to_work, H_w, size = self._setup(gray, c0, lens)
         rim = cfg.rim_px * float(to_work[0, 0])  # frame px -> working px
         iters = 0
         # coarse: half resolution for markers big enough, else more smoothing
@@ -304,30 +307,38 @@ class QuadRefiner:
             cov = cov * (cfg.cov_scale / float(to_work[0, 0])) ** 2
         return RefineResult(new, score, True, "", iters, kname, H=H_f, inliers=inliers, corner_cov=cov)
 
-    def _setup(self, gray: np.ndarray, c0: np.ndarray):
+    def _setup(self, gray: np.ndarray, c0: np.ndarray, lens=None):
         """``(working frame, frame px -> working px (3, 3), full-template px -> working px
-        (3, 3), the quad's geometric-mean side in working px)``."""
+        (3, 3), the quad's geometric-mean side in working px)``; with a ``lens``, frame px are
+        the ideal camera's."""
         sides = np.linalg.norm(np.roll(c0, -1, axis=0) - c0, axis=1)
-        work, to_work = self._working_frame(gray, c0, float(sides.max()))
+        work, to_work = self._working_frame(gray, c0, float(sides.max()), lens)
         H_w = to_work @ homography_4pt(self.outline, c0)
         wc = apply_h(H_w, self.outline)
         ws = np.linalg.norm(np.roll(wc, -1, axis=0) - wc, axis=1)
         return work, to_work, H_w, math.sqrt(0.25 * (ws[0] + ws[2]) * (ws[1] + ws[3]))
 
-    def _working_frame(self, gray: np.ndarray, c0: np.ndarray, longest: float) -> tuple[np.ndarray, np.ndarray]:
+    def _working_frame(self, gray: np.ndarray, c0: np.ndarray, longest: float,
+                       lens=None) -> tuple[np.ndarray, np.ndarray]:
         """The quad's neighbourhood as float32, area-downscaled by an integer factor ``d`` (exact
         box averages, no resampling jitter) so the marker's longer side is about
         ``max_side_px`` (``d = round(longest / max_side_px)``); and the ``(3, 3)`` map
-        frame px -> working px."""
+        frame px -> working px. With a ``lens`` the neighbourhood is the ideal camera's
+        (``c0`` in ideal px), sampled from the raw frame through the lens (:func:`_ideal_crop`)."""
         Hh, Wh = gray.shape
         d = max(1, round(longest / self.config.max_side_px))
         pad = 4.0 + 0.1 * longest
-        x0 = int(max(0, math.floor(c0[:, 0].min() - pad)))
-        y0 = int(max(0, math.floor(c0[:, 1].min() - pad)))
-        x1 = int(min(Wh, math.ceil(c0[:, 0].max() + pad) + 1))
-        y1 = int(min(Hh, math.ceil(c0[:, 1].max() + pad) + 1))
+        if lens is not None:  # ideal px may lie beyond the raw frame; bounded by a frame's margin
+            lo, hi = np.array([-0.5 * Wh, -0.5 * Hh]), np.array([1.5 * Wh, 1.5 * Hh])
+        else:
+            lo, hi = np.zeros(2), np.array([Wh, Hh], np.float64)
+        x0 = int(max(lo[0], math.floor(c0[:, 0].min() - pad)))
+        y0 = int(max(lo[1], math.floor(c0[:, 1].min() - pad)))
+        x1 = int(min(hi[0], math.ceil(c0[:, 0].max() + pad) + 1))
+        y1 = int(min(hi[1], math.ceil(c0[:, 1].max() + pad) + 1))
         x1, y1 = x0 + max(d, (x1 - x0) // d * d), y0 + max(d, (y1 - y0) // d * d)  # whole blocks of d x d
-        crop = gray[y0:y1, x0:x1].astype(np.float32)
+        crop = (gray[y0:y1, x0:x1].astype(np.float32) if lens is None
+                else _ideal_crop(gray, lens, x0, y0, x1, y1))
         shift = np.array([[1.0, 0, -x0], [0, 1.0, -y0], [0, 0, 1.0]])
         if d == 1:
             return crop, shift
@@ -568,6 +579,25 @@ def _check_inputs(gray: np.ndarray, corners) -> np.ndarray:
     if not np.all(np.isfinite(c0)):
         raise InputError("corners: contains NaN or infinite values")
     return c0
+
+
+def _ideal_crop(gray: np.ndarray, lens, x0: int, y0: int, x1: int, y1: int, step: int = 4) -> np.ndarray:
+    """The ideal (undistorted) camera's pixels ``x0 <= x < x1, y0 <= y < y1`` sampled from the raw
+    frame ``gray`` through ``lens`` (bilinear; raw positions outside the frame replicate its
+    border), float32 ``(y1 - y0, x1 - x0)``. The lens is evaluated on a ``step`` px grid and
+    interpolated (exact at the grid's quarter-pixel steps; in between, for k1 = -0.3 at the
+    edge of a 640 px frame, about 0.004 px)."""
+    w, h = x1 - x0, y1 - y0
+    gx = np.arange(x0, x1 + step, step, dtype=np.float64)
+    gy = np.arange(y0, y1 + step, step, dtype=np.float64)
+    pts = np.stack(np.meshgrid(gx, gy), -1)
+    raw = lens.distort_points(pts).astype(np.float32)  # (gh, gw, 2)
+    # linear interpolation of the coarse grid to every pixel (cv2.resize would align corners differently)
+    fx = (np.arange(w, dtype=np.float32)) / step
+    fy = (np.arange(h, dtype=np.float32)) / step
+    mx = cv2.remap(raw[..., 0], *np.meshgrid(fx, fy), cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    my = cv2.remap(raw[..., 1], *np.meshgrid(fx, fy), cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    return cv2.remap(gray, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).astype(np.float32)
 
 
 def _overlaps(c0: np.ndarray, shape) -> bool:

@@ -1,0 +1,576 @@
+"""Fetch, ground truth and dataset writer of the real-photograph benchmark (``real_photos.py``).
+
+See ``real_photos.py``'s docstring for the source package, its licence, the ground-truth
+method and its measured own error. This module holds the pieces:
+
+* :func:`fetch`: ``apt-get download opencv-doc`` (Debian's ordinary client) into a cache
+  folder, then only the needed files out of the ``.deb`` (an ``ar`` archive holding
+  ``data.tar.*``), with their SHA-256 in ``manifest.json``; idempotent.
+* :func:`ground_truth`: per camera, ``cv2.findChessboardCorners`` + ``cv2.cornerSubPix`` on
+  all 54 inner corners, corners put in the sheet's own order (:func:`canonical_grid`), a full
+  ``cv2.calibrateCameraExtended`` (5 coefficients) from all the camera's photos, each photo's
+  pose by ``cv2.solvePnP`` on its 54 corners; and the ground truth's own error: pose noise,
+  leave-one-out calibration, held-out stereo consistency, OpenCV's own shipped calibration.
+* :func:`write_dataset`: ``labels.jsonl`` (conventions), copies of the photos, camera files
+  (ROS ``camera_info`` YAML and OpenCV FileStorage YAML), ``template.png``, ``marker.json``,
+  ``ground_truth.json``; and the same photos undistorted onto the ideal camera.
+
+Nothing here is part of the installed package; the photos never enter the repository.
+"""
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import math
+import os
+import shutil
+import subprocess
+import tarfile
+import tempfile
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+# --------------------------------------------------------------------------- the source
+PACKAGE = "opencv-doc"  # Debian: "OpenCV documentation and examples"
+PACKAGE_VERSION = "4.6.0+dfsg-12"  # Debian 12 (bookworm); upstream OpenCV 4.6.0
+LICENSE = "Apache-2.0 AND BSD-3-Clause"
+LICENSE_NOTE = ("debian/copyright of opencv-doc, stanza 'Files: *' (samples/data/ is not listed apart): "
+                "'License: Apache-2.0 AND BSD-3-Clause' (upstream relicensed to Apache-2.0; much of the tree "
+                "remains BSD-3-Clause). Permissive; the project still does not commit the photos.")
+DEB_DATA = "usr/share/doc/opencv-doc/examples/data/"  # upstream samples/data/
+VIEWS = (1, 2, 3, 4, 5, 6, 7, 8, 9, 11, 12, 13, 14)  # upstream ships no left10 / right10
+CAMERAS = ("left", "right")
+PHOTOS = {cam: [f"{cam}{i:02d}.jpg" for i in VIEWS] for cam in CAMERAS}
+# Real photographs in the same package that hold no chessboard: "absent" scenes (false alarms).
+# Each was looked at; synthetic renders, paintings and drawings are left out.
+ABSENT = ("aero1.jpg", "aero3.jpg", "aloeL.jpg", "apple.jpg", "baboon.jpg", "basketball1.png", "board.jpg",
+          "box_in_scene.png", "building.jpg", "butterfly.jpg", "ela_original.jpg", "fruits.jpg", "graf1.png",
+          "graf3.png", "home.jpg", "left.jpg", "leuvenA.jpg", "leuvenB.jpg", "licenseplate_motion.jpg",
+          "messi5.jpg", "orange.jpg", "pca_test1.jpg", "right.jpg", "rubberwhale1.png", "squirrel_cls.jpg",
+          "stuff.jpg", "text_defocus.jpg", "text_motion.jpg")
+# OpenCV's own calibration of the left camera, shipped beside the photos (a cross-check).
+EXTRA = ("left_intrinsics.yml", "stereo_calib.xml")
+ALL_FILES = tuple(PHOTOS["left"]) + tuple(PHOTOS["right"]) + ABSENT + EXTRA
+
+# --------------------------------------------------------------------------- the marker
+PATTERN = (9, 6)  # inner corners per row, rows (cv2.findChessboardCorners' patternSize)
+SQUARES = (10, 7)  # the printed squares: columns, rows
+# The sheet's square size is not in the data. OpenCV's own left_intrinsics.yml (shipped beside the
+# photos) was made with --square_size 0.025; we take that. Relative range errors do not depend on it.
+SQUARE_M = 0.025
+MARKER_NAME = "opencv_chessboard_10x7"
+TEMPLATE_SQUARE_PX = 64
+
+
+def marker_size_m(square_m: float = SQUARE_M) -> tuple[float, float]:
+    return SQUARES[0] * square_m, SQUARES[1] * square_m
+
+
+def inner_object_points(square_m: float = SQUARE_M) -> np.ndarray:
+    """The 54 inner corners in the marker frame (origin at the marker's centre, x right along the 10
+    squares, y down along the 7, z into the sheet), row-major (6 rows of 9), ``(54, 3)`` metres."""
+    w, h = marker_size_m(square_m)
+    c, r = np.meshgrid(np.arange(1, PATTERN[0] + 1), np.arange(1, PATTERN[1] + 1))
+    pts = np.stack([c.ravel() * square_m - w / 2, r.ravel() * square_m - h / 2, np.zeros(c.size)], 1)
+    return pts.astype(np.float64)
+
+
+def outer_object_points(square_m: float = SQUARE_M) -> np.ndarray:
+    """The marker's outline TL, TR, BR, BL (the outer squares' outer corners), ``(4, 3)`` metres."""
+    from markerdepth.geometry import marker_object_points
+
+    return marker_object_points(*marker_size_m(square_m))
+
+
+def render_template(square_px: int = TEMPLATE_SQUARE_PX) -> np.ndarray:
+    """The 10 x 7 squares as printed, BGR uint8 ``(7 s, 10 s, 3)``: the TL square black
+    (square (row, col) black where row + col is even; the sheet's TL is so defined)."""
+    r, c = np.mgrid[0:SQUARES[1] * square_px, 0:SQUARES[0] * square_px] // square_px
+    g = np.where((r + c) % 2 == 0, 0, 255).astype(np.uint8)
+    return cv2.cvtColor(g, cv2.COLOR_GRAY2BGR)
+
+
+# --------------------------------------------------------------------------- fetch
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _ar_members(deb: Path):
+    """``(name, bytes)`` of each member of a Debian ``ar`` archive."""
+    with open(deb, "rb") as fh:
+        if fh.read(8) != b"!<arch>\n":
+            raise RuntimeError(f"{deb}: not a Debian package (no ar magic)")
+        while True:
+            hdr = fh.read(60)
+            if len(hdr) < 60:
+                return
+            name = hdr[:16].decode("ascii").strip().rstrip("/")
+            size = int(hdr[48:58].decode("ascii").strip())
+            data = fh.read(size)
+            if size % 2:
+                fh.read(1)
+            yield name, data
+
+
+def _extract(deb: Path, wanted: dict[str, Path]) -> None:
+    """Extract ``{member path inside data.tar: destination}`` out of ``deb``."""
+    for name, data in _ar_members(deb):
+        if not name.startswith("data.tar"):
+            continue
+        if name.endswith(".zst"):  # Python's tarfile cannot read zstd (before 3.14): dpkg-deb can
+            proc = subprocess.run(["dpkg-deb", "--fsys-tarfile", str(deb)], check=True, capture_output=True)
+            data, mode = proc.stdout, "r:"
+        else:
+            mode = "r:*"
+        left = dict(wanted)
+        with tarfile.open(fileobj=io.BytesIO(data), mode=mode) as tf:
+            for m in tf:
+                key = m.name[2:] if m.name.startswith("./") else m.name
+                if key in left and m.isfile():
+                    dest = left.pop(key)
+                    dest.parent.mkdir(parents=True, exist_ok=True)
+                    tmp = dest.with_name(dest.name + ".part")
+                    with tf.extractfile(m) as src, open(tmp, "wb") as out:
+                        shutil.copyfileobj(src, out)
+                    os.replace(tmp, dest)
+        if left:
+            raise RuntimeError(f"{deb}: lacks {', '.join(sorted(left))}")
+        return
+    raise RuntimeError(f"{deb}: no data.tar member")
+
+
+def fetch(cache, keep_deb: bool = False, log=print) -> dict:
+    """Put the photos into ``cache/files/`` (once); return the manifest.
+
+    ``apt-get download opencv-doc=4.6.0+dfsg-12`` (falling back to the candidate version apt
+    offers, named in the manifest), then only :data:`ALL_FILES` out of it. The ``.deb`` (96 MB)
+    is deleted afterwards unless ``keep_deb``. Idempotent: a cache whose manifest and files'
+    SHA-256 agree is used as it is.
+    """
+    cache = Path(cache)
+    files = cache / "files"
+    man_path = cache / "manifest.json"
+    if man_path.is_file():
+        man = json.loads(man_path.read_text())
+        ok = all((files / n).is_file() and _sha256(files / n) == man["sha256"].get(n) for n in ALL_FILES)
+        if ok:
+            log(f"fetch: cached {man['package']} {man['version']} ({man['license']}), {len(ALL_FILES)} files "
+                f"in {files}")
+            return man
+    cache.mkdir(parents=True, exist_ok=True)
+    debdir = cache / "deb"
+    debdir.mkdir(exist_ok=True)
+    debs = sorted(debdir.glob(f"{PACKAGE}_*.deb"))
+    if not debs:
+        if shutil.which("apt-get") is None:
+            raise RuntimeError("fetch: apt-get not found (a Debian machine is needed to fetch opencv-doc)")
+        for spec in (f"{PACKAGE}={PACKAGE_VERSION}", PACKAGE):
+            log(f"fetch: apt-get download {spec} (into {debdir}) ...")
+            r = subprocess.run(["apt-get", "download", spec], cwd=debdir, capture_output=True, text=True)
+            debs = sorted(debdir.glob(f"{PACKAGE}_*.deb"))
+            if r.returncode == 0 and debs:
+                break
+            log(f"fetch: {spec}: {(r.stderr or r.stdout).strip().splitlines()[-1:]}")
+        if not debs:
+            raise RuntimeError("fetch: apt-get download opencv-doc failed (run `apt-get update` first?)")
+    deb = debs[-1]
+    version = deb.name.split("_")[1].replace("%3a", ":")
+    if version != PACKAGE_VERSION:
+        log(f"fetch: WARNING: got {PACKAGE} {version}, not {PACKAGE_VERSION} (the numbers in the docstring)")
+    log(f"fetch: extracting {len(ALL_FILES)} files from {deb.name} ({deb.stat().st_size / 1e6:.1f} MB)")
+    _extract(deb, {DEB_DATA + n: files / n for n in ALL_FILES})
+    man = {"package": PACKAGE, "version": version, "source": "Debian (apt-get download)", "license": LICENSE,
+           "license_note": LICENSE_NOTE, "deb": deb.name, "deb_sha256": _sha256(deb),
+           "deb_path_prefix": "/" + DEB_DATA, "sha256": {n: _sha256(files / n) for n in ALL_FILES}}
+    man_path.write_text(json.dumps(man, indent=2) + "\n")
+    if not keep_deb:
+        deb.unlink()
+    log(f"fetch: {PACKAGE} {version} ({LICENSE}): {len(ALL_FILES)} files in {files}")
+    return man
+
+
+# --------------------------------------------------------------------------- corners
+def canonical_grid(gray: np.ndarray, corners: np.ndarray) -> tuple[np.ndarray | None, dict]:
+    """The 54 detected corners ``(54, 2)`` put in the sheet's own order: 6 rows of 9, row 0 at
+    the marker's top, the sheet's TL square black.
+
+    ``findChessboardCorners`` may start the grid at either end. Of the grid's four orderings
+    (as found, rows reversed, columns reversed, both), two keep the template's handedness
+    (x right, y down: the cross product of the row and column steps is positive in image
+    coordinates, for a sheet seen from its printed side); of those two (a half-turn apart),
+    the one whose TL square is black is taken. A 10 x 7 board turned by a half-turn swaps its
+    colours (9 + 6 odd), so the choice is unique. The colour is read from the 40 squares between
+    inner corners: mean grey of those with (row + col) even (the TL square's colour) against
+    the odd ones. Returns ``(None, info)`` when the contrast is too weak to tell.
+    """
+    g = np.asarray(corners, np.float64).reshape(PATTERN[1], PATTERN[0], 2)
+    cands = [g, g[::-1], g[:, ::-1], g[::-1, ::-1]]
+    keep = []
+    for c in cands:
+        ex = c[0, -1] - c[0, 0]
+        ey = c[-1, 0] - c[0, 0]
+        if ex[0] * ey[1] - ex[1] * ey[0] > 0:
+            keep.append(c)
+    if len(keep) != 2:
+        return None, {"reason": "handedness undecided"}
+    img = gray.astype(np.float64)
+    out = []
+    for c in keep:
+        even, odd = [], []
+        for r in range(PATTERN[1] - 1):
+            for k in range(PATTERN[0] - 1):
+                q = np.array([c[r, k], c[r, k + 1], c[r + 1, k + 1], c[r + 1, k]])
+                ctr = q.mean(0)
+                # the square's central region: shrink its quad towards the centre (a robust mean)
+                inner = ctr + 0.5 * (q - ctr)
+                mask = np.zeros(gray.shape, np.uint8)
+                cv2.fillConvexPoly(mask, np.round(inner * 16).astype(np.int32), 1, cv2.LINE_8, 4)
+                v = float(np.median(img[mask > 0])) if mask.any() else float(img[int(round(ctr[1])), int(round(ctr[0]))])
+                ((even if (r + k) % 2 == 0 else odd)).append(v)
+        out.append((float(np.mean(even)), float(np.mean(odd))))
+    contrast = [o - e for e, o in out]  # TL black: even squares dark
+    i = int(np.argmax(contrast))
+    info = {"even_mean": out[i][0], "odd_mean": out[i][1], "contrast": contrast[i]}
+    if contrast[i] < 30.0 or contrast[1 - i] > -30.0:
+        info["reason"] = "square colours unclear"
+        return None, info
+    return keep[i].reshape(-1, 2), info
+
+
+def find_corners(gray: np.ndarray) -> tuple[np.ndarray | None, dict]:
+    """All 54 inner corners, sub-pixel, in the sheet's order (``(54, 2)`` px), or None.
+
+    ``cv2.findChessboardCorners`` (adaptive threshold + normalise, OpenCV's defaults) then
+    ``cv2.cornerSubPix`` with a half-window of min(11, 40 % of the smallest corner spacing)
+    px (11 is OpenCV's tutorial value on these very photos; the cap keeps a window inside its
+    own square), zero zone none, 100 iterations or 1e-4 px.
+    """
+    ok, c = cv2.findChessboardCorners(gray, PATTERN, flags=cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE)
+    if not ok:
+        return None, {"reason": "findChessboardCorners failed"}
+    g = c.reshape(PATTERN[1], PATTERN[0], 2)
+    spacing = min(np.linalg.norm(np.diff(g, axis=0), axis=2).min(), np.linalg.norm(np.diff(g, axis=1), axis=2).min())
+    half = int(max(3, min(11, math.floor(0.4 * spacing))))
+    crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 100, 1e-4)
+    c = cv2.cornerSubPix(gray, c.astype(np.float32), (half, half), (-1, -1), crit)
+    grid, info = canonical_grid(gray, c.reshape(-1, 2))
+    info.update({"subpix_half_window": half, "min_spacing_px": float(spacing)})
+    return grid, info
+
+
+# --------------------------------------------------------------------------- geometry
+def _pose(obj, img, K, D):
+    ok, rvec, tvec = cv2.solvePnP(obj, img.reshape(-1, 1, 2), K, D, flags=cv2.SOLVEPNP_ITERATIVE)
+    if not ok:
+        raise RuntimeError("solvePnP failed")
+    rvec, tvec = cv2.solvePnPRefineLM(obj, img.reshape(-1, 1, 2), K, D, rvec, tvec)
+    return rvec.reshape(3), tvec.reshape(3)
+
+
+def _project(obj, rvec, tvec, K, D) -> np.ndarray:
+    p, _ = cv2.projectPoints(np.asarray(obj, np.float64).reshape(-1, 1, 3), rvec, tvec, K, D)
+    return p.reshape(-1, 2)
+
+
+def _pose_sigma(obj, img, rvec, tvec, K, D, outer) -> dict:
+    """1-sigma of range and of the outline corners from the pose fit alone (intrinsics held):
+    ``sigma^2 (J^T J)^-1`` with ``sigma^2`` the residual variance (2N - 6 degrees of freedom)."""
+    p, J = cv2.projectPoints(obj.reshape(-1, 1, 3), rvec, tvec, K, D)
+    res = p.reshape(-1, 2) - img
+    s2 = float((res ** 2).sum() / (res.size - 6))
+    Jp = J[:, :6]
+    cov = s2 * np.linalg.inv(Jp.T @ Jp)
+    t = np.asarray(tvec, np.float64).reshape(3)
+    g = np.concatenate([np.zeros(3), t / np.linalg.norm(t)])
+    _, Jc = cv2.projectPoints(outer.reshape(-1, 1, 3), rvec, tvec, K, D)
+    cc = Jc[:, :6] @ cov @ Jc[:, :6].T
+    return {"range_sigma_m": float(math.sqrt(g @ cov @ g)), "range_sigma_rel": float(math.sqrt(g @ cov @ g) / np.linalg.norm(t)),
+            "corner_sigma_rms_px": float(math.sqrt(np.trace(cc) / 4.0)), "residual_sigma_px": math.sqrt(s2)}
+
+
+def _calibrate(objs, imgs, size):
+    """``cv2.calibrateCameraExtended`` with the standard model (k1 k2 p1 p2 k3, no flags)."""
+    crit = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 200, 1e-12)
+    rms, K, D, rv, tv, sd_int, _sd_ext, per_view = cv2.calibrateCameraExtended(
+        [o.reshape(-1, 1, 3).astype(np.float32) for o in objs], [i.reshape(-1, 1, 2).astype(np.float32) for i in imgs],
+        size, None, None, flags=0, criteria=crit)
+    return float(rms), K, D.reshape(-1)[:5], sd_int.reshape(-1), per_view.reshape(-1)
+
+
+def _rms(a, b) -> float:
+    return float(np.sqrt(np.mean(np.sum((np.asarray(a) - np.asarray(b)) ** 2, axis=-1))))
+
+
+def _orientation(corners) -> str:
+    """``landscape`` when the marker's long side (TL->TR, 10 squares) is within 45 deg of the
+    image's horizontal, else ``portrait``."""
+    c = np.asarray(corners)
+    v = (c[1] - c[0]) + (c[2] - c[3])
+    return "landscape" if abs(v[0]) >= abs(v[1]) else "portrait"
+
+
+def _summ(v) -> dict:
+    a = np.abs(np.asarray(v, np.float64))
+    if a.size == 0:
+        return {"n": 0, "median": None, "p90": None, "max": None}
+    return {"n": int(a.size), "median": float(np.median(a)), "p90": float(np.percentile(a, 90)), "max": float(a.max())}
+
+
+def load_opencv_left_intrinsics(path) -> tuple[np.ndarray, np.ndarray] | None:
+    """K, D of OpenCV's own ``left_intrinsics.yml`` (or None)."""
+    fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
+    try:
+        if not fs.isOpened():
+            return None
+        return fs.getNode("camera_matrix").mat(), fs.getNode("distortion_coefficients").mat().reshape(-1)
+    finally:
+        fs.release()
+
+
+def ground_truth(files_dir, square_m: float = SQUARE_M, log=print) -> dict:
+    """Calibrate each camera, pose each photo, measure the ground truth's own error."""
+    from markerdepth.geometry import angles_from_pose
+
+    files_dir = Path(files_dir)
+    obj = inner_object_points(square_m)
+    outer = outer_object_points(square_m)
+    W_m, H_m = marker_size_m(square_m)
+    out = {"square_m": square_m, "marker_m": [W_m, H_m], "cameras": {}, "photos": {}}
+    grids = {}
+    for cam in CAMERAS:
+        names, imgs, skipped = [], [], {}
+        size = None
+        for n in PHOTOS[cam]:
+            gray = cv2.imread(str(files_dir / n), cv2.IMREAD_GRAYSCALE)
+            size = (gray.shape[1], gray.shape[0])
+            grid, info = find_corners(gray)
+            if grid is None:
+                skipped[n] = info
+                log(f"  {n}: skipped ({info.get('reason')})")
+                continue
+            names.append(n)
+            imgs.append(grid)
+            grids[n] = (grid, info)
+        objs = [obj] * len(imgs)
+        rms, K, D, sd_int, per_view = _calibrate(objs, imgs, size)
+        fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+        # how far out the calibration data reaches (normalised radius of ideal points)
+        radii = []
+        for g in imgs:
+            u = cv2.undistortPoints(g.reshape(-1, 1, 2), K, D).reshape(-1, 2)
+            radii.append(np.hypot(u[:, 0], u[:, 1]))
+        r_max = float(np.concatenate(radii).max())
+        cal = {"photos": names, "skipped": skipped, "image_size": list(size), "rms_px": rms,
+               "fx": float(fx), "fy": float(fy), "cx": float(cx), "cy": float(cy), "dist": [float(v) for v in D],
+               "std_fx_fy_cx_cy_k1_k2_p1_p2_k3": [float(v) for v in sd_int[:9]],
+               "fx_rel_sigma": float(sd_int[0] / fx), "per_view_rms_px": dict(zip(names, map(float, per_view))),
+               "max_normalised_radius_of_corners": r_max}
+        log(f"{cam}: {len(names)} of {len(PHOTOS[cam])} photos, calibration RMS {rms:.3f} px, fx {fx:.2f} fy {fy:.2f} "
+            f"cx {cx:.2f} cy {cy:.2f}, dist {np.round(D, 4).tolist()} (sigma fx {sd_int[0]:.2f} px)")
+        # per photo: pose on all 54 corners, the outline projected with the lens
+        loo_range, loo_corner = [], []
+        for i, n in enumerate(names):
+            rvec, tvec = _pose(obj, imgs[i], K, D)
+            R, _ = cv2.Rodrigues(rvec)
+            ang = angles_from_pose(R, tvec)
+            corners = _project(outer, rvec, tvec, K, D)
+            ideal = cv2.undistortPoints(corners.reshape(-1, 1, 2), K, D).reshape(-1, 2)
+            reproj = _rms(_project(obj, rvec, tvec, K, D), imgs[i])
+            sig = _pose_sigma(obj, imgs[i], rvec, tvec, K, D, outer)
+            # leave-one-out: calibrate without this photo, pose it with those intrinsics
+            _, K2, D2, _, _ = _calibrate(objs[:i] + objs[i + 1:], imgs[:i] + imgs[i + 1:], size)
+            rv2, tv2 = _pose(obj, imgs[i], K2, D2)
+            c2 = _project(outer, rv2, tv2, K2, D2)
+            d_range = float(np.linalg.norm(tv2) / np.linalg.norm(tvec) - 1.0)
+            d_corner = _rms(c2, corners)
+            loo_range.append(d_range)
+            loo_corner.append(d_corner)
+            inside = bool(np.all((corners >= -0.5) & (corners <= np.array(size) - 0.5)))
+            out["photos"][n] = {
+                "camera": cam, "rvec": rvec.tolist(), "tvec_m": tvec.tolist(), **ang,
+                "corners_px": corners.tolist(), "corners_inside_image": inside,
+                "outline_normalised_radius_max": float(np.hypot(ideal[:, 0], ideal[:, 1]).max()),
+                "outline_beyond_calibration_data": bool(np.hypot(ideal[:, 0], ideal[:, 1]).max() > r_max),
+                "reproj_rms_px": reproj, **{f"pose_{k}": v for k, v in sig.items()},
+                "loo_range_rel": d_range, "loo_corner_rms_px": d_corner,
+                "loo_corner_max_px": float(np.linalg.norm(c2 - corners, axis=1).max()),
+                "orientation": _orientation(corners), "corner_info": grids[n][1]}
+        cal["loo_range_rel"] = _summ(loo_range)
+        cal["loo_corner_rms_px"] = _summ(loo_corner)
+        out["cameras"][cam] = cal
+        log(f"{cam}: leave-one-out range |diff| median {100 * cal['loo_range_rel']['median']:.3f} % max "
+            f"{100 * cal['loo_range_rel']['max']:.3f} %; outline corners RMS diff median "
+            f"{cal['loo_corner_rms_px']['median']:.3f} px max {cal['loo_corner_rms_px']['max']:.3f} px")
+    # OpenCV's own left calibration (fix aspect ratio, same photos): the method's sensitivity
+    ocv = load_opencv_left_intrinsics(files_dir / "left_intrinsics.yml")
+    if ocv is not None:
+        Ko, Do = ocv
+        dr, dc = [], []
+        for n in out["cameras"]["left"]["photos"]:
+            p = out["photos"][n]
+            rv, tv = _pose(obj, grids[n][0], Ko, Do)
+            dr.append(float(np.linalg.norm(tv) / p["range_m"] - 1.0))
+            dc.append(_rms(_project(outer, rv, tv, Ko, Do), p["corners_px"]))
+            p["opencv_shipped_calib_range_rel"] = dr[-1]
+        out["opencv_shipped_left_calibration"] = {
+            "file": "left_intrinsics.yml", "flags": "CALIB_FIX_ASPECT_RATIO (its 'flags: 2')",
+            "fx": float(Ko[0, 0]), "fy": float(Ko[1, 1]), "cx": float(Ko[0, 2]), "cy": float(Ko[1, 2]),
+            "dist": [float(v) for v in Do], "range_rel": _summ(dr), "range_rel_signed_median": float(np.median(dr)),
+            "corner_rms_px": _summ(dc)}
+        log(f"left vs OpenCV's shipped left_intrinsics.yml: range |diff| median {100 * np.median(np.abs(dr)):.3f} % "
+            f"max {100 * np.max(np.abs(dr)):.3f} %, corners RMS median {np.median(dc):.3f} px max {np.max(dc):.3f} px")
+    out["stereo"] = _stereo_check(out, grids, obj, outer, log)
+    return out
+
+
+def _stereo_check(out, grids, obj, outer, log) -> dict:
+    """Held-out stereo consistency: the two cameras saw each view at once. For each pair,
+    ``cv2.stereoCalibrate`` (intrinsics fixed) on the OTHER pairs gives the rig (R, T); the left
+    camera's board pose carried through it predicts the right camera's range and outline."""
+    cams = out["cameras"]
+    pairs = [v for v in VIEWS if f"left{v:02d}.jpg" in out["photos"] and f"right{v:02d}.jpg" in out["photos"]]
+    if len(pairs) < 4:
+        return {"pairs": len(pairs), "note": "too few pairs"}
+    KD = {}
+    for cam in CAMERAS:
+        c = cams[cam]
+        KD[cam] = (np.array([[c["fx"], 0, c["cx"]], [0, c["fy"], c["cy"]], [0, 0, 1.0]]), np.array(c["dist"]))
+    size = tuple(cams["left"]["image_size"])
+    L = [grids[f"left{v:02d}.jpg"][0] for v in pairs]
+    Rr = [grids[f"right{v:02d}.jpg"][0] for v in pairs]
+    crit = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 200, 1e-12)
+
+    def stereo(idx):
+        o = [obj.reshape(-1, 1, 3).astype(np.float32)] * len(idx)
+        rms, *_, R, T, _E, _F = cv2.stereoCalibrate(
+            o, [L[i].reshape(-1, 1, 2).astype(np.float32) for i in idx], [Rr[i].reshape(-1, 1, 2).astype(np.float32) for i in idx],
+            KD["left"][0], KD["left"][1], KD["right"][0], KD["right"][1], size, flags=cv2.CALIB_FIX_INTRINSIC, criteria=crit)
+        return float(rms), R, T.reshape(3)
+
+    rms_all, R_all, T_all = stereo(list(range(len(pairs))))
+    dr, dc = [], []
+    for i, v in enumerate(pairs):
+        _, R, T = stereo([j for j in range(len(pairs)) if j != i])
+        pl = out["photos"][f"left{v:02d}.jpg"]
+        pr = out["photos"][f"right{v:02d}.jpg"]
+        Rl, _ = cv2.Rodrigues(np.array(pl["rvec"]))
+        R2 = R @ Rl
+        t2 = R @ np.array(pl["tvec_m"]) + T
+        pred = _project(outer, cv2.Rodrigues(R2)[0], t2, *KD["right"])
+        dr.append(float(np.linalg.norm(t2) / pr["range_m"] - 1.0))
+        dc.append(_rms(pred, pr["corners_px"]))
+        pr["stereo_loo_range_rel"] = dr[-1]
+        pr["stereo_loo_corner_rms_px"] = dc[-1]
+    res = {"pairs": len(pairs), "rms_px_all_pairs": rms_all, "baseline_m": float(np.linalg.norm(T_all)),
+           "T_m": T_all.tolist(), "rotation_deg": float(np.degrees(np.linalg.norm(cv2.Rodrigues(R_all)[0]))),
+           "held_out_range_rel": _summ(dr), "held_out_corner_rms_px": _summ(dc)}
+    log(f"stereo: {len(pairs)} pairs, RMS {rms_all:.3f} px, baseline {res['baseline_m'] * 100:.2f} cm "
+        f"(at {SQUARE_M * 100:.1f} cm squares); held-out right range from left |diff| median "
+        f"{100 * res['held_out_range_rel']['median']:.3f} % max {100 * res['held_out_range_rel']['max']:.3f} %, "
+        f"outline RMS median {res['held_out_corner_rms_px']['median']:.3f} px max {res['held_out_corner_rms_px']['max']:.3f} px")
+    return res
+
+
+# --------------------------------------------------------------------------- dataset
+def ros_camera_info_yaml(cam_name: str, width: int, height: int, K: np.ndarray, D) -> str:
+    """A ROS ``camera_info`` YAML (camera_calibration_parsers' layout)."""
+    def mat(rows, cols, vals):
+        return (f"  rows: {rows}\n  cols: {cols}\n  data: [" + ", ".join(repr(float(v)) for v in vals) + "]\n")
+
+    D = list(np.asarray(D, np.float64).reshape(-1)) or [0.0] * 5
+    P = np.hstack([K, np.zeros((3, 1))])
+    return (f"image_width: {width}\nimage_height: {height}\ncamera_name: {cam_name}\n"
+            f"camera_matrix:\n{mat(3, 3, K.reshape(-1))}distortion_model: plumb_bob\n"
+            f"distortion_coefficients:\n{mat(1, len(D), D)}rectification_matrix:\n{mat(3, 3, np.eye(3).reshape(-1))}"
+            f"projection_matrix:\n{mat(3, 4, P.reshape(-1))}")
+
+
+def write_dataset(gt: dict, manifest: dict, files_dir, out_dir, undistorted: bool = False, log=print) -> Path:
+    """Write one dataset folder (raw photos, or with ``undistorted`` the photos remapped by
+    ``cv2.undistort`` onto the same ``K`` without distortion, stored as PNG)."""
+    from markerdepth.atomic import atomic_write_text
+    from markerdepth.camera import Camera, load_camera_file, save_camera_file
+    from markerdepth.labels import write_jsonl
+
+    files_dir, out = Path(files_dir), Path(out_dir)
+    (out / "images").mkdir(parents=True, exist_ok=True)
+    (out / "absent").mkdir(exist_ok=True)
+    W_m, H_m = gt["marker_m"]
+    outer = outer_object_points(gt["square_m"])
+    cams = {}
+    for cam in CAMERAS:
+        c = gt["cameras"][cam]
+        w, h = c["image_size"]
+        dist = [0.0] * 5 if undistorted else c["dist"]
+        camera = Camera(w, h, c["fx"], c["fy"], c["cx"], c["cy"], dist, "pinhole", f"{cam} camera")
+        cams[cam] = camera
+        extra = {"camera_name": f"opencv_sample_{cam}", "calibration": "markerdepth benchmarks/real_photos.py: "
+                 f"cv2.calibrateCameraExtended, {len(c['photos'])} photos x 54 corners, 5 coefficients"
+                 + ("; images undistorted onto this ideal camera" if undistorted else "")}
+        save_camera_file(camera, out / f"camera_{cam}.yaml", rms_px=c["rms_px"], extra=extra)
+        atomic_write_text(out / f"camera_{cam}_ros.yaml", ros_camera_info_yaml(f"opencv_sample_{cam}", w, h, camera.K, dist))
+        for f in (f"camera_{cam}.yaml", f"camera_{cam}_ros.yaml"):
+            back = load_camera_file(out / f)
+            if not np.allclose(back.intrinsics, camera.intrinsics) or not np.allclose(back.dist or [0] * 5, dist):
+                raise RuntimeError(f"{f}: reads back differently: {back}")
+    rows, per_cam = [], {cam: [] for cam in CAMERAS}
+    for n, p in gt["photos"].items():
+        cam = p["camera"]
+        c = gt["cameras"][cam]
+        src = files_dir / n
+        if undistorted:
+            img = cv2.imread(str(src), cv2.IMREAD_UNCHANGED)
+            K = np.array([[c["fx"], 0, c["cx"]], [0, c["fy"], c["cy"]], [0, 0, 1.0]])
+            und = cv2.undistort(img, K, np.array(c["dist"]), None, K)
+            name = f"images/{Path(n).stem}.png"
+            cv2.imwrite(str(out / name), und)
+            corners = _project(outer, np.array(p["rvec"]), np.array(p["tvec_m"]), K, np.zeros(5))
+        else:
+            name = f"images/{n}"
+            shutil.copyfile(src, out / name)
+            corners = np.asarray(p["corners_px"])
+        camera = cams[cam]
+        row = {"image": name, "range_m": p["range_m"], "depth_m": p["depth_m"],
+               "view_angle_deg": p["view_angle_deg"], "tilt_deg": p["tilt_deg"], "pan_deg": p["pan_deg"],
+               "roll_deg": p["roll_deg"], "corners_px": np.round(corners, 4).tolist(),
+               "fx": camera.fx, "fy": camera.fy, "cx": camera.cx, "cy": camera.cy, "dist": list(camera.dist),
+               "width": camera.width, "height": camera.height, "hfov_deg": camera.hfov_deg,
+               "camera": cam, "camera_file": f"camera_{cam}.yaml", "orientation": p["orientation"],
+               "corners_inside_image": bool(np.all((corners >= -0.5) & (corners <= np.array(camera.size) - 0.5))),
+               "gt_error": {k: p[k] for k in ("reproj_rms_px", "pose_range_sigma_rel", "pose_corner_sigma_rms_px",
+                                              "loo_range_rel", "loo_corner_rms_px", "stereo_loo_range_rel",
+                                              "stereo_loo_corner_rms_px", "outline_beyond_calibration_data") if k in p},
+               "source": f"{manifest['package']} {manifest['version']}: {manifest['deb_path_prefix']}{n}"}
+        rows.append(row)
+        per_cam[cam].append(row)
+    absent = []
+    for n in ABSENT:
+        shutil.copyfile(files_dir / n, out / "absent" / n)
+        absent.append({"image": f"absent/{n}", "absent": True,
+                       "source": f"{manifest['package']} {manifest['version']}: {manifest['deb_path_prefix']}{n}"})
+    write_jsonl(out / "labels.jsonl", rows + absent)
+    for cam in CAMERAS:
+        write_jsonl(out / f"labels_{cam}.jsonl", per_cam[cam])
+    write_jsonl(out / "labels_absent.jsonl", absent)
+    cv2.imwrite(str(out / "template.png"), render_template())
+    atomic_write_text(out / "marker.json", json.dumps(
+        {"name": MARKER_NAME, "width_m": W_m, "height_m": H_m, "squares": list(SQUARES), "square_m": gt["square_m"],
+         "note": "the printed 10 x 7 squares region (outer boundary of the outer squares); the TL square is "
+                 "black, TR and BR white; the sheet's white margin and the clipboard are not part of it; the "
+                 "square size is assumed (not in the data)"}, indent=2) + "\n")
+    atomic_write_text(out / "ground_truth.json", json.dumps(
+        {"source": manifest, "undistorted": undistorted, **gt}, indent=2, allow_nan=False) + "\n")
+    atomic_write_text(out / "SOURCE.txt", (
+        f"Photos from the Debian package {manifest['package']} {manifest['version']} "
+        f"({manifest['deb_path_prefix']}), licence {manifest['license']}.\n{manifest['license_note']}\n"
+        f"Built by markerdepth benchmarks/real_photos.py build; ground truth in ground_truth.json.\n"
+        + ("Images: cv2.undistort onto the calibrated K (no distortion), PNG.\n" if undistorted else "")))
+    log(f"dataset: {out} ({len(rows)} photos with the marker, {len(absent)} without)")
+    return out

@@ -1,0 +1,463 @@
+"""Camera calibration (``markerdepth calibrate``): a :class:`~markerdepth.camera.Camera` from
+
+* photos of a calibration board (:func:`calibrate_board`): a chessboard or a ChArUco board,
+  OpenCV's ``calibrateCameraExtended`` (or ``cv2.fisheye.calibrate``) on the detected corners,
+  with the intrinsics' standard deviations and each photo's reprojection error;
+* the marker's own captured frames at known ranges (:func:`calibrate_from_captures`): a
+  Levenberg-Marquardt fit of the focal length (fx = fy) and, where the frames constrain them,
+  the principal point and k1, over the four corners of every frame and its measured range.
+
+A calibration that is clearly bad is refused with an ``InputError`` that says why (see
+:class:`BoardLimits` and :class:`CaptureOptions` for the thresholds; ``docs/camera.md``).
+Pixel coordinates as everywhere: x right, y down, origin at the top-left pixel's centre.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from .camera import FISHEYE, PINHOLE, Camera, check_image_size, check_positive
+from .errors import InputError, MarkerDepthError
+
+CHESSBOARD, CHARUCO = "chessboard", "charuco"
+BOARDS = (CHESSBOARD, CHARUCO)
+# standard: k1 k2 p1 p2 k3 (OpenCV's default); no-k3: k3 fixed at 0; rational: 8 coefficients
+LENSES = ("standard", "no-k3", "rational", "fisheye")
+_INTR_NAMES = ("fx", "fy", "cx", "cy")
+_DIST_NAMES = {"standard": ("k1", "k2", "p1", "p2", "k3"), "no-k3": ("k1", "k2", "p1", "p2", "k3"),
+               "rational": ("k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6"), "fisheye": ("k1", "k2", "k3", "k4")}
+MIN_CHARUCO_CORNERS = 8
+
+
+# ====================================================================== boards
+@dataclass(frozen=True)
+class Board:
+    """A calibration target.
+
+    * ``chessboard``: ``cols`` x ``rows`` INNER corners (OpenCV's ``patternSize``; a board of
+      10 x 7 squares has 9 x 6), squares of ``square_m`` metres.
+    * ``charuco``: ``cols`` x ``rows`` SQUARES (``cv2.aruco.CharucoBoard``'s size), squares of
+      ``square_m``, ArUco markers of ``marker_m`` from the ``cv2.aruco`` dictionary named by
+      ``dictionary`` (e.g. ``DICT_5X5_100``); ``legacy`` for boards made with OpenCV < 4.6.
+
+    The square size scales only the board's poses, not the intrinsics.
+    """
+
+    kind: str = CHESSBOARD
+    cols: int = 9
+    rows: int = 6
+    square_m: float = 0.025
+    marker_m: float | None = None
+    dictionary: str = "DICT_5X5_100"
+    legacy: bool = False
+
+    def __post_init__(self):
+        if self.kind not in BOARDS:
+            raise InputError(f"--board: {self.kind!r} is not one of {', '.join(BOARDS)}")
+        lo = 3 if self.kind == CHESSBOARD else 2
+        for name, v in (("--cols", self.cols), ("--rows", self.rows)):
+            if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or not lo <= v <= 200:
+                what = "inner corners" if self.kind == CHESSBOARD else "squares"
+                raise InputError(f"{name}: {v!r} must be a whole number of {what}, {lo}-200")
+        check_positive(self.square_m, "--square-m")
+        if self.kind == CHARUCO:
+            _check_charuco(self)
+
+    @property
+    def n_points(self) -> int:
+        """Corners a complete view has."""
+        return self.cols * self.rows if self.kind == CHESSBOARD else (self.cols - 1) * (self.rows - 1)
+
+    def object_points(self) -> np.ndarray:
+        """Chessboard inner corners in the board's frame, row by row, ``(cols * rows, 3)`` float32 m."""
+        j, i = np.mgrid[0:self.rows, 0:self.cols]
+        pts = np.stack([i.ravel(), j.ravel(), np.zeros(i.size)], 1) * self.square_m
+        return pts.astype(np.float32)
+
+    def describe(self) -> str:
+        if self.kind == CHESSBOARD:
+            return f"chessboard {self.cols}x{self.rows} inner corners, {self.square_m * 1000:g} mm squares"
+        return (f"ChArUco {self.cols}x{self.rows} squares, {self.square_m * 1000:g} mm squares, "
+                f"{self.marker_m * 1000:g} mm {self.dictionary} markers")
+
+    def to_json(self) -> dict:
+        d = {"kind": self.kind, "cols": int(self.cols), "rows": int(self.rows), "square_m": float(self.square_m)}
+        if self.kind == CHARUCO:
+            d.update(marker_m=float(self.marker_m), dictionary=self.dictionary, legacy=bool(self.legacy))
+        return d
+
+
+def _check_charuco(board: Board) -> None:
+    if not hasattr(cv2, "aruco") or not hasattr(cv2.aruco, "CharucoDetector"):
+        raise InputError("--board charuco needs OpenCV 4.7 or newer with the aruco module")
+    if board.marker_m is None:
+        raise InputError("--marker-m: a ChArUco board needs the side of its ArUco markers (metres)")
+    m = check_positive(board.marker_m, "--marker-m")
+    if m >= board.square_m:
+        raise InputError(f"--marker-m: the markers ({m} m) must be smaller than the squares ({board.square_m} m)")
+    if not str(board.dictionary).startswith("DICT_") or not hasattr(cv2.aruco, str(board.dictionary)):
+        raise InputError(f"--dictionary: {board.dictionary!r} is not a cv2.aruco dictionary (e.g. DICT_5X5_100)")
+    n_markers = (board.cols * board.rows) // 2
+    size = int(str(board.dictionary).rsplit("_", 1)[-1]) if str(board.dictionary)[-1].isdigit() else 10 ** 6
+    if n_markers > size:
+        raise InputError(f"--dictionary: {board.dictionary} has {size} markers, a {board.cols}x{board.rows} "
+                         f"ChArUco board needs {n_markers}")
+
+
+def charuco_board(board: Board):
+    """The ``cv2.aruco.CharucoBoard`` a :class:`Board` of kind ``charuco`` describes."""
+    d = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, board.dictionary))
+    cb = cv2.aruco.CharucoBoard((int(board.cols), int(board.rows)), float(board.square_m), float(board.marker_m), d)
+    if board.legacy:
+        cb.setLegacyPattern(True)
+    return cb
+
+
+@dataclass(frozen=True)
+class BoardView:
+    """One photo's detected board: ``object_points (N, 3)`` float32 m in the board's frame and
+    ``image_points (N, 2)`` float32 raw px."""
+
+    name: str
+    object_points: np.ndarray
+    image_points: np.ndarray
+
+
+def _find_chessboard(gray: np.ndarray, board: Board) -> tuple[np.ndarray | None, str]:
+    """Chessboard corners ``(N, 2)`` float32 (the sector-based detector, then the classic one
+    refined by ``cornerSubPix``), or None and why not."""
+    size = (int(board.cols), int(board.rows))
+    ok, c = cv2.findChessboardCornersSB(gray, size, flags=cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_ACCURACY)
+    if ok:
+        return c.reshape(-1, 2).astype(np.float32), ""
+    ok, c = cv2.findChessboardCorners(gray, size, flags=cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE)
+    if not ok:
+        return None, f"chessboard of {size[0]}x{size[1]} inner corners not found"
+    c = c.reshape(-1, 2).astype(np.float32)
+    grid = c.reshape(size[1], size[0], 2)
+    step = float(min(np.linalg.norm(np.diff(grid, axis=1), axis=2).min(), np.linalg.norm(np.diff(grid, axis=0), axis=2).min()))
+    win = int(np.clip(step / 2 - 1, 2, 11))
+    crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 50, 1e-3)
+    return cv2.cornerSubPix(gray, c.reshape(-1, 1, 2), (win, win), (-1, -1), crit).reshape(-1, 2), ""
+
+
+def _find_charuco(gray: np.ndarray, board: Board) -> tuple[tuple | None, str]:
+    """ChArUco corners: ``((N, 3) object, (N, 2) image)`` or None and why not."""
+    cb = charuco_board(board)
+    corners, ids, _, marker_ids = cv2.aruco.CharucoDetector(cb).detectBoard(gray)
+    n = 0 if ids is None else len(ids)
+    if n < MIN_CHARUCO_CORNERS:
+        seen = 0 if marker_ids is None else len(marker_ids)
+        return None, (f"ChArUco board not found ({seen} ArUco markers, {n} chessboard corners; "
+                      f"need {MIN_CHARUCO_CORNERS})")
+    obj, img = cb.matchImagePoints(corners, ids)
+    obj = np.asarray(obj, np.float32).reshape(-1, 3)
+    xy = obj[:, :2] - obj[:, :2].mean(0)
+    sv = np.linalg.svd(xy, compute_uv=False)
+    if sv[1] < 1e-3 * sv[0]:
+        return None, f"the {n} ChArUco corners found lie on one line"
+    return (obj, np.asarray(img, np.float32).reshape(-1, 2)), ""
+
+
+def find_board_corners(gray: np.ndarray, board: Board) -> tuple[tuple | None, str]:
+    """The board in a grey uint8 image: ``((N, 3) object points m, (N, 2) image points px)``
+    float32, or ``(None, reason)`` when it is not found."""
+    if board.kind == CHARUCO:
+        return _find_charuco(gray, board)
+    c, why = _find_chessboard(gray, board)
+    return ((board.object_points(), c), "") if c is not None else (None, why)
+
+
+def _load_gray(item, index: int) -> tuple[str, np.ndarray]:
+    """``(name, grey uint8 image)`` of a path, an array or a ``(name, array)`` pair."""
+    from .imageio import read_image, to_gray_u8
+
+    if isinstance(item, tuple) and len(item) == 2:
+        return str(item[0]), to_gray_u8(np.asarray(item[1]), str(item[0]))
+    if isinstance(item, np.ndarray):
+        return f"image {index}", to_gray_u8(item, f"image {index}")
+    return str(item), read_image(Path(item), gray=True)
+
+
+def detect_board_views(images, board: Board) -> tuple[list[BoardView], dict[str, str], tuple[int, int] | None]:
+    """Find the board in every image (paths, arrays or ``(name, array)`` pairs).
+
+    Returns ``(views, rejected, image_size)``: an image that cannot be read, whose size differs
+    from the first readable one, or where the board is not found goes to ``rejected``
+    (name -> reason); ``image_size`` is ``(W, H)`` of the first readable image (None if none).
+    """
+    views, rejected, size = [], {}, None
+    for i, item in enumerate(images):
+        try:
+            name, gray = _load_gray(item, i)
+        except MarkerDepthError as e:
+            rejected[str(item) if not isinstance(item, (tuple, np.ndarray)) else f"image {i}"] = str(e)
+            continue
+        wh = (gray.shape[1], gray.shape[0])
+        if size is None:
+            size = wh
+        if wh != size:
+            rejected[name] = f"image is {wh[0]}x{wh[1]}, the first was {size[0]}x{size[1]} (one camera, one size)"
+            continue
+        pts, why = find_board_corners(gray, board)
+        if pts is None:
+            rejected[name] = why
+        else:
+            views.append(BoardView(name, pts[0], pts[1]))
+    return views, rejected, size
+
+
+# ================================================================ board fits
+@dataclass(frozen=True)
+class BoardLimits:
+    """When a board calibration is refused (documented in ``docs/camera.md``).
+
+    * fewer than ``min_views`` usable photos (3: fewer do not fix 4 intrinsics and distortion);
+    * RMS reprojection error above ``max_rms_px`` (1 px: a good board photo set gives 0.1-0.5 px;
+      more means blur, a bent board, or wrong ``--cols/--rows/--square-m``);
+    * a focal length's standard deviation above ``max_focal_rel_std`` of it (2 %), or the
+      principal point's above ``max_pp_std_frac`` of the image size (5 %): too few or too
+      similar views;
+    * the principal point outside the image, ``|fx / fy - 1|`` above ``max_aspect_dev`` (10 %),
+      or a lens model that folds back (its radial distortion stops growing) inside the image.
+
+    A photo whose own error exceeds ``outlier_factor`` (3) x the median and ``max_rms_px`` is
+    dropped as misdetected and the rest are calibrated again.
+    """
+
+    min_views: int = 3
+    max_rms_px: float = 1.0
+    max_focal_rel_std: float = 0.02
+    max_pp_std_frac: float = 0.05
+    max_aspect_dev: float = 0.10
+    outlier_factor: float = 3.0
+
+
+@dataclass(frozen=True)
+class BoardCalibration:
+    """Result of :func:`calibrate_board`: the camera, its RMS reprojection error (px, over all
+    corners), each used photo's RMS error, the photos rejected and why, the 1-sigma standard
+    deviations of the fitted intrinsics and distortion coefficients (names ``fx fy cx cy k1
+    ...``; empty for ``fisheye``, which OpenCV gives none for), the parameters held fixed, the
+    views used and notes (advice that did not refuse the calibration)."""
+
+    camera: Camera
+    rms_px: float
+    per_view_errors_px: dict
+    rejected: dict
+    std: dict
+    fixed: tuple
+    views: tuple
+    board: Board
+    lens: str
+    coverage: float
+    notes: tuple = ()
+
+    @property
+    def used(self) -> tuple[str, ...]:
+        return tuple(v.name for v in self.views)
+
+    def to_json(self) -> dict:
+        return {"method": "board", "board": self.board.to_json(), "lens": self.lens,
+                "camera": self.camera.to_dict(), "rms_px": self.rms_px,
+                "per_view_errors_px": dict(self.per_view_errors_px), "std": dict(self.std),
+                "fixed": list(self.fixed), "used": list(self.used), "rejected": dict(self.rejected),
+                "coverage": self.coverage, "notes": list(self.notes)}
+
+
+@dataclass(frozen=True)
+class _Fit:
+    rms: float
+    K: np.ndarray
+    dist: np.ndarray
+    std: dict
+    per_view: np.ndarray
+
+
+def _opencv_fit(views, size: tuple[int, int], lens: str) -> _Fit:
+    """``cv2.calibrateCameraExtended`` (or ``cv2.fisheye.calibrate``) on the views."""
+    if lens == "fisheye":
+        return _fisheye_fit(views, size)
+    flags = {"standard": 0, "no-k3": cv2.CALIB_FIX_K3, "rational": cv2.CALIB_RATIONAL_MODEL}[lens]
+    obj = [v.object_points.reshape(-1, 1, 3).astype(np.float32) for v in views]
+    img = [v.image_points.reshape(-1, 1, 2).astype(np.float32) for v in views]
+    crit = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 200, 1e-12)
+    try:
+        rms, K, D, _, _, std_i, _, per_view = cv2.calibrateCameraExtended(obj, img, size, None, None, flags=flags,
+                                                                          criteria=crit)
+    except cv2.error as e:
+        raise InputError(f"calibration failed in OpenCV ({str(e).strip().splitlines()[-1][:200]})") from None
+    names = _INTR_NAMES + _DIST_NAMES[lens]
+    std_i = np.asarray(std_i, np.float64).ravel()
+    std = {n: float(s) for n, s in zip(names, std_i) if not (lens == "no-k3" and n == "k3")}
+    D = np.asarray(D, np.float64).ravel()[:len(_DIST_NAMES[lens])]
+    return _Fit(float(rms), np.asarray(K, np.float64), D, std, np.asarray(per_view, np.float64).ravel())
+
+
+def _fisheye_fit(views, size: tuple[int, int]) -> _Fit:
+    """``cv2.fisheye.calibrate``; per-view errors recomputed (it gives none, nor deviations)."""
+    obj = [v.object_points.reshape(-1, 1, 3).astype(np.float64) for v in views]
+    img = [v.image_points.reshape(-1, 1, 2).astype(np.float64) for v in views]
+    flags = cv2.fisheye.CALIB_RECOMPUTE_EXTRINSIC | cv2.fisheye.CALIB_FIX_SKEW
+    crit = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 200, 1e-12)
+    try:
+        _, K, D, rvecs, tvecs = cv2.fisheye.calibrate(obj, img, size, np.zeros((3, 3)), np.zeros(4), flags=flags,
+                                                      criteria=crit)
+    except cv2.error as e:
+        raise InputError(f"fisheye calibration failed in OpenCV ({str(e).strip().splitlines()[-1][:200]})") from None
+    sq, per_view = 0.0, []
+    for o, i, r, t in zip(obj, img, rvecs, tvecs):
+        p, _ = cv2.fisheye.projectPoints(o, r, t, K, D)
+        e2 = np.sum((p.reshape(-1, 2) - i.reshape(-1, 2)) ** 2, axis=1)
+        per_view.append(math.sqrt(float(e2.mean())))
+        sq += float(e2.sum())
+    rms = math.sqrt(sq / sum(len(o) for o in obj))
+    return _Fit(rms, np.asarray(K, np.float64), np.asarray(D, np.float64).ravel(), {}, np.asarray(per_view))
+
+
+def _camera_of(fit: _Fit, size: tuple[int, int], lens: str, source: str) -> Camera:
+    K = fit.K
+    return Camera(size[0], size[1], K[0, 0], K[1, 1], K[0, 2], K[1, 2], fit.dist,
+                  FISHEYE if lens == "fisheye" else PINHOLE, source)
+
+
+def lens_fold_radius(camera: Camera) -> float | None:
+    """Where the camera's radial distortion folds back inside the image: the distorted,
+    normalised radius (``|(x - cx) / fx, (y - cy) / fy|``) at which it stops growing, or
+    None when it grows monotonically out to the farthest image corner (tangential terms
+    ignored). A fitted model that folds inside the image maps two directions onto one pixel:
+    its higher coefficients were extrapolated beyond the board's coverage."""
+    W, H = camera.size
+    xs, ys = np.array([-0.5, W - 0.5]), np.array([-0.5, H - 0.5])
+    rho = max(math.hypot((x - camera.cx) / camera.fx, (y - camera.cy) / camera.fy) for x in xs for y in ys)
+    d = np.asarray(camera.dist, np.float64)
+    if camera.model == FISHEYE:
+        th = np.linspace(0.0, math.pi / 2 - 1e-4, 4000)
+        rd = th * (1 + sum(d[i] * th ** (2 * i + 2) for i in range(4)))
+    else:
+        k = np.zeros(8)
+        k[:min(len(d), 8)] = d[:8]
+        r = np.linspace(0.0, max(5.0 * rho, 3.0), 8000)
+        r2 = r * r
+        rd = r * (1 + k[0] * r2 + k[1] * r2 ** 2 + k[4] * r2 ** 3) / (1 + k[5] * r2 + k[6] * r2 ** 2 + k[7] * r2 ** 3)
+    drop = np.nonzero(np.diff(rd) <= 0)[0]
+    reach = float(rd[:drop[0] + 1].max()) if len(drop) else float(rd.max())
+    return None if reach >= rho else reach
+
+
+def board_coverage(views, size: tuple[int, int]) -> float:
+    """Fraction (0-1) of the image inside the union of the boards' convex hulls."""
+    s = 8
+    mask = np.zeros(((size[1] + s - 1) // s, (size[0] + s - 1) // s), np.uint8)
+    for v in views:
+        hull = cv2.convexHull(np.round((v.image_points + 0.5) / s).astype(np.int32).reshape(-1, 1, 2))
+        cv2.fillConvexPoly(mask, hull, 1)
+    return float(mask.mean())
+
+
+def board_problems(camera: Camera, fit_rms: float, std: dict, limits: BoardLimits) -> list[str]:
+    """Why a board calibration is not to be trusted (empty: it is accepted)."""
+    out = []
+    if fit_rms > limits.max_rms_px:
+        out.append(f"RMS reprojection error {fit_rms:.3f} px is above {limits.max_rms_px:g} px (blurred or "
+                   f"overexposed photos, a board that is not flat, or a wrong --cols/--rows/--square-m?)")
+    W, H = camera.size
+    if not (-0.5 <= camera.cx <= W - 0.5 and -0.5 <= camera.cy <= H - 0.5):
+        out.append(f"principal point ({camera.cx:.1f}, {camera.cy:.1f}) lies outside the {W}x{H} image")
+    if abs(camera.fx / camera.fy - 1.0) > limits.max_aspect_dev:
+        out.append(f"fx / fy = {camera.fx / camera.fy:.3f}: pixels this far from square are implausible "
+                   f"(more than {limits.max_aspect_dev:.0%} off)")
+    for k, f in (("fx", camera.fx), ("fy", camera.fy)):
+        if k in std and std[k] > limits.max_focal_rel_std * f:
+            out.append(f"{k} is uncertain: +- {std[k]:.1f} px is {std[k] / f:.1%} of {f:.1f} (limit "
+                       f"{limits.max_focal_rel_std:.0%}; photograph the board tilted by 20-45 deg in several directions)")
+    for k, n in (("cx", W), ("cy", H)):
+        if k in std and std[k] > limits.max_pp_std_frac * n:
+            out.append(f"{k} is uncertain: +- {std[k]:.1f} px is {std[k] / n:.1%} of the image size (limit "
+                       f"{limits.max_pp_std_frac:.0%})")
+    fold = lens_fold_radius(camera)
+    if fold is not None:
+        out.append(f"the fitted lens model folds back at {fold:.2f} focal lengths from the centre, inside the "
+                   f"image: its distortion was extrapolated beyond the board; cover the image corners with the "
+                   f"board or use --lens no-k3")
+    return out
+
+
+def _outliers(per_view: np.ndarray, limits: BoardLimits) -> np.ndarray:
+    """Indices of views whose error is ``outlier_factor`` x the median and above ``max_rms_px``."""
+    med = float(np.median(per_view))
+    return np.nonzero(per_view > max(limits.outlier_factor * med, limits.max_rms_px))[0]
+
+
+def _rejected_summary(rejected: dict) -> str:
+    if not rejected:
+        return ""
+    items = list(rejected.items())
+    more = f"; and {len(items) - 3} more" if len(items) > 3 else ""
+    return " Rejected: " + "; ".join(f"{Path(k).name}: {v}" for k, v in items[:3]) + more
+
+
+def calibrate_views(views, image_size, board: Board, lens: str = "standard", limits: BoardLimits = BoardLimits(),
+                    rejected: dict | None = None) -> BoardCalibration:
+    """Calibrate from detected board views (:func:`detect_board_views`); ``rejected`` (name ->
+    reason) is carried into the result. One pass drops misdetected views (see
+    :class:`BoardLimits`). Raises ``InputError`` for a refused calibration."""
+    if lens not in LENSES:
+        raise InputError(f"--lens: {lens!r} is not one of {', '.join(LENSES)}")
+    rejected = dict(rejected or {})
+    views = list(views)
+    if len(views) < limits.min_views:
+        raise InputError(f"calibration refused: {len(views)} usable view(s) of the {board.describe()}, need at "
+                         f"least {limits.min_views} (better 10-20, tilted in different directions)."
+                         + _rejected_summary(rejected))
+    size = check_image_size(*image_size)
+    fit = _opencv_fit(views, size, lens)
+    bad = _outliers(fit.per_view, limits)
+    if len(bad) and len(views) - len(bad) >= limits.min_views:
+        med = float(np.median(fit.per_view))
+        for i in bad:
+            rejected[views[i].name] = (f"reprojection error {fit.per_view[i]:.2f} px, over {limits.outlier_factor:g}x "
+                                       f"the median {med:.2f} px (board misdetected or moved?)")
+        views = [v for i, v in enumerate(views) if i not in set(bad.tolist())]
+        fit = _opencv_fit(views, size, lens)
+    camera = _camera_of(fit, size, lens, f"calibration ({board.describe()}, {len(views)} views)")
+    problems = board_problems(camera, fit.rms, fit.std, limits)
+    if problems:
+        raise InputError("calibration refused: " + "; ".join(problems) + "." + _rejected_summary(rejected))
+    return _board_result(camera, fit, views, rejected, board, lens, size)
+
+
+def _board_result(camera, fit: _Fit, views, rejected, board, lens, size) -> BoardCalibration:
+    cov = board_coverage(views, size)
+    notes = []
+    if cov < 0.5:
+        notes.append(f"the boards covered {cov:.0%} of the image: distortion near the edges is extrapolated; "
+                     f"add photos with the board near the image's corners")
+    if len(views) < 8:
+        notes.append(f"{len(views)} views: 10-20 give steadier results")
+    if lens == "fisheye":
+        notes.append("fisheye: OpenCV gives no standard deviations; the uncertainty checks were skipped")
+    return BoardCalibration(camera, float(fit.rms), {v.name: float(e) for v, e in zip(views, fit.per_view)},
+                            rejected, dict(fit.std), ("k3",) if lens == "no-k3" else (), tuple(views), board,
+                            lens, cov, tuple(notes))
+
+
+def calibrate_board(images, board: Board, lens: str = "standard",
+                    limits: BoardLimits = BoardLimits()) -> BoardCalibration:
+    """A camera from photos of a calibration board.
+
+    ``images``: paths, grey/BGR arrays or ``(name, array)`` pairs, all of one size. Unreadable
+    photos and photos without the board are reported in ``rejected``, the others used.
+    ``lens``: ``standard`` (k1 k2 p1 p2 k3, OpenCV's default), ``no-k3`` (k3 held at 0: few or
+    central views), ``rational`` (8 coefficients, wide lenses) or ``fisheye`` (``cv2.fisheye``).
+    Raises ``InputError`` when the calibration is refused (:class:`BoardLimits`)."""
+    if lens not in LENSES:
+        raise InputError(f"--lens: {lens!r} is not one of {', '.join(LENSES)}")
+    views, rejected, size = detect_board_views(images, board)
+    if size is None:
+        raise InputError("calibration refused: no readable image." + _rejected_summary(rejected))
+    return calibrate_views(views, size, board, lens, limits, rejected)
