@@ -57,38 +57,57 @@ ALL_FILES = tuple(PHOTOS["left"]) + tuple(PHOTOS["right"]) + ABSENT + EXTRA
 
 # --------------------------------------------------------------------------- the marker
 PATTERN = (9, 6)  # inner corners per row, rows (cv2.findChessboardCorners' patternSize)
-SQUARES = (10, 7)  # the printed squares: columns, rows
+BOARD_SQUARES = (10, 7)  # the chessboard's squares: columns, rows (its outer ones cut by the paper, below)
 # The sheet's square size is not in the data. OpenCV's own left_intrinsics.yml (shipped beside the
 # photos) was made with --square_size 0.025; we take that. Relative range errors do not depend on it.
 SQUARE_M = 0.025
-MARKER_NAME = "opencv_chessboard_10x7"
 TEMPLATE_SQUARE_PX = 64
+# Two markers on the same sheet, both centred on the board's centre (so their ranges are the same):
+#  * inner8x5: the 8 x 5 full squares inside the outer inner corners; its outline runs through the
+#    four outer inner corners (X-corners, measured directly) and along visible square edges.
+#  * full10x7: the 10 x 7 squares region, one square beyond the outer inner corners. NOT what the
+#    sheet shows: the paper cuts the outer columns to about half a square (measured: the left and
+#    right columns' black squares end 0.54 and 0.50 squares beyond the outer inner corners; the top
+#    and bottom rows 0.97 and 0.95: see ground_truth.json "printed_extent"), so its left and right
+#    edges lie on the paper margin and the clipboard, not on a printed edge.
+MARKERS = {
+    "inner8x5": {"squares": (8, 5), "name": "opencv_chessboard_inner_8x5",
+                 "note": "the 8 x 5 full squares between the outer inner corners of OpenCV's 9 x 6 sample "
+                         "chessboard; outline TL, TR, BR, BL = the four outer inner corners; TL square black"},
+    "full10x7": {"squares": (10, 7), "name": "opencv_chessboard_10x7",
+                 "note": "the 10 x 7 squares region (one square beyond the outer inner corners); TL square black. "
+                         "The sheet does NOT print it whole: the outer columns are cut to about half a square, so "
+                         "the outline's left and right edges lie off the printed pattern (see ground_truth.json "
+                         "printed_extent)"},
+}
+DEFAULT_MARKER = "inner8x5"
 
 
-def marker_size_m(square_m: float = SQUARE_M) -> tuple[float, float]:
-    return SQUARES[0] * square_m, SQUARES[1] * square_m
+def marker_size_m(marker: str = DEFAULT_MARKER, square_m: float = SQUARE_M) -> tuple[float, float]:
+    c, r = MARKERS[marker]["squares"]
+    return c * square_m, r * square_m
 
 
 def inner_object_points(square_m: float = SQUARE_M) -> np.ndarray:
-    """The 54 inner corners in the marker frame (origin at the marker's centre, x right along the 10
-    squares, y down along the 7, z into the sheet), row-major (6 rows of 9), ``(54, 3)`` metres."""
-    w, h = marker_size_m(square_m)
-    c, r = np.meshgrid(np.arange(1, PATTERN[0] + 1), np.arange(1, PATTERN[1] + 1))
-    pts = np.stack([c.ravel() * square_m - w / 2, r.ravel() * square_m - h / 2, np.zeros(c.size)], 1)
-    return pts.astype(np.float64)
+    """The 54 inner corners in the board frame (origin at the board's centre, x right along the
+    10 squares, y down along the 7, z into the sheet), row-major (6 rows of 9), ``(54, 3)`` m."""
+    c, r = np.meshgrid(np.arange(PATTERN[0]) - (PATTERN[0] - 1) / 2, np.arange(PATTERN[1]) - (PATTERN[1] - 1) / 2)
+    return np.stack([c.ravel() * square_m, r.ravel() * square_m, np.zeros(c.size)], 1).astype(np.float64)
 
 
-def outer_object_points(square_m: float = SQUARE_M) -> np.ndarray:
-    """The marker's outline TL, TR, BR, BL (the outer squares' outer corners), ``(4, 3)`` metres."""
+def outer_object_points(marker: str = DEFAULT_MARKER, square_m: float = SQUARE_M) -> np.ndarray:
+    """A marker's outline TL, TR, BR, BL in the board frame, ``(4, 3)`` metres."""
     from markerdepth.geometry import marker_object_points
 
-    return marker_object_points(*marker_size_m(square_m))
+    return marker_object_points(*marker_size_m(marker, square_m))
 
 
-def render_template(square_px: int = TEMPLATE_SQUARE_PX) -> np.ndarray:
-    """The 10 x 7 squares as printed, BGR uint8 ``(7 s, 10 s, 3)``: the TL square black
-    (square (row, col) black where row + col is even; the sheet's TL is so defined)."""
-    r, c = np.mgrid[0:SQUARES[1] * square_px, 0:SQUARES[0] * square_px] // square_px
+def render_template(marker: str = DEFAULT_MARKER, square_px: int = TEMPLATE_SQUARE_PX) -> np.ndarray:
+    """The marker's squares, BGR uint8 ``(rows s, cols s, 3)``: the TL square black (square
+    (row, col) black where row + col is even). Both markers' TL squares are black on the sheet
+    (the 8 x 5 one starts at the board's square (1, 1), of the same parity as (0, 0))."""
+    cols, rows = MARKERS[marker]["squares"]
+    r, c = np.mgrid[0:rows * square_px, 0:cols * square_px] // square_px
     g = np.where((r + c) % 2 == 0, 0, 255).astype(np.uint8)
     return cv2.cvtColor(g, cv2.COLOR_GRAY2BGR)
 

@@ -17,7 +17,11 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from markerdepth.camera import check_hfov, check_image_size, check_positive, hfov_from_focal, intrinsics_from_hfov
+import contextlib
+from dataclasses import replace
+
+from markerdepth.camera import (Camera, check_hfov, check_image_size, check_positive, focal_from_hfov,
+                                hfov_from_focal, intrinsics_from_hfov)
 from markerdepth.errors import InputError
 from markerdepth.geometry import (angles_from_pose, edge_lengths, is_convex, marker_object_points,
                                   project_points, rotation_from_angles, shoelace_area)
@@ -63,6 +67,9 @@ class SceneConfig:
     max_vignette: float = 0.35
     max_illumination: float = 0.35   # smooth light gradient strength
     max_template_side: int = 1280    # larger templates are shrunk once at start
+    camera: dict | None = None       # a real camera (markerdepth.camera.Camera.to_dict() at image_size): its
+    # intrinsics and lens; the scene is drawn for the ideal camera and seen through the lens (corners_px raw).
+    # hfov_deg then scales its focal lengths (a spread around the camera's own angle of view)
 
 
 def _pair(value, name: str, lo: float, hi: float) -> tuple[float, float]:
@@ -103,6 +110,11 @@ def check_config(cfg: SceneConfig) -> SceneConfig:
             raise InputError(f"{name}: {getattr(cfg, name)} must be >= 0")
     if int(cfg.max_template_side) < 16:
         raise InputError(f"max_template_side: {cfg.max_template_side} must be at least 16")
+    if cfg.camera is not None:
+        cam = Camera.from_dict(cfg.camera, "camera")
+        if cam.size != tuple(cfg.image_size):
+            raise InputError(f"camera: {cam.width}x{cam.height} does not match image_size "
+                             f"{cfg.image_size[0]}x{cfg.image_size[1]} (use Camera.scaled)")
     return cfg
 
 
@@ -174,7 +186,7 @@ class SceneRenderer:
         lr0, lr1 = math.log(cfg.range_m[0]), math.log(cfg.range_m[1])
         for _ in range(300):
             hfov = float(rng.uniform(*cfg.hfov_deg))
-            intr = intrinsics_from_hfov(hfov, W, H)
+            intr = self._intrinsics(hfov)
             rng_m = math.exp(rng.uniform(lr0, lr1))
             for _ in range(30):
                 pose = self._try_pose(rng, rng_m, intr)
@@ -184,6 +196,29 @@ class SceneRenderer:
         raise InputError(
             f"cannot place a {self.width_m} x {self.height_m} m marker in a {W}x{H} image at range "
             f"{cfg.range_m[0]}-{cfg.range_m[1]} m with min_side_px={cfg.min_side_px}: check the sizes")
+
+    def _intrinsics(self, hfov: float) -> np.ndarray:
+        """``(fx, fy, cx, cy)`` of a scene drawn at angle of view ``hfov``: the config's camera with
+        its focal lengths scaled to that angle (its principal point kept), or the simple case."""
+        W, H = self.config.image_size
+        if self.config.camera is None:
+            return intrinsics_from_hfov(hfov, W, H)
+        c = self.config.camera
+        k = focal_from_hfov(hfov, W) / focal_from_hfov(hfov_from_focal(float(c["fx"]), W), W)
+        return np.array([c["fx"] * k, c["fy"] * k, c["cx"], c["cy"]], np.float64)
+
+    def _lens(self, intr) -> Camera | None:
+        """The config's lens on intrinsics ``intr``, or None (no camera, or no distortion)."""
+        c = self.config.camera
+        if c is None or not any(c.get("dist") or ()):
+            return None
+        W, H = self.config.image_size
+        return Camera(W, H, *intr, c["dist"], c.get("model", "pinhole"), "camera")
+
+    def _raw(self, q: np.ndarray, intr) -> np.ndarray:
+        """Ideal-camera pixels -> where the lens shows them (identity without one)."""
+        lens = self._lens(intr)
+        return q if lens is None else lens.distort_points(q)
 
     def _rotation(self, d: np.ndarray, view: float, azim: float, roll: float) -> np.ndarray:
         """Marker rotation whose normal makes angle ``view`` (rad) with the sight line ``d``."""
@@ -227,7 +262,7 @@ class SceneRenderer:
         t = rng_m * d
         if np.any((self.object_points @ R.T + t)[:, 2] <= 1e-3):
             return None
-        q = project_points(self.object_points, R, t, intr)
+        q = self._raw(project_points(self.object_points, R, t, intr), intr)
         if not is_convex(q) or edge_lengths(q).min() < cfg.min_side_px:
             return None
         if cfg.allow_cut:
@@ -375,19 +410,18 @@ class SceneRenderer:
                  "cy": float(intr[3]), "hfov_deg": hfov_from_focal(float(intr[0]), W)}
         if not absent and not poses:
             raise InputError("render: poses is empty (pass absent=True for a scene without the marker)")
-        canvas = self._background(rng)
-        if distractors:
-            self._draw_distractors(canvas, rng)
+        lens = self._lens(intr)
+        if lens is None:
+            canvas, occluded = self._compose(poses, rng, intr, absent, distractors)
+        else:  # drawn for the ideal camera on a canvas that holds the whole raw view, then through the lens
+            mx, my = self._lens_margin(lens)
+            with self._canvas_size(W + 2 * mx, H + 2 * my):
+                canvas, occluded = self._compose(poses, rng, intr + np.array([0.0, 0.0, mx, my]), absent,
+                                                 distractors)
+            canvas = _through_lens(canvas, lens, mx, my)
+            label["dist"] = list(lens.dist)
         if not absent:
-            patch = None
-            for i in reversed(range(len(poses))):  # decoys first, the labelled marker on top
-                p = self._draw_marker(canvas, rng, poses[i], intr)
-                if i == 0:
-                    patch = p
-            quad = self._project(poses[0], intr)
-            occluded = 0.0
-            if distractors and patch is not None and rng.random() < cfg.occlusion_prob:
-                occluded = self._occlude(canvas, rng, patch, quad)
+            quad = self._raw(self._project(poses[0], intr), intr)
             label.update(angles_from_pose(poses[0]["R"], poses[0]["t"]))
             label["corners_px"] = quad.tolist()
             label["min_side_px"] = float(edge_lengths(quad).min())
@@ -404,6 +438,46 @@ class SceneRenderer:
             img, jpeg = to_u8(canvas), None
             label["jpeg_quality"] = None
         return img, label, jpeg
+
+    def _compose(self, poses, rng, intr, absent: bool, distractors: bool):
+        """The undamaged canvas (float32 BGR, the config's image size) and the occluded share."""
+        cfg = self.config
+        canvas = self._background(rng)
+        if distractors:
+            self._draw_distractors(canvas, rng)
+        occluded = 0.0
+        if not absent:
+            patch = None
+            for i in reversed(range(len(poses))):  # decoys first, the labelled marker on top
+                p = self._draw_marker(canvas, rng, poses[i], intr)
+                if i == 0:
+                    patch = p
+            if distractors and patch is not None and rng.random() < cfg.occlusion_prob:
+                occluded = self._occlude(canvas, rng, patch, self._project(poses[0], intr))
+        return canvas, occluded
+
+    @contextlib.contextmanager
+    def _canvas_size(self, width: int, height: int):
+        """Draw on a ``width`` x ``height`` canvas meanwhile (the lens' ideal view is larger)."""
+        cfg = self.config
+        self.config = replace(cfg, image_size=(int(width), int(height)))
+        try:
+            yield
+        finally:
+            self.config = cfg
+
+    @staticmethod
+    def _lens_margin(lens: Camera) -> tuple[int, int]:
+        """Margins (px, each side) of the ideal canvas that holds every raw pixel's ideal place
+        (at most half the frame each side)."""
+        W, H = lens.size
+        t = np.linspace(0.0, 1.0, 33)
+        border = np.concatenate([np.c_[t * (W - 1), 0 * t], np.c_[t * (W - 1), 0 * t + H - 1],
+                                 np.c_[0 * t, t * (H - 1)], np.c_[0 * t + W - 1, t * (H - 1)]])
+        u = lens.undistort_points(border)
+        mx = max(0.0, -u[:, 0].min(), u[:, 0].max() - (W - 1)) + 2
+        my = max(0.0, -u[:, 1].min(), u[:, 1].max() - (H - 1)) + 2
+        return int(min(math.ceil(mx), W // 2)), int(min(math.ceil(my), H // 2))
 
     def render(self, poses: list[dict], rng: np.random.Generator, *, intrinsics, absent: bool = False,
                damage: bool = True, distractors: bool = True) -> tuple[np.ndarray, dict]:
@@ -434,6 +508,20 @@ class SceneRenderer:
         rng, pose, absent = self._index_args(index)
         _, label, jpeg = self._render([pose], rng, pose["intrinsics"], absent, True, True)
         return jpeg, label
+
+
+def _through_lens(canvas: np.ndarray, lens: Camera, mx: int, my: int, step: int = 8) -> np.ndarray:
+    """The raw frame (the lens' size) of an ideal-camera ``canvas`` whose pixel ``(x + mx, y + my)``
+    is the ideal camera's ``(x, y)``: each raw pixel samples its ideal place (the lens inverted on
+    a ``step`` px grid and interpolated; bilinear)."""
+    W, H = lens.size
+    gx = np.arange(0, W + step, step, dtype=np.float64)
+    gy = np.arange(0, H + step, step, dtype=np.float64)
+    u = lens.undistort_points(np.stack(np.meshgrid(gx, gy), -1)).astype(np.float32)
+    fx, fy = np.meshgrid(np.arange(W, dtype=np.float32) / step, np.arange(H, dtype=np.float32) / step)
+    mapx = cv2.remap(u[..., 0], fx, fy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE) + mx
+    mapy = cv2.remap(u[..., 1], fx, fy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE) + my
+    return cv2.remap(canvas, mapx, mapy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
 
 
 def _overlap(a: Patch, b: Patch) -> float:

@@ -56,14 +56,28 @@ class DetectionSet:
 _STATE: dict = {}
 
 
-def make_detect(template_bgr: np.ndarray, det: DetectorConfig | str | Path):
+def make_detect(template_bgr: np.ndarray, det: DetectorConfig | str | Path, camera: dict | None = None):
     """A function ``BGR uint8 image -> Detection``: the classical detector for a
-    ``DetectorConfig``, or the runtime's detector of a model file (a path), learned included."""
+    ``DetectorConfig``, or the runtime's detector of a model file (a path), learned included
+    (with the model's own camera and lens). ``Detection.extra["ideal_corners"]`` is set: the
+    corners in the ideal camera's pixels (``camera``: ``Camera.to_dict()`` of the frames, for the
+    classical detector; a model file knows its own)."""
     if isinstance(det, DetectorConfig):
         import cv2
 
+        from markerdepth.camera import Camera
+
         td = TemplateDetector(template_bgr, det)
-        return lambda img: td.detect(cv2.cvtColor(img, cv2.COLOR_BGR2GRAY) if img.ndim == 3 else img)
+        lens = Camera.from_dict(camera) if camera is not None else None
+
+        def detect(img):
+            d = td.detect(cv2.cvtColor(img, cv2.COLOR_BGR2GRAY) if img.ndim == 3 else img)
+            if d.found:
+                cam = None if lens is None else lens.scaled(img.shape[1], img.shape[0])
+                d.extra["ideal_corners"] = d.corners if cam is None else cam.undistort_points(d.corners)
+            return d
+
+        return detect
     from markerdepth.runtime import Ranger
 
     ranger = Ranger(det, threads=1)
@@ -79,13 +93,17 @@ def _init_worker(template_bgr, width_m, height_m, config, seed, det_cfg):
     from markerdepth.data_gen.render import SceneRenderer
 
     _STATE["renderer"] = SceneRenderer(template_bgr, width_m, height_m, config, seed)
-    _STATE["detect"] = make_detect(template_bgr, det_cfg)
+    _STATE["detect"] = make_detect(template_bgr, det_cfg, config.camera)
 
 
 def _render_detect(index: int) -> tuple[dict, np.ndarray | None, np.ndarray | None]:
+    """``(label, ideal-camera corners or None, their covariance or None)``: what the range model learns from."""
     img, label = _STATE["renderer"].render_index(index)
     det = _STATE["detect"](img)
-    return label, (det.corners if det.found else None), (det.extra.get("corner_cov") if det.found else None)
+    if not det.found:
+        return label, None, None
+    return label, det.extra.get("ideal_corners", det.corners), det.extra.get("ideal_corner_cov",
+                                                                          det.extra.get("corner_cov"))
 
 
 def synthetic_detections(template_bgr: np.ndarray, width_m: float, height_m: float, config, n: int, seed: int,
@@ -137,7 +155,8 @@ def _collect(results) -> DetectionSet:
 # ---------------------------------------------------------------- captured
 @dataclass
 class CapturedSet:
-    """Captured photos with known ranges: corners (N, 4, 2), range_m (N,), image sizes (N, 2)."""
+    """Captured photos with known ranges: corners (N, 4, 2) ideal-camera px (raw without a known
+    lens), range_m (N,), image sizes (N, 2)."""
 
     corners: np.ndarray
     range_m: np.ndarray
@@ -169,7 +188,7 @@ def captured_detections(label_files, detect, progress=None) -> CapturedSet:
             if not det.found:
                 errors.append((str(rec.image), f"marker not found ({det.reason})"))
                 continue
-            corners.append(det.corners)
+            corners.append(det.extra.get("ideal_corners", det.corners))
             ranges.append(rec.range_m)
             sizes.append((img.shape[1], img.shape[0]))
             paths.append(str(rec.image))

@@ -33,6 +33,7 @@ class TrainOptions:
     marker: MarkerSpec
     out_dir: Path
     hfov_deg: float | None = None
+    camera: object | None = None  # markerdepth.camera.Camera: a real camera (intrinsics, lens); its size wins
     image_size: tuple[int, int] = (640, 480)
     captured: list = field(default_factory=list)  # labels.jsonl files of real photos
     seed: int = 0
@@ -73,10 +74,12 @@ def run_training(opt: TrainOptions, progress_factory=_noop_progress) -> dict:
     t_start = time.perf_counter()
     torch.manual_seed(opt.seed)
     captured_files = check_captured_files(opt.captured)
-    if opt.hfov_deg is None and not captured_files:
+    if opt.camera is not None and opt.hfov_deg is not None:
+        raise InputError("give --camera FILE or --hfov DEG, not both")
+    if opt.hfov_deg is None and opt.camera is None and not captured_files:
         raise InputError(
-            "the camera is unknown: pass --hfov DEG (the horizontal angle of view), or --captured LABELS.jsonl "
-            "with 3+ photos at known ranges so the camera's scale can be calibrated")
+            "the camera is unknown: pass --camera FILE (a camera file), --hfov DEG (the horizontal angle of view), "
+            "or --captured LABELS.jsonl with 3+ photos at known ranges so the camera's scale can be calibrated")
     if opt.hfov_deg is not None:
         check_hfov(opt.hfov_deg)
     det_cfg = DetectorConfig()
@@ -96,18 +99,24 @@ def _run(opt: TrainOptions, progress_factory, det_cfg, detector, captured_files,
     from markerdepth.export.onnx_export import build_metadata, export_onnx
     from markerdepth.models.regressor import RangeRegressor
 
-    W, H = opt.image_size
+    W, H = opt.image_size if opt.camera is None else opt.camera.size
+    lens = None if opt.camera is None else opt.camera.to_dict()
     # 1. camera: told, or calibrated from captured frames at known ranges
     captured = None
     if captured_files:
         n_cap = sum(_count_lines(f) for f in captured_files)
         bar = progress_factory("detect captured", n_cap)
-        captured = captured_detections(captured_files, make_detect(opt.template_bgr, det_cfg), progress=bar.update)
+        captured = captured_detections(captured_files, make_detect(opt.template_bgr, det_cfg, lens),
+                                       progress=bar.update)
         bar.close()
         if captured.corners.shape[0] == 0:
             raise TrainingError(f"the marker was found in none of the captured photos ({len(captured.errors)} tried): "
                                 + "; ".join(f"{p}: {e}" for p, e in captured.errors[:3]))
-    if opt.hfov_deg is not None:
+    if opt.camera is not None:
+        camera = {"mode": "file", "hfov_deg": None, "image_size": [W, H], "intrinsics": opt.camera.intrinsics.tolist(),
+                  "lens": lens, "source": opt.camera.source}
+        hfov = opt.camera.hfov_deg
+    elif opt.hfov_deg is not None:
         camera = {"mode": "hfov", "hfov_deg": float(opt.hfov_deg), "image_size": [W, H],
                   "intrinsics": intrinsics_from_hfov(opt.hfov_deg, W, H).tolist()}
         hfov = float(opt.hfov_deg)
@@ -121,14 +130,14 @@ def _run(opt: TrainOptions, progress_factory, det_cfg, detector, captured_files,
                   "calibrated_from": len(captured.range_m)}
 
     base = dict(image_size=(W, H), hfov_deg=(hfov, hfov), range_m=tuple(opt.range_m),
-                max_view_angle_deg=opt.max_view_angle_deg, background_dir=opt.background_dir)
+                max_view_angle_deg=opt.max_view_angle_deg, background_dir=opt.background_dir, camera=lens)
     if opt.proposer:  # the learned detector is trained for rolls up to max_roll_deg: so is the regressor
         base["max_roll_deg"] = float(opt.proposer_options.max_roll_deg)
 
     # 2. the learned detector's proposer; the regressor then learns from that detector's corners
     detect_with = det_cfg
     proposer = patch_net = proposer_report = None
-    pcfg = ProposerConfig()
+    pcfg = ProposerConfig(any_roll=bool(opt.proposer) and opt.proposer_options.max_roll_deg > 45.0)
     if opt.proposer:
         proposer, patch_net, proposer_report = train_proposer_stage(opt, SceneConfig(**base), hfov, progress_factory)
         meta = build_metadata(_template_for_file(opt.template_bgr, detector), opt.marker.to_json(), camera,

@@ -30,7 +30,8 @@ class ProposerOptions:
     crop: tuple[int, int] = (160, 128)  # (w, h) training crops, multiples of 8
     lr: float = 3e-3
     absent_fraction: float = 0.12
-    max_roll_deg: float = 45.0
+    max_roll_deg: float = 180.0  # any roll (portrait cameras): the networks learn the outline, any labelling
+    grey_fraction: float = 0.3  # training crops and patches shown as grey (mono sensors)
     hfov_spread: float = 0.25  # scenes use hfov * (1 -+ spread): the net must not learn one lens
     seed: int = 0
 
@@ -95,7 +96,15 @@ def proposer_scene_config(base, work_size: tuple[int, int], hfov_deg: float, opt
     fields of view around the camera's, roll up to ``opt.max_roll_deg``, some absent scenes."""
     lo, hi = hfov_deg * (1 - opt.hfov_spread), min(150.0, hfov_deg * (1 + opt.hfov_spread))
     scale = work_size[0] / base.image_size[0]
-    return replace(base, image_size=tuple(work_size), hfov_deg=(lo, hi), max_roll_deg=opt.max_roll_deg,
+    camera = None
+    if base.camera is not None:  # the same lens at the working size (its intrinsics scaled)
+        from markerdepth.camera import scale_intrinsics
+
+        fx, fy, cx, cy = scale_intrinsics([base.camera[k] for k in ("fx", "fy", "cx", "cy")], base.image_size,
+                                          tuple(work_size))
+        camera = {**base.camera, "width": int(work_size[0]), "height": int(work_size[1]), "fx": fx, "fy": fy,
+                  "cx": cx, "cy": cy}
+    return replace(base, image_size=tuple(work_size), hfov_deg=(lo, hi), max_roll_deg=opt.max_roll_deg, camera=camera,
                    absent_fraction=opt.absent_fraction, min_side_px=max(4.0, base.min_side_px * scale),
                    max_motion_px=base.max_motion_px * scale, edge_margin_px=0.0, allow_cut=True,
                    min_visible_frac=0.7)
@@ -121,11 +130,19 @@ def _crop_batch(stack: SceneStack, idx: np.ndarray, crop: tuple[int, int], rng: 
     return imgs, corners, stack.present[idx] & inside
 
 
-def _photometric(imgs: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """Cheap extra brightness / contrast jitter per crop (the renderer already damages scenes)."""
-    g = rng.uniform(0.75, 1.25, (len(imgs), 1, 1, 1)).astype(np.float32)
-    b = rng.uniform(-20, 20, (len(imgs), 1, 1, 1)).astype(np.float32)
-    return np.clip(imgs.astype(np.float32) * g + b, 0, 255)
+def _photometric(imgs: np.ndarray, rng: np.random.Generator, grey_fraction: float = 0.0) -> np.ndarray:
+    """Cheap extra brightness / contrast jitter per crop (the renderer already damages scenes);
+    ``grey_fraction`` of the crops become grey in all three channels (a mono sensor's frame as
+    the runtime feeds it: a grey frame is replicated to BGR), with a random spectral weighting
+    (mono sensors do not weigh colours as BT.601 does)."""
+    x = imgs.astype(np.float32)
+    grey = rng.random(len(x)) < grey_fraction
+    if grey.any():
+        w = rng.dirichlet((3.0, 6.0, 4.0), int(grey.sum())).astype(np.float32)  # B, G, R weights near BT.601
+        x[grey] = (x[grey] * w[:, None, None, :]).sum(-1, keepdims=True)
+    g = rng.uniform(0.75, 1.25, (len(x), 1, 1, 1)).astype(np.float32)
+    b = rng.uniform(-20, 20, (len(x), 1, 1, 1)).astype(np.float32)
+    return np.clip(x * g + b, 0, 255)
 
 
 def evaluate_proposer(model, stack: SceneStack, stride: int, size_norm: float, batch: int = 32) -> dict:
@@ -155,10 +172,11 @@ def evaluate_proposer(model, stack: SceneStack, stride: int, size_norm: float, b
                     if np.linalg.norm(c.mean(0) - truth.mean(0)) < 0.25 * size:
                         best = (sc, c)
                         break
-                if best is not None:
+                if best is not None:  # corner error under the nearest labelling (any-roll networks)
                     hits += 1
                     top_present.append(best[0])
-                    errs.append(float(np.sqrt(((best[1] - truth) ** 2).sum(1).mean())))
+                    errs.append(min(float(np.sqrt(((np.roll(best[1], -k, axis=0) - truth) ** 2).sum(1).mean()))
+                                    for k in range(4)))
     errs_a = np.asarray(errs) if errs else np.full(1, np.nan)
     return {"recall_top3": hits / max(1, n_present), "n_present": n_present, "n_absent": len(scores_absent),
             "corner_rms_median_px": float(np.median(errs_a)), "corner_rms_p90_px": float(np.percentile(errs_a, 90)),
@@ -191,7 +209,7 @@ def train_proposer(train: SceneStack, opt: ProposerOptions, progress=None):
         for s in range(steps_per_epoch):
             idx = perm[s * opt.batch:(s + 1) * opt.batch]
             imgs, corners, present = _crop_batch(train, idx, opt.crop, rng)
-            x = torch.from_numpy(_photometric(imgs, rng))
+            x = torch.from_numpy(_photometric(imgs, rng, opt.grey_fraction))
             heat, off, wgt = make_targets(torch.from_numpy(corners), torch.from_numpy(present), ch // 8, cw // 8)
             out = model(x)
             loss, parts = proposer_loss(out, heat, off, wgt)
@@ -228,7 +246,11 @@ def patch_batch(stack: SceneStack, idx: np.ndarray, rng: np.random.Generator):
     """``(patches (N, 64, 64, 3) float32, target (N, 8) float32)`` from perturbed true corners."""
     from markerdepth.detect.proposals import extract_patches, patch_square
 
-    starts = np.stack([_perturb(stack.corners[i], rng) for i in idx])
+    # each pair relabelled by a random cyclic shift: the network refines an outline whatever
+    # corner it starts from (the proposer's labelling is any at any roll)
+    turns = rng.integers(0, 4, len(idx))
+    truth = [np.roll(stack.corners[i].astype(np.float64), -int(k), axis=0) for i, k in zip(idx, turns)]
+    starts = np.stack([_perturb(t, rng) for t in truth])
     patches = np.empty((len(idx), 64, 64, 3), np.float32)
     target = np.empty((len(idx), 8), np.float32)
     sq = patch_square()
@@ -236,7 +258,7 @@ def patch_batch(stack: SceneStack, idx: np.ndarray, rng: np.random.Generator):
         p, Hs = extract_patches(stack.images[i], starts[k][None])
         patches[k] = p[0]
         Hinv = np.linalg.inv(Hs[0])
-        t = np.concatenate([stack.corners[i].astype(np.float64), np.ones((4, 1))], 1) @ Hinv.T
+        t = np.concatenate([truth[k], np.ones((4, 1))], 1) @ Hinv.T
         target[k] = (t[:, :2] / t[:, 2:3] - sq).reshape(8)
     return patches, target
 
@@ -262,7 +284,7 @@ def train_patch_net(train: SceneStack, opt: ProposerOptions, steps: int = 2000, 
     for _ in range(steps):
         idx = rng.choice(present, size=batch)
         p, t = patch_batch(train, idx, rng)
-        out = model(torch.from_numpy(_photometric(p, rng)))
+        out = model(torch.from_numpy(_photometric(p, rng, opt.grey_fraction)))
         loss = F.smooth_l1_loss(out, torch.from_numpy(t), beta=0.5)
         optim.zero_grad(set_to_none=True)
         loss.backward()

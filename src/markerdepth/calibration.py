@@ -128,19 +128,21 @@ class BoardView:
 
 
 def _find_chessboard(gray: np.ndarray, board: Board) -> tuple[np.ndarray | None, str]:
-    """Chessboard corners ``(N, 2)`` float32 (the sector-based detector, then the classic one
-    refined by ``cornerSubPix``), or None and why not."""
+    """Chessboard corners ``(N, 2)`` float32, or None and why not: found by the sector-based
+    detector (the classic one where it fails), then refined by ``cornerSubPix``. The refinement
+    matters: on synthetic photos of a distorted lens, the sector detector's own corners biased
+    fx by +0.1 to +0.4 % (with or without its ACCURACY flag); refined, by 0.01 %."""
     size = (int(board.cols), int(board.rows))
-    ok, c = cv2.findChessboardCornersSB(gray, size, flags=cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_ACCURACY)
-    if ok:
-        return c.reshape(-1, 2).astype(np.float32), ""
-    ok, c = cv2.findChessboardCorners(gray, size, flags=cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE)
+    ok, c = cv2.findChessboardCornersSB(gray, size, flags=cv2.CALIB_CB_NORMALIZE_IMAGE)
+    if not ok:
+        ok, c = cv2.findChessboardCorners(gray, size, flags=cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE)
     if not ok:
         return None, f"chessboard of {size[0]}x{size[1]} inner corners not found"
     c = c.reshape(-1, 2).astype(np.float32)
     grid = c.reshape(size[1], size[0], 2)
-    step = float(min(np.linalg.norm(np.diff(grid, axis=1), axis=2).min(), np.linalg.norm(np.diff(grid, axis=0), axis=2).min()))
-    win = int(np.clip(step / 2 - 1, 2, 11))
+    step = min(float(np.linalg.norm(np.diff(grid, axis=1), axis=2).min()),
+               float(np.linalg.norm(np.diff(grid, axis=0), axis=2).min()))
+    win = int(np.clip(step / 3.0, 2, 11))  # the (2 win + 1) px window stays inside the neighbouring squares
     crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 50, 1e-3)
     return cv2.cornerSubPix(gray, c.reshape(-1, 1, 2), (win, win), (-1, -1), crit).reshape(-1, 2), ""
 
@@ -461,3 +463,243 @@ def calibrate_board(images, board: Board, lens: str = "standard",
     if size is None:
         raise InputError("calibration refused: no readable image." + _rejected_summary(rejected))
     return calibrate_views(views, size, board, lens, limits, rejected)
+
+
+# ============================================================ marker captures
+@dataclass(frozen=True)
+class CaptureOptions:
+    """Noise model, gates and limits of :func:`calibrate_from_captures` (``docs/camera.md``).
+
+    Noise (weights the residuals; the uncertainties are scaled up, never down, by the fit's
+    reduced chi-square): ``corner_sigma_px`` (0.5 px per corner coordinate) and
+    ``range_sigma_rel`` (1 % of the range: a tape measure to the marker's centre).
+
+    Gates of ``auto`` (``fit_principal_point`` / ``fit_k1`` None): the principal point is
+    fitted with at least ``min_views_pp`` (6) frames whose marker normals spread by at least
+    ``min_tilt_spread_deg`` (10 deg RMS) in both image directions, k1 with at least
+    ``min_views_k1`` (6) frames and ``min_far_corners`` (8) corners beyond ``far_radius``
+    (60 %) of the half-diagonal from the image centre; a parameter so fitted is dropped again
+    (held fixed) when its 1-sigma exceeds ``max_pp_std_frac`` (2 %) of the image width or
+    ``max_k1_std`` (0.05).
+
+    Refused: fewer than ``min_views`` (3) frames, RMS corner error above ``max_rms_px`` (2 px),
+    RMS range misfit above ``max_range_rms_rel`` (5 %), f's 1-sigma above
+    ``max_focal_rel_std`` (2 %), or the principal point outside the image."""
+
+    corner_sigma_px: float = 0.5
+    range_sigma_rel: float = 0.01
+    min_views: int = 3
+    min_views_pp: int = 6
+    min_tilt_spread_deg: float = 10.0
+    min_views_k1: int = 6
+    min_far_corners: int = 8
+    far_radius: float = 0.6
+    max_pp_std_frac: float = 0.02
+    max_k1_std: float = 0.05
+    max_rms_px: float = 2.0
+    max_range_rms_rel: float = 0.05
+    max_focal_rel_std: float = 0.02
+
+
+@dataclass(frozen=True)
+class CaptureCalibration:
+    """Result of :func:`calibrate_from_captures`: the camera (fx = fy = f), which of ``f cx cy
+    k1`` were fitted and which held fixed (name -> why, and at what value), their 1-sigma
+    uncertainties (``std``; the fitted ones), the RMS corner reprojection error (px), the RMS
+    relative range misfit, and both per frame."""
+
+    camera: Camera
+    fitted: tuple
+    fixed: dict
+    std: dict
+    rms_px: float
+    range_rms_rel: float
+    per_view_errors_px: dict
+    per_view_range_error_rel: dict
+    notes: tuple = ()
+
+    def to_json(self) -> dict:
+        return {"method": "captures", "camera": self.camera.to_dict(), "fitted": list(self.fitted),
+                "fixed": dict(self.fixed), "std": dict(self.std), "rms_px": self.rms_px,
+                "range_rms_rel": self.range_rms_rel, "per_view_errors_px": dict(self.per_view_errors_px),
+                "per_view_range_error_rel": dict(self.per_view_range_error_rel), "notes": list(self.notes)}
+
+
+@dataclass(frozen=True)
+class _Frames:
+    """The data: object points ``(4, 3)``, corners ``(N, 4, 2)`` raw px, ranges ``(N,)`` m."""
+
+    obj: np.ndarray
+    corners: np.ndarray
+    ranges: np.ndarray
+    size: tuple
+    opts: CaptureOptions
+
+
+_CAP_NAMES = ("f", "cx", "cy", "k1")
+
+
+def _view_terms(c: np.ndarray, pose: np.ndarray, obj, corners, rng: float, opts: CaptureOptions):
+    """One frame's weighted residuals ``(9,)`` (8 corner coordinates, 1 range) and their
+    Jacobians with respect to ``c = (f, cx, cy, k1)`` ``(9, 4)`` and the pose ``(rvec, tvec)`` ``(9, 6)``."""
+    f, cx, cy, k1 = c
+    K = np.array([[f, 0.0, cx], [0.0, f, cy], [0.0, 0.0, 1.0]])
+    proj, jac = cv2.projectPoints(obj, pose[:3], pose[3:], K, np.array([k1, 0.0, 0.0, 0.0, 0.0]))
+    sp, sr = opts.corner_sigma_px, opts.range_sigma_rel * rng
+    r = np.empty(9)
+    r[:8] = (proj.reshape(-1) - corners.reshape(-1)) / sp
+    Jc = np.zeros((9, 4))
+    Jc[:8, 0] = jac[:, 6] + jac[:, 7]
+    Jc[:8, 1:3] = jac[:, 8:10]
+    Jc[:8, 3] = jac[:, 10]
+    Jc[:8] /= sp
+    Jp = np.zeros((9, 6))
+    Jp[:8] = jac[:, :6] / sp
+    t = pose[3:]
+    nt = float(np.linalg.norm(t))
+    r[8] = (nt - rng) / sr
+    Jp[8, 3:] = t / (nt * sr)
+    return r, Jc, Jp
+
+
+def _normal_equations(c, poses, data: _Frames, free: np.ndarray):
+    """Gauss-Newton blocks over all frames: cost, ``U (k, k)``, ``V (N, 6, 6)``, ``W (N, k, 6)``,
+    ``gc (k,)``, ``gp (N, 6)`` and the residuals ``(N, 9)``."""
+    n, k = len(poses), int(free.sum())
+    U, gc = np.zeros((k, k)), np.zeros(k)
+    V, W, gp, R = np.zeros((n, 6, 6)), np.zeros((n, k, 6)), np.zeros((n, 6)), np.zeros((n, 9))
+    for i in range(n):
+        r, Jc, Jp = _view_terms(c, poses[i], data.obj, data.corners[i], data.ranges[i], data.opts)
+        Jc = Jc[:, free]
+        U += Jc.T @ Jc
+        gc += Jc.T @ r
+        V[i], W[i], gp[i], R[i] = Jp.T @ Jp, Jc.T @ Jp, Jp.T @ r, r
+    return float((R ** 2).sum()), U, V, W, gc, gp, R
+
+
+def _schur_step(U, V, W, gc, gp, lam: float):
+    """Damped step ``(dc (k,), dp (N, 6))`` of the intrinsics and poses, the poses eliminated
+    by the Schur complement; also returns the undamped-free reduced matrix ``S``."""
+    eye6 = np.eye(6)
+    Vd = V + lam * (np.einsum("nii->ni", V)[:, :, None] * eye6 + 1e-12 * eye6)
+    Vinv = np.linalg.inv(Vd)
+    WVi = W @ Vinv
+    S = U + lam * np.diag(np.diag(U)) - np.einsum("nkj,nlj->kl", WVi, W)
+    rhs = -gc + np.einsum("nkj,nj->k", WVi, gp)
+    dc = np.linalg.solve(S, rhs)
+    dp = -np.einsum("nij,nj->ni", Vinv, gp + np.einsum("nkj,k->nj", W, dc))
+    return dc, dp
+
+
+def _marginal_cov(U, V, W) -> np.ndarray:
+    """``(J^T J)^-1`` of the intrinsics with the poses marginalised: the inverse Schur complement."""
+    S = U - np.einsum("nkj,njl,nml->km", W, np.linalg.inv(V + 1e-12 * np.eye(6)), W)
+    return np.linalg.pinv(S)
+
+
+def _lm(c, poses, data: _Frames, free: np.ndarray, max_iter: int = 100):
+    """Levenberg-Marquardt over the free intrinsics and all poses. Returns ``(c, poses, blocks)``,
+    ``blocks`` the normal equations at the solution."""
+    c, poses = c.copy(), poses.copy()
+    blocks = _normal_equations(c, poses, data, free)
+    lam = 1e-3
+    for _ in range(max_iter):
+        cost, U, V, W, gc, gp, _ = blocks
+        try:
+            dc, dp = _schur_step(U, V, W, gc, gp, lam)
+        except np.linalg.LinAlgError:
+            lam *= 10.0
+            continue
+        c_new = c.copy()
+        c_new[free] += dc
+        p_new = poses + dp
+        if c_new[0] <= 0 or np.any(p_new[:, 5] <= 0):
+            lam *= 10.0
+            continue
+        new = _normal_equations(c_new, p_new, data, free)
+        if new[0] < cost:
+            done = cost - new[0] <= 1e-12 * cost
+            c, poses, blocks, lam = c_new, p_new, new, max(lam / 3.0, 1e-9)
+            if done:
+                break
+        else:
+            lam *= 4.0
+            if lam > 1e10:
+                break
+    return c, poses, blocks
+
+
+def _check_captures(corners_list, ranges_m, image_size, width_m, height_m, names, opts) -> tuple[_Frames, list]:
+    from .geometry import check_corners, marker_object_points
+
+    c = check_corners(np.asarray(corners_list, np.float64) if len(corners_list) else np.zeros((0, 4, 2)),
+                      "captured corners")
+    c = c.reshape(-1, 4, 2)
+    r = np.asarray(ranges_m, np.float64).reshape(-1)
+    if len(r) != len(c):
+        raise InputError(f"captured frames: {len(c)} sets of corners but {len(r)} ranges")
+    if not np.all(np.isfinite(r)) or np.any(r <= 0):
+        raise InputError("captured frames: every range_m must be a positive number")
+    if len(c) < opts.min_views:
+        raise InputError(f"calibration refused: {len(c)} captured frame(s) with the marker's corners, need at least "
+                         f"{opts.min_views} at known ranges (better 10 or more, at different ranges and angles)")
+    size = check_image_size(*image_size)
+    w, h = check_positive(width_m, "--width-m"), check_positive(height_m, "--height-m")
+    names = [str(n) for n in names] if names is not None else [f"frame {i}" for i in range(len(c))]
+    if len(names) != len(c):
+        raise InputError(f"captured frames: {len(names)} names for {len(c)} frames")
+    return _Frames(marker_object_points(w, h), c, r, size, opts), names
+
+
+def _start(initial: Camera | None, size) -> np.ndarray:
+    """``(f, cx, cy, k1)`` to start from: ``initial``'s, or f = W (hfov 53 deg) at the centre."""
+    W, H = size
+    if initial is None:
+        return np.array([float(W), (W - 1) / 2.0, (H - 1) / 2.0, 0.0])
+    if initial.model != PINHOLE or any(v != 0.0 for v in initial.dist[1:]):
+        raise InputError(f"{initial.source}: calibrating from captures fits k1 only; give a start camera "
+                         f"without k2, p1, p2, k3... (or none)")
+    cam = initial.scaled(W, H)
+    return np.array([math.sqrt(cam.fx * cam.fy), cam.cx, cam.cy, cam.dist[0] if cam.dist else 0.0])
+
+
+def _ippe_poses(c: np.ndarray, data: _Frames) -> np.ndarray:
+    """Each frame's pose ``(N, 6)`` (rvec, tvec) by IPPE on its undistorted corners."""
+    from .geometry import marker_object_points  # noqa: F401  (the object points are data.obj)
+
+    cam = Camera(*data.size, c[0], c[0], c[1], c[2], [c[3]] if c[3] else (), PINHOLE, "start")
+    ideal = cam.undistort_points(data.corners)
+    K = cam.K
+    out = np.zeros((len(ideal), 6))
+    for i, q in enumerate(ideal):
+        ok, rvec, tvec = cv2.solvePnP(data.obj.reshape(4, 1, 3), q.reshape(4, 1, 2), K, None,
+                                      flags=cv2.SOLVEPNP_IPPE)
+        if not ok or tvec[2, 0] <= 0:
+            raise InputError(f"captured frame {i}: its corners admit no pose of the marker (a crossed or "
+                             f"degenerate quadrilateral?)")
+        out[i, :3], out[i, 3:] = rvec.ravel(), tvec.ravel()
+    return out
+
+
+def _initial_focal(c: np.ndarray, data: _Frames) -> np.ndarray:
+    """Scale f until the IPPE ranges match the measured ones in the median (range ~ f)."""
+    c = c.copy()
+    for _ in range(4):
+        t = _ippe_poses(c, data)[:, 3:]
+        c[0] *= float(np.exp(-np.median(np.log(np.linalg.norm(t, axis=1) / data.ranges))))
+    return c
+
+
+def tilt_spread_deg(poses: np.ndarray) -> float:
+    """How far the marker normals tilt from the optical axis in their least tilted image
+    direction, RMS over frames, degrees (0 for face-on frames or tilts about one axis only)."""
+    n = np.array([cv2.Rodrigues(p[:3])[0][:, 2] for p in poses])[:, :2]
+    ev = np.linalg.eigvalsh(n.T @ n / len(n))
+    return math.degrees(math.asin(min(1.0, math.sqrt(max(float(ev[0]), 0.0)))))
+
+
+def _far_corners(data: _Frames) -> int:
+    W, H = data.size
+    centre = np.array([(W - 1) / 2.0, (H - 1) / 2.0])
+    r = np.linalg.norm(data.corners.reshape(-1, 2) - centre, axis=1) / math.hypot(W / 2.0, H / 2.0)
+    return int((r > data.opts.far_radius).sum())

@@ -311,7 +311,7 @@ def run_methods(ranger, rows: list[FrameRow], fits: dict, area: str) -> dict:
     return out
 
 
-def evaluate_images(model, labels, out_dir, fit_baseline=None, hfov_deg=None, area: str = "box",
+def evaluate_images(model, labels, out_dir, fit_baseline=None, hfov_deg=None, camera=None, area: str = "box",
                     progress_factory=None) -> dict:
     """Run the whole image-mode evaluation and write its report into ``out_dir``.
 
@@ -323,7 +323,7 @@ def evaluate_images(model, labels, out_dir, fit_baseline=None, hfov_deg=None, ar
 
     if area not in ("box", "quad"):
         raise InputError(f"--area: {area!r} is not one of box, quad")
-    ranger = Ranger(model, hfov_deg=hfov_deg, threads=1)
+    ranger = Ranger(model, hfov_deg=hfov_deg, camera=camera, threads=1)
     records = read_labels(labels, require_range=True)
     fits, fit_info = baseline_fits(ranger, fit_baseline, area)
     if progress_factory is not None:
@@ -350,7 +350,9 @@ def evaluate_images(model, labels, out_dir, fit_baseline=None, hfov_deg=None, ar
     metrics = {
         "schema": SCHEMA, "mode": "images", "model": str(model), "labels": str(labels),
         "marker": ranger.marker.to_json(),
-        "camera": {"hfov_deg": ranger.hfov_deg, "source": "--hfov" if hfov_deg is not None else "model"},
+        "camera": {"hfov_deg": ranger.hfov_deg, "source": "--camera" if camera is not None else
+                   ("--hfov" if hfov_deg is not None else "model"),
+                   "file": None if ranger.camera is None else ranger.camera.to_dict()},
         "detection": dsum,
         "baseline_fit": {**fit_info, "fits": {k: (v if isinstance(v, str) else v.to_json()) for k, v in fits.items()}},
         "methods": methods,

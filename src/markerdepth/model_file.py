@@ -13,8 +13,10 @@ load)::
       "template": {"png_base64": str, "width": int, "height": int},   # PNG (grey, or BGR since v2)
       "detector": {"kind": "sift-magsac-ecc", "config": {...DetectorConfig}}
                | {"kind": "learned", "config": {...DetectorConfig}, "proposer": {...ProposerConfig}},
-      "camera": {"mode": "hfov" | "calibrated", "image_size": [W, H],
-                 "hfov_deg": float | null, "intrinsics": [fx, fy, cx, cy] | null},
+      "camera": {"mode": "hfov" | "calibrated" | "file", "image_size": [W, H],
+                 "hfov_deg": float | null, "intrinsics": [fx, fy, cx, cy] | null,
+                 "lens": {"width", "height", "fx", "fy", "cx", "cy", "dist": [k1, k2, p1, p2, k3...],
+                          "model": "pinhole" | "fisheye"}   # mode "file": the camera trained for},
       "io": {"inputs": {"corners": "(B, 4, 2) float32 px", "intrinsics": "(B, 4) float32 fx,fy,cx,cy",
                         "image": "(1, H, W, 3) float32 BGR", "patch": "(N, 64, 64, 3) float32 BGR"
                         # these two: learned detector only},
@@ -111,8 +113,17 @@ def validate_metadata(meta, source: str = "model") -> dict:
             raise ModelFileError(f"{source}: a version-3 learned detector needs io.part_input and io.parts "
                                  "(range, proposal, patch)")
     cam = meta["camera"]
-    if cam.get("mode") not in ("hfov", "calibrated"):
-        raise ModelFileError(f"{source}: camera mode {cam.get('mode')!r} is not 'hfov' or 'calibrated'")
+    if not isinstance(cam, dict) or cam.get("mode") not in ("hfov", "calibrated", "file"):
+        mode = cam.get("mode") if isinstance(cam, dict) else cam
+        raise ModelFileError(f"{source}: camera mode {mode!r} is not 'hfov', 'calibrated' or 'file'")
+    if cam.get("lens") is not None or cam["mode"] == "file":
+        from .camera import Camera
+        from .errors import InputError
+
+        try:
+            Camera.from_dict(cam.get("lens"), f"{source}: camera.lens")
+        except InputError as e:
+            raise ModelFileError(str(e)) from None
     size = cam.get("image_size")
     if not (isinstance(size, list) and len(size) == 2 and all(isinstance(v, int) and v > 0 for v in size)):
         raise ModelFileError(f"{source}: camera image_size malformed: {size!r}")

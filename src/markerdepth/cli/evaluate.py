@@ -4,6 +4,7 @@ from __future__ import annotations
 import argparse
 
 from ..errors import InputError
+from ._camera import add_camera_args, camera_from_args
 
 HELP = """\
 Image mode: detect the marker once in every labelled image, range the SAME detections with
@@ -33,7 +34,7 @@ def register(sub) -> None:
     p.add_argument("--model", help="RUN/marker.onnx")
     p.add_argument("--labels", help="TEST/labels.jsonl with range_m per image (and view_angle_deg, corners_px if known)")
     p.add_argument("--fit-baseline", metavar="CAPTURES", help="labels.jsonl of face-on captures to fit the curves on")
-    p.add_argument("--hfov", type=float, metavar="DEG", help="horizontal angle of view of the test camera")
+    add_camera_args(p, "horizontal angle of view of the test camera (no distortion)")
     p.add_argument("--area", default="box", choices=("box", "quad"),
                    help="area for the curves: the thesis' box (default) or the true quad")
     p.add_argument("--tables", nargs="+", metavar="TABLE.csv", help="area-table mode: captured area tables")
@@ -62,7 +63,7 @@ def run(args) -> int:
         from ._progress import Progress
 
         metrics = evaluate_images(args.model, args.labels, args.out, fit_baseline=args.fit_baseline,
-                                  hfov_deg=args.hfov, area=args.area,
+                                  hfov_deg=args.hfov, camera=camera_from_args(args), area=args.area,
                                   progress_factory=lambda n, desc: Progress(n, desc))
         d = metrics["detection"]
         print(f"detected {d['detected']}/{d['n_present']} marker images, "

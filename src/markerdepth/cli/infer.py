@@ -6,6 +6,8 @@ import json
 import sys
 from pathlib import Path
 
+from ._camera import add_camera_args, camera_from_args
+
 HELP = """Find the marker in each image, measure its quadrilateral and range it with the
 ONNX model. Writes one JSON line per image (fields: image, found, range_m, depth_m,
 view_angle_deg, tilt_deg, pan_deg, corners_px, corner_sigma_px, score, range_sigma_m,
@@ -22,7 +24,7 @@ def register(sub) -> None:
     p.add_argument("--model", required=True, action="append",
                    help="markerdepth ONNX file (from `markerdepth train`); repeat it to range several markers in "
                         "each image: one result line per image and marker, with a 'marker' field")
-    p.add_argument("--hfov", type=float, help="camera horizontal angle of view, degrees (default: the model's camera)")
+    add_camera_args(p, "camera horizontal angle of view, degrees (no distortion; default: the model's camera)")
     p.add_argument("--out", help="results file (JSON lines; default: standard output)")
     p.add_argument("--annotate", metavar="DIR", help="also write annotated copies of the images here")
     p.add_argument("--threads", type=int, default=1, help="CPU threads (default 1)")
@@ -84,7 +86,9 @@ def run(args) -> int:
     from ..runtime import Ranger
     from ._progress import Progress
 
-    rangers = [Ranger(m, hfov_deg=args.hfov, threads=args.threads, detector=args.detector) for m in args.model]
+    camera = camera_from_args(args)
+    rangers = [Ranger(m, hfov_deg=args.hfov, camera=camera, threads=args.threads, detector=args.detector)
+               for m in args.model]
     paths = expand_image_inputs(args.inputs)
     ann = Path(args.annotate) if args.annotate else None
     if ann:

@@ -6,6 +6,8 @@ import json
 import sys
 from pathlib import Path
 
+from ._camera import add_camera_args, camera_from_args
+
 HELP = """Range every marker of the room map in one image (one model per marker, matched by
 the model's marker name) and locate the camera: weighted least squares on the ranges of
 three or more markers (plus the angles between them where the runtime gives directions),
@@ -22,7 +24,7 @@ def register(sub) -> None:
     p.add_argument("--map", required=True, metavar="ROOM.json", help="room map (markers' positions)")
     p.add_argument("--model", action="append", default=[], metavar="M.onnx",
                    help="a markerdepth ONNX file; repeat for each marker (default: the map's 'model' keys)")
-    p.add_argument("--hfov", type=float, help="camera horizontal angle of view, degrees (default: each model's)")
+    add_camera_args(p, "camera horizontal angle of view, degrees (no distortion; default: each model's)")
     p.add_argument("--no-bearings", action="store_true", help="use the ranges only, not the markers' directions")
     p.add_argument("--angle-sigma", type=float, default=0.003,
                    help="1-sigma of the angle between two markers' directions, radians (default 0.003)")
@@ -58,8 +60,9 @@ def run(args) -> int:
     room = read_room_map(args.map)
     angle_sigma = check_positive(args.angle_sigma, "--angle-sigma")
     rangers = {}
+    camera = camera_from_args(args)
     for mp in model_paths(room, args.model):
-        r = Ranger(mp, hfov_deg=args.hfov, threads=args.threads, detector=args.detector)
+        r = Ranger(mp, hfov_deg=args.hfov, camera=camera, threads=args.threads, detector=args.detector)
         name = r.marker.name
         if room.get(name) is None:
             raise InputError(f"{mp}: its marker {name!r} is not in {args.map} "

@@ -9,6 +9,8 @@ import math
 import sys
 from pathlib import Path
 
+from ._camera import add_camera_args, camera_from_args
+
 HELP = """Range the marker in every frame of a video (OpenCV) or a folder of frames, then
 clean the path with the GFV paper's adaptive sigma gate and smooth it.
 
@@ -32,7 +34,7 @@ def register(sub) -> None:
                        description=HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("input", metavar="VIDEO_OR_FRAME_FOLDER")
     p.add_argument("--model", required=True, help="markerdepth ONNX file")
-    p.add_argument("--hfov", type=float, help="camera horizontal angle of view, degrees (default: the model's)")
+    add_camera_args(p, "camera horizontal angle of view, degrees (no distortion; default: the model's)")
     p.add_argument("--out", required=True, metavar="DIR", help="output folder")
     p.add_argument("--mode", choices=("camera", "object"), default="camera",
                    help="camera: camera moving, marker fixed (default); object: camera fixed, marker moving")
@@ -146,7 +148,8 @@ def run(args) -> int:
     if out.exists() and not out.is_dir():
         raise InputError(f"--out: {out} exists and is not a folder")
     src = open_frames(args.input, max_frames=args.max_frames)
-    ranger = Ranger(args.model, hfov_deg=args.hfov, threads=args.threads, detector=args.detector)
+    ranger = Ranger(args.model, hfov_deg=args.hfov, camera=camera_from_args(args), threads=args.threads,
+                    detector=args.detector)
     out.mkdir(parents=True, exist_ok=True)
     frames, pos, corners, ranges, n_err = [], [], [], [], 0
     cxcy = None

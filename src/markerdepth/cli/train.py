@@ -6,6 +6,7 @@ import sys
 from pathlib import Path
 
 from ..errors import InputError
+from ._camera import add_camera_args, camera_from_args
 
 HELP = """Train the learned detector (a proposer network on 320x240 scenes and a patch network
 that sharpens its corners), render synthetic scenes of the marker, run that detector on them,
@@ -14,7 +15,10 @@ beside the thesis' power fit, and export one self-contained ONNX file (range mod
 detector networks) with a training report. About 6-8 minutes on 2 cores.
 
 The camera must be known one way or the other:
-  --hfov DEG                 horizontal angle of view of the whole image, or
+  --camera FILE              a camera file (ROS camera_info YAML, OpenCV YAML/JSON/XML from
+                             cv2.calibrateCamera or `markerdepth calibrate`): the scenes are
+                             rendered through its lens, so the networks see its distortion;
+  --hfov DEG                 horizontal angle of view of the whole image (no distortion), or
   --captured LABELS.jsonl    3+ real photos at known ranges (labels.jsonl); their ranges fix
                              the camera's scale (the thesis' situation, no angle of view).
 
@@ -30,7 +34,7 @@ def register(sub) -> None:
     p.add_argument("--height-m", type=float, required=True, help="physical height of the marker, metres")
     p.add_argument("--out", required=True, help="run folder to write (created)")
     p.add_argument("--name", help="marker name (default: the template's file name)")
-    p.add_argument("--hfov", type=float, help="camera horizontal angle of view, degrees (1-179)")
+    add_camera_args(p, "camera horizontal angle of view, degrees (1-179; no distortion, centred principal point)")
     p.add_argument("--image-size", default="640x480", help="camera image size WxH (default 640x480)")
     p.add_argument("--captured", action="append", default=[], metavar="LABELS.jsonl",
                    help="labels.jsonl of real photos at known ranges (repeatable)")
@@ -50,11 +54,11 @@ def register(sub) -> None:
     p.add_argument("--proposer-epochs", type=int, default=8, help="proposer training epochs (default 8)")
     p.add_argument("--patch-steps", type=int, default=1000,
                    help="training steps of the patch network, 128 patches each (default 1000)")
-    p.add_argument("--max-roll", type=float, default=45.0,
-                   help="largest camera roll the proposer is trained for, degrees (default 45). Large values "
-                        "suit only markers that look different when turned by 90 degrees: the proposer "
-                        "predicts the corners in the template's order, and for a tag36h11 tag trained with "
-                        "180 it found nothing (measured)")
+    p.add_argument("--max-roll", type=float, default=180.0,
+                   help="largest camera roll the detector is trained for, degrees (default 180: any roll, "
+                        "portrait cameras included; the networks learn the outline and every corner "
+                        "labelling is screened photometrically). Below 45 the old template-ordered "
+                        "training is kept")
     p.set_defaults(func=run)
 
 
@@ -90,6 +94,7 @@ def run(args) -> int:
     except ImportError as e:
         raise InputError(f"training needs the 'train' extra (pip install 'markerdepth[train]'): {e}") from None
     opt = TrainOptions(template_bgr=template, marker=marker, out_dir=Path(args.out), hfov_deg=args.hfov,
+                       camera=camera_from_args(args),
                        image_size=size, captured=args.captured, seed=args.seed, n_train=args.n_train,
                        n_val=args.n_val, range_m=(lo, hi), max_view_angle_deg=args.max_view_angle,
                        background_dir=args.backgrounds, workers=max(1, args.workers), epochs=args.epochs,

@@ -59,9 +59,20 @@ def decode_proposals(out: np.ndarray, stride: int, size_norm: float, min_score: 
         corners = np.empty((4, 2, len(wgt)), np.float64)
         corners[:, 0] = cx + size * reg[3::2]
         corners[:, 1] = cy + size * reg[4::2]
-        corners = (corners * wgt).sum(-1) / float(wgt.sum())
+        corners = (align_labelling(corners, int(np.argmax(wgt))) * wgt).sum(-1) / float(wgt.sum())
         res.append((float(heat[i, j]), corners))
     return res
+
+
+def align_labelling(corners: np.ndarray, ref: int) -> np.ndarray:
+    """``corners (4, 2, n)``: n predictions of one quad, each relabelled by the cyclic shift of its
+    corners nearest to prediction ``ref`` (networks trained at any roll may label the same
+    outline from another corner in neighbouring cells). A new array."""
+    r = corners[:, :, ref]
+    shifts = np.stack([np.roll(corners, -k, axis=0) for k in range(4)])  # (4, 4, 2, n)
+    d = ((shifts - r[None, :, :, None]) ** 2).sum((1, 2))  # (4, n)
+    best = np.argmin(d, axis=0)
+    return shifts[best, :, :, np.arange(corners.shape[2])].transpose(1, 2, 0)
 
 
 def to_frame_px(corners: np.ndarray, sx: float, sy: float) -> np.ndarray:
