@@ -285,7 +285,12 @@ def find_corners(gray: np.ndarray) -> tuple[np.ndarray | None, dict]:
 
 
 # --------------------------------------------------------------------------- geometry
+def _K(c: dict) -> np.ndarray:
+    return np.array([[c["fx"], 0.0, c["cx"]], [0.0, c["fy"], c["cy"]], [0.0, 0.0, 1.0]])
+
+
 def _pose(obj, img, K, D):
+    """``cv2.solvePnP`` (iterative) then ``cv2.solvePnPRefineLM`` on all corners: ``(rvec, tvec)``."""
     ok, rvec, tvec = cv2.solvePnP(obj, img.reshape(-1, 1, 2), K, D, flags=cv2.SOLVEPNP_ITERATIVE)
     if not ok:
         raise RuntimeError("solvePnP failed")
@@ -294,33 +299,28 @@ def _pose(obj, img, K, D):
 
 
 def _project(obj, rvec, tvec, K, D) -> np.ndarray:
-    p, _ = cv2.projectPoints(np.asarray(obj, np.float64).reshape(-1, 1, 3), rvec, tvec, K, D)
+    p, _ = cv2.projectPoints(np.asarray(obj, np.float64).reshape(-1, 1, 3), np.asarray(rvec, np.float64),
+                             np.asarray(tvec, np.float64), K, D)
     return p.reshape(-1, 2)
 
 
-def _pose_sigma(obj, img, rvec, tvec, K, D, outer) -> dict:
-    """1-sigma of range and of the outline corners from the pose fit alone (intrinsics held):
-    ``sigma^2 (J^T J)^-1`` with ``sigma^2`` the residual variance (2N - 6 degrees of freedom)."""
+def _pose_cov(obj, img, rvec, tvec, K, D) -> tuple[np.ndarray, float]:
+    """Covariance of ``(rvec, tvec)`` from the pose fit alone (intrinsics held):
+    ``sigma^2 (J^T J)^-1``, ``sigma^2`` the residual variance (2N - 6 degrees of freedom)."""
     p, J = cv2.projectPoints(obj.reshape(-1, 1, 3), rvec, tvec, K, D)
     res = p.reshape(-1, 2) - img
     s2 = float((res ** 2).sum() / (res.size - 6))
     Jp = J[:, :6]
-    cov = s2 * np.linalg.inv(Jp.T @ Jp)
-    t = np.asarray(tvec, np.float64).reshape(3)
-    g = np.concatenate([np.zeros(3), t / np.linalg.norm(t)])
-    _, Jc = cv2.projectPoints(outer.reshape(-1, 1, 3), rvec, tvec, K, D)
-    cc = Jc[:, :6] @ cov @ Jc[:, :6].T
-    return {"range_sigma_m": float(math.sqrt(g @ cov @ g)), "range_sigma_rel": float(math.sqrt(g @ cov @ g) / np.linalg.norm(t)),
-            "corner_sigma_rms_px": float(math.sqrt(np.trace(cc) / 4.0)), "residual_sigma_px": math.sqrt(s2)}
+    return s2 * np.linalg.inv(Jp.T @ Jp), math.sqrt(s2)
 
 
-def _calibrate(objs, imgs, size):
-    """``cv2.calibrateCameraExtended`` with the standard model (k1 k2 p1 p2 k3, no flags)."""
+def _calibrate(objs, imgs, size, flags: int = 0):
+    """``cv2.calibrateCameraExtended``; the standard model (k1 k2 p1 p2 k3) with ``flags`` 0."""
     crit = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 200, 1e-12)
     rms, K, D, rv, tv, sd_int, _sd_ext, per_view = cv2.calibrateCameraExtended(
         [o.reshape(-1, 1, 3).astype(np.float32) for o in objs], [i.reshape(-1, 1, 2).astype(np.float32) for i in imgs],
-        size, None, None, flags=0, criteria=crit)
-    return float(rms), K, D.reshape(-1)[:5], sd_int.reshape(-1), per_view.reshape(-1)
+        size, None, None, flags=flags, criteria=crit)
+    return float(rms), K, D.reshape(-1), sd_int.reshape(-1), per_view.reshape(-1)
 
 
 def _rms(a, b) -> float:
@@ -328,8 +328,8 @@ def _rms(a, b) -> float:
 
 
 def _orientation(corners) -> str:
-    """``landscape`` when the marker's long side (TL->TR, 10 squares) is within 45 deg of the
-    image's horizontal, else ``portrait``."""
+    """``landscape`` when the marker's long side (TL->TR) is within 45 deg of the image's
+    horizontal, else ``portrait``."""
     c = np.asarray(corners)
     v = (c[1] - c[0]) + (c[2] - c[3])
     return "landscape" if abs(v[0]) >= abs(v[1]) else "portrait"
@@ -353,21 +353,41 @@ def load_opencv_left_intrinsics(path) -> tuple[np.ndarray, np.ndarray] | None:
         fs.release()
 
 
+def _inside(corners, size) -> bool:
+    c = np.asarray(corners)
+    return bool(np.all((c >= -0.5) & (c <= np.array(size, np.float64) - 0.5)))
+
+
+# --------------------------------------------------------------------------- ground truth
 def ground_truth(files_dir, square_m: float = SQUARE_M, log=print) -> dict:
-    """Calibrate each camera, pose each photo, measure the ground truth's own error."""
+    """Calibrate each camera, pose each photo, project each marker's outline, and measure the
+    ground truth's own error (see the module docstring and ``real_photos.py``)."""
     from markerdepth.geometry import angles_from_pose
 
     files_dir = Path(files_dir)
     obj = inner_object_points(square_m)
-    outer = outer_object_points(square_m)
-    W_m, H_m = marker_size_m(square_m)
-    out = {"square_m": square_m, "marker_m": [W_m, H_m], "cameras": {}, "photos": {}}
+    outers = {m: outer_object_points(m, square_m) for m in MARKERS}
+    out = {"square_m": square_m, "markers": {m: {"squares": list(MARKERS[m]["squares"]), "name": MARKERS[m]["name"],
+                                                 "size_m": list(marker_size_m(m, square_m)), "note": MARKERS[m]["note"]}
+                                             for m in MARKERS},
+           "method": {"corners": "cv2.findChessboardCorners (9 x 6, ADAPTIVE_THRESH | NORMALIZE_IMAGE) + "
+                                 "cv2.cornerSubPix (half-window min(11, 0.4 x corner spacing) px, 100 it / 1e-4 px); "
+                                 "grid put in the sheet's order (handedness + TL square black)",
+                      "calibration": "cv2.calibrateCameraExtended per camera, all its photos x 54 corners, flags 0 "
+                                     "(fx, fy, cx, cy, k1 k2 p1 p2 k3)",
+                      "pose": "cv2.solvePnP (ITERATIVE) + solvePnPRefineLM on the photo's 54 corners",
+                      "range": "|t|: camera centre to the board's centre (= each marker's centre)",
+                      "corners_px": "the marker outline's 4 corners projected with cv2.projectPoints, WITH the lens "
+                                    "distortion (raw pixels)"},
+           "cameras": {}, "photos": {}}
     grids = {}
     for cam in CAMERAS:
         names, imgs, skipped = [], [], {}
         size = None
         for n in PHOTOS[cam]:
             gray = cv2.imread(str(files_dir / n), cv2.IMREAD_GRAYSCALE)
+            if gray is None:
+                raise RuntimeError(f"{files_dir / n}: cannot be read (run fetch again)")
             size = (gray.shape[1], gray.shape[0])
             grid, info = find_corners(gray)
             if grid is None:
@@ -380,76 +400,101 @@ def ground_truth(files_dir, square_m: float = SQUARE_M, log=print) -> dict:
         objs = [obj] * len(imgs)
         rms, K, D, sd_int, per_view = _calibrate(objs, imgs, size)
         fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
-        # how far out the calibration data reaches (normalised radius of ideal points)
-        radii = []
-        for g in imgs:
-            u = cv2.undistortPoints(g.reshape(-1, 1, 2), K, D).reshape(-1, 2)
-            radii.append(np.hypot(u[:, 0], u[:, 1]))
-        r_max = float(np.concatenate(radii).max())
+        radii = np.concatenate([np.linalg.norm(cv2.undistortPoints(g.reshape(-1, 1, 2), K, D).reshape(-1, 2), axis=1)
+                                for g in imgs])
+        r_max = float(radii.max())
         cal = {"photos": names, "skipped": skipped, "image_size": list(size), "rms_px": rms,
                "fx": float(fx), "fy": float(fy), "cx": float(cx), "cy": float(cy), "dist": [float(v) for v in D],
                "std_fx_fy_cx_cy_k1_k2_p1_p2_k3": [float(v) for v in sd_int[:9]],
                "fx_rel_sigma": float(sd_int[0] / fx), "per_view_rms_px": dict(zip(names, map(float, per_view))),
                "max_normalised_radius_of_corners": r_max}
+        # the model's sensitivity: the same data with other usual calibration flags
+        sens = {}
+        for label, fl in (("fix_aspect_ratio", cv2.CALIB_FIX_ASPECT_RATIO), ("fix_k3", cv2.CALIB_FIX_K3),
+                          ("zero_tangent", cv2.CALIB_ZERO_TANGENT_DIST), ("rational_8", cv2.CALIB_RATIONAL_MODEL)):
+            rms2, K2, D2, _, _ = _calibrate(objs, imgs, size, fl)
+            dr = [np.linalg.norm(_pose(obj, g, K2, D2)[1]) for g in imgs]
+            sens[label] = {"rms_px": rms2, "fx": float(K2[0, 0]), "fy": float(K2[1, 1]), "range_rel": dr}
         log(f"{cam}: {len(names)} of {len(PHOTOS[cam])} photos, calibration RMS {rms:.3f} px, fx {fx:.2f} fy {fy:.2f} "
-            f"cx {cx:.2f} cy {cy:.2f}, dist {np.round(D, 4).tolist()} (sigma fx {sd_int[0]:.2f} px)")
-        # per photo: pose on all 54 corners, the outline projected with the lens
-        loo_range, loo_corner = [], []
+            f"cx {cx:.2f} cy {cy:.2f}, dist {np.round(D, 4).tolist()} (1-sigma fx {sd_int[0]:.2f} px = "
+            f"{100 * sd_int[0] / fx:.3f} %)")
+        loo = {"range": [], **{m: [] for m in MARKERS}}
         for i, n in enumerate(names):
             rvec, tvec = _pose(obj, imgs[i], K, D)
             R, _ = cv2.Rodrigues(rvec)
-            ang = angles_from_pose(R, tvec)
-            corners = _project(outer, rvec, tvec, K, D)
-            ideal = cv2.undistortPoints(corners.reshape(-1, 1, 2), K, D).reshape(-1, 2)
-            reproj = _rms(_project(obj, rvec, tvec, K, D), imgs[i])
-            sig = _pose_sigma(obj, imgs[i], rvec, tvec, K, D, outer)
+            cov, sig = _pose_cov(obj, imgs[i], rvec, tvec, K, D)
+            g = np.concatenate([np.zeros(3), tvec / np.linalg.norm(tvec)])
             # leave-one-out: calibrate without this photo, pose it with those intrinsics
             _, K2, D2, _, _ = _calibrate(objs[:i] + objs[i + 1:], imgs[:i] + imgs[i + 1:], size)
             rv2, tv2 = _pose(obj, imgs[i], K2, D2)
-            c2 = _project(outer, rv2, tv2, K2, D2)
-            d_range = float(np.linalg.norm(tv2) / np.linalg.norm(tvec) - 1.0)
-            d_corner = _rms(c2, corners)
-            loo_range.append(d_range)
-            loo_corner.append(d_corner)
-            inside = bool(np.all((corners >= -0.5) & (corners <= np.array(size) - 0.5)))
-            out["photos"][n] = {
-                "camera": cam, "rvec": rvec.tolist(), "tvec_m": tvec.tolist(), **ang,
-                "corners_px": corners.tolist(), "corners_inside_image": inside,
-                "outline_normalised_radius_max": float(np.hypot(ideal[:, 0], ideal[:, 1]).max()),
-                "outline_beyond_calibration_data": bool(np.hypot(ideal[:, 0], ideal[:, 1]).max() > r_max),
-                "reproj_rms_px": reproj, **{f"pose_{k}": v for k, v in sig.items()},
-                "loo_range_rel": d_range, "loo_corner_rms_px": d_corner,
-                "loo_corner_max_px": float(np.linalg.norm(c2 - corners, axis=1).max()),
-                "orientation": _orientation(corners), "corner_info": grids[n][1]}
-        cal["loo_range_rel"] = _summ(loo_range)
-        cal["loo_corner_rms_px"] = _summ(loo_corner)
+            p = {"camera": cam, "rvec": rvec.tolist(), "tvec_m": tvec.tolist(), **angles_from_pose(R, tvec),
+                 "reproj_rms_px": _rms(_project(obj, rvec, tvec, K, D), imgs[i]), "residual_sigma_px": sig,
+                 "pose_range_sigma_rel": float(math.sqrt(g @ cov @ g) / np.linalg.norm(tvec)),
+                 "loo_range_rel": float(np.linalg.norm(tv2) / np.linalg.norm(tvec) - 1.0),
+                 "loo_rvec": rv2.tolist(), "loo_tvec_m": tv2.tolist(), "corner_info": grids[n][1],
+                 "calib_flag_range_rel": {k: float(v["range_rel"][i] / np.linalg.norm(tvec) - 1.0) for k, v in sens.items()},
+                 "markers": {}}
+            loo["range"].append(p["loo_range_rel"])
+            for m, outer in outers.items():
+                corners = _project(outer, rvec, tvec, K, D)
+                ideal = cv2.undistortPoints(corners.reshape(-1, 1, 2), K, D).reshape(-1, 2)
+                _, Jc = cv2.projectPoints(outer.reshape(-1, 1, 3), rvec, tvec, K, D)
+                cc = Jc[:, :6] @ cov @ Jc[:, :6].T
+                c2 = _project(outer, rv2, tv2, K2, D2)
+                rad = float(np.linalg.norm(ideal, axis=1).max())
+                p["markers"][m] = {
+                    "corners_px": corners.tolist(), "corners_inside_image": _inside(corners, size),
+                    "orientation": _orientation(corners), "outline_normalised_radius_max": rad,
+                    "outline_beyond_calibration_data": bool(rad > r_max),
+                    "pose_corner_sigma_rms_px": float(math.sqrt(max(np.trace(cc), 0.0) / 4.0)),
+                    "loo_corner_rms_px": _rms(c2, corners),
+                    "loo_corner_max_px": float(np.linalg.norm(c2 - corners, axis=1).max())}
+                loo[m].append(p["markers"][m]["loo_corner_rms_px"])
+            out["photos"][n] = p
+        cal["loo_range_rel"] = _summ(loo["range"])
+        cal["loo_corner_rms_px"] = {m: _summ(loo[m]) for m in MARKERS}
+        cal["calib_flag_range_rel"] = {k: _summ(np.array(v["range_rel"]) / np.array(
+            [np.linalg.norm(out["photos"][n]["tvec_m"]) for n in names]) - 1.0) for k, v in sens.items()}
+        for v in sens.values():
+            del v["range_rel"]
+        cal["calib_flag_sensitivity"] = sens
         out["cameras"][cam] = cal
         log(f"{cam}: leave-one-out range |diff| median {100 * cal['loo_range_rel']['median']:.3f} % max "
-            f"{100 * cal['loo_range_rel']['max']:.3f} %; outline corners RMS diff median "
-            f"{cal['loo_corner_rms_px']['median']:.3f} px max {cal['loo_corner_rms_px']['max']:.3f} px")
-    # OpenCV's own left calibration (fix aspect ratio, same photos): the method's sensitivity
+            f"{100 * cal['loo_range_rel']['max']:.3f} %; outline corners RMS diff "
+            + "; ".join(f"{m} median {cal['loo_corner_rms_px'][m]['median']:.3f} px max "
+                        f"{cal['loo_corner_rms_px'][m]['max']:.3f} px" for m in MARKERS))
+        log(f"{cam}: other calibration flags change the ranges by at most "
+            + ", ".join(f"{k} {100 * v['max']:.3f} %" for k, v in cal["calib_flag_range_rel"].items()))
+    # OpenCV's own left calibration (shipped beside the photos): another pipeline on the same photos
     ocv = load_opencv_left_intrinsics(files_dir / "left_intrinsics.yml")
     if ocv is not None:
         Ko, Do = ocv
-        dr, dc = [], []
+        dr, dc = [], {m: [] for m in MARKERS}
         for n in out["cameras"]["left"]["photos"]:
             p = out["photos"][n]
             rv, tv = _pose(obj, grids[n][0], Ko, Do)
             dr.append(float(np.linalg.norm(tv) / p["range_m"] - 1.0))
-            dc.append(_rms(_project(outer, rv, tv, Ko, Do), p["corners_px"]))
             p["opencv_shipped_calib_range_rel"] = dr[-1]
+            for m in MARKERS:
+                dc[m].append(_rms(_project(outers[m], rv, tv, Ko, Do), p["markers"][m]["corners_px"]))
         out["opencv_shipped_left_calibration"] = {
-            "file": "left_intrinsics.yml", "flags": "CALIB_FIX_ASPECT_RATIO (its 'flags: 2')",
-            "fx": float(Ko[0, 0]), "fy": float(Ko[1, 1]), "cx": float(Ko[0, 2]), "cy": float(Ko[1, 2]),
-            "dist": [float(v) for v in Do], "range_rel": _summ(dr), "range_rel_signed_median": float(np.median(dr)),
-            "corner_rms_px": _summ(dc)}
-        log(f"left vs OpenCV's shipped left_intrinsics.yml: range |diff| median {100 * np.median(np.abs(dr)):.3f} % "
-            f"max {100 * np.max(np.abs(dr)):.3f} %, corners RMS median {np.median(dc):.3f} px max {np.max(dc):.3f} px")
-    out["stereo"] = _stereo_check(out, grids, obj, outer, log)
+            "file": "left_intrinsics.yml", "flags": "CALIB_FIX_ASPECT_RATIO (its 'flags: 2'), its own corners",
+            "avg_reprojection_error_px": 0.3926, "fx": float(Ko[0, 0]), "fy": float(Ko[1, 1]), "cx": float(Ko[0, 2]),
+            "cy": float(Ko[1, 2]), "dist": [float(v) for v in Do], "range_rel": _summ(dr),
+            "range_rel_signed_median": float(np.median(dr)), "corner_rms_px": {m: _summ(dc[m]) for m in MARKERS}}
+        log(f"left with OpenCV's shipped left_intrinsics.yml (fx {Ko[0, 0]:.2f}): range differs by median "
+            f"{100 * np.median(dr):+.3f} % (max |diff| {100 * np.max(np.abs(dr)):.3f} %), corners RMS "
+            + "; ".join(f"{m} median {np.median(dc[m]):.3f} px max {np.max(dc[m]):.3f} px" for m in MARKERS))
+    out["stereo"] = _stereo_check(out, grids, obj, outers, square_m, log)
+    out["printed_extent"] = printed_extent(files_dir, out, square_m)
+    pe = out["printed_extent"]
+    log("printed pattern: outer black squares end "
+        + ", ".join(f"{k} {v['median']:.2f}" for k, v in pe["edges_squares_beyond_outer_inner_corners"].items())
+        + " squares beyond the outer inner corners (a full square would be 1.00)")
     return out
 
 
-def _stereo_check(out, grids, obj, outer, log) -> dict:
+def _stereo_check(out, grids, obj, outers, square_m, log) -> dict:
     """Held-out stereo consistency: the two cameras saw each view at once. For each pair,
     ``cv2.stereoCalibrate`` (intrinsics fixed) on the OTHER pairs gives the rig (R, T); the left
     camera's board pose carried through it predicts the right camera's range and outline."""
@@ -457,10 +502,7 @@ def _stereo_check(out, grids, obj, outer, log) -> dict:
     pairs = [v for v in VIEWS if f"left{v:02d}.jpg" in out["photos"] and f"right{v:02d}.jpg" in out["photos"]]
     if len(pairs) < 4:
         return {"pairs": len(pairs), "note": "too few pairs"}
-    KD = {}
-    for cam in CAMERAS:
-        c = cams[cam]
-        KD[cam] = (np.array([[c["fx"], 0, c["cx"]], [0, c["fy"], c["cy"]], [0, 0, 1.0]]), np.array(c["dist"]))
+    KD = {cam: (_K(cams[cam]), np.array(cams[cam]["dist"])) for cam in CAMERAS}
     size = tuple(cams["left"]["image_size"])
     L = [grids[f"left{v:02d}.jpg"][0] for v in pairs]
     Rr = [grids[f"right{v:02d}.jpg"][0] for v in pairs]
@@ -469,39 +511,90 @@ def _stereo_check(out, grids, obj, outer, log) -> dict:
     def stereo(idx):
         o = [obj.reshape(-1, 1, 3).astype(np.float32)] * len(idx)
         rms, *_, R, T, _E, _F = cv2.stereoCalibrate(
-            o, [L[i].reshape(-1, 1, 2).astype(np.float32) for i in idx], [Rr[i].reshape(-1, 1, 2).astype(np.float32) for i in idx],
-            KD["left"][0], KD["left"][1], KD["right"][0], KD["right"][1], size, flags=cv2.CALIB_FIX_INTRINSIC, criteria=crit)
+            o, [L[i].reshape(-1, 1, 2).astype(np.float32) for i in idx],
+            [Rr[i].reshape(-1, 1, 2).astype(np.float32) for i in idx],
+            KD["left"][0], KD["left"][1], KD["right"][0], KD["right"][1], size, flags=cv2.CALIB_FIX_INTRINSIC,
+            criteria=crit)
         return float(rms), R, T.reshape(3)
 
     rms_all, R_all, T_all = stereo(list(range(len(pairs))))
-    dr, dc = [], []
+    dr, dc = [], {m: [] for m in MARKERS}
     for i, v in enumerate(pairs):
         _, R, T = stereo([j for j in range(len(pairs)) if j != i])
         pl = out["photos"][f"left{v:02d}.jpg"]
         pr = out["photos"][f"right{v:02d}.jpg"]
         Rl, _ = cv2.Rodrigues(np.array(pl["rvec"]))
-        R2 = R @ Rl
+        rv2 = cv2.Rodrigues(R @ Rl)[0]
         t2 = R @ np.array(pl["tvec_m"]) + T
-        pred = _project(outer, cv2.Rodrigues(R2)[0], t2, *KD["right"])
         dr.append(float(np.linalg.norm(t2) / pr["range_m"] - 1.0))
-        dc.append(_rms(pred, pr["corners_px"]))
         pr["stereo_loo_range_rel"] = dr[-1]
-        pr["stereo_loo_corner_rms_px"] = dc[-1]
+        for m in MARKERS:
+            e = _rms(_project(outers[m], rv2, t2, *KD["right"]), pr["markers"][m]["corners_px"])
+            dc[m].append(e)
+            pr["markers"][m]["stereo_loo_corner_rms_px"] = e
     res = {"pairs": len(pairs), "rms_px_all_pairs": rms_all, "baseline_m": float(np.linalg.norm(T_all)),
-           "T_m": T_all.tolist(), "rotation_deg": float(np.degrees(np.linalg.norm(cv2.Rodrigues(R_all)[0]))),
-           "held_out_range_rel": _summ(dr), "held_out_corner_rms_px": _summ(dc)}
-    log(f"stereo: {len(pairs)} pairs, RMS {rms_all:.3f} px, baseline {res['baseline_m'] * 100:.2f} cm "
-        f"(at {SQUARE_M * 100:.1f} cm squares); held-out right range from left |diff| median "
-        f"{100 * res['held_out_range_rel']['median']:.3f} % max {100 * res['held_out_range_rel']['max']:.3f} %, "
-        f"outline RMS median {res['held_out_corner_rms_px']['median']:.3f} px max {res['held_out_corner_rms_px']['max']:.3f} px")
+           "baseline_squares": float(np.linalg.norm(T_all) / square_m), "T_m": T_all.tolist(),
+           "rotation_deg": float(np.degrees(np.linalg.norm(cv2.Rodrigues(R_all)[0]))),
+           "held_out_range_rel": _summ(dr), "held_out_range_rel_signed_median": float(np.median(dr)),
+           "held_out_corner_rms_px": {m: _summ(dc[m]) for m in MARKERS}}
+    log(f"stereo: {len(pairs)} pairs, RMS {rms_all:.3f} px, baseline {res['baseline_squares']:.2f} squares "
+        f"({100 * res['baseline_m']:.2f} cm at {100 * square_m:.1f} cm squares), rotation {res['rotation_deg']:.2f} deg; "
+        f"held-out right range from the left pose |diff| median {100 * res['held_out_range_rel']['median']:.3f} % max "
+        f"{100 * res['held_out_range_rel']['max']:.3f} %; outline RMS "
+        + "; ".join(f"{m} median {res['held_out_corner_rms_px'][m]['median']:.3f} px max "
+                    f"{res['held_out_corner_rms_px'][m]['max']:.3f} px" for m in MARKERS))
     return res
+
+
+def printed_extent(files_dir, gt: dict, square_m: float = SQUARE_M) -> dict:
+    """Where the printed pattern ends: for each black square of the outer columns and rows, the
+    distance (in squares, along the plane) from the outer inner corners' line to the square's
+    outer edge, where the grey profile sampled through the pose crosses mid-way between that
+    square's black and its inner neighbour's white. A full square reads 1.0."""
+    files_dir = Path(files_dir)
+    res = {"left": [], "right": [], "top": [], "bottom": []}
+    t = np.arange(0.1, 1.6, 0.005)
+    for n, p in gt["photos"].items():
+        c = gt["cameras"][p["camera"]]
+        K, D = _K(c), np.array(c["dist"])
+        im = cv2.imread(str(files_dir / n), cv2.IMREAD_GRAYSCALE).astype(np.float32)
+        size = np.array(c["image_size"])
+
+        def samp(xy):
+            xy = np.asarray(xy, np.float64).reshape(-1, 2)
+            uv = _project(np.concatenate([xy * square_m, np.zeros((len(xy), 1))], 1), p["rvec"], p["tvec_m"], K, D)
+            ok = np.all((uv >= 0) & (uv <= size - 1), axis=1)
+            v = cv2.remap(im, uv[:, None, 0].astype(np.float32), uv[:, None, 1].astype(np.float32), cv2.INTER_LINEAR).ravel()
+            return np.where(ok, v, np.nan)
+
+        def edge(start, d, white_pt):
+            v = samp(np.array(start)[None] + t[:, None] * np.array(d)[None])
+            if np.isnan(v).any():
+                return None
+            black = float(np.median(v[(t > 0.1) & (t < 0.3)]))
+            white = float(samp([white_pt])[0])
+            k = np.where(v > 0.5 * (black + white))[0]
+            return float(t[k[0]]) if len(k) and white - black > 40 else None
+
+        # board squares (row, col) black where row + col is even; inner corners at x = -4..4, y = -2.5..2.5
+        for y in (-3.0, -1.0, 1.0, 3.0):  # column 0, rows 0, 2, 4, 6
+            res["left"].append(edge((-4.0, y), (-1, 0), (-3.5, y)))
+        for y in (-2.0, 0.0, 2.0):  # column 9, rows 1, 3, 5
+            res["right"].append(edge((4.0, y), (1, 0), (3.5, y)))
+        for x in (-4.5, -2.5, -0.5, 1.5, 3.5):  # rows 0 and 6, even columns
+            res["top"].append(edge((x, -2.5), (0, -1), (x, -2.0)))
+            res["bottom"].append(edge((x, 2.5), (0, 1), (x, 2.0)))
+    return {"method": "per outer black square, the distance along the plane (squares) from the outer inner "
+                      "corners' line to where the grey profile through the pose crosses mid-way between the "
+                      "square's black and its inner neighbour's white; a full square reads 1.0",
+            "edges_squares_beyond_outer_inner_corners": {k: _summ([x for x in v if x is not None]) for k, v in res.items()}}
 
 
 # --------------------------------------------------------------------------- dataset
 def ros_camera_info_yaml(cam_name: str, width: int, height: int, K: np.ndarray, D) -> str:
     """A ROS ``camera_info`` YAML (camera_calibration_parsers' layout)."""
     def mat(rows, cols, vals):
-        return (f"  rows: {rows}\n  cols: {cols}\n  data: [" + ", ".join(repr(float(v)) for v in vals) + "]\n")
+        return f"  rows: {rows}\n  cols: {cols}\n  data: [" + ", ".join(repr(float(v)) for v in vals) + "]\n"
 
     D = list(np.asarray(D, np.float64).reshape(-1)) or [0.0] * 5
     P = np.hstack([K, np.zeros((3, 1))])
@@ -511,18 +604,21 @@ def ros_camera_info_yaml(cam_name: str, width: int, height: int, K: np.ndarray, 
             f"projection_matrix:\n{mat(3, 4, P.reshape(-1))}")
 
 
-def write_dataset(gt: dict, manifest: dict, files_dir, out_dir, undistorted: bool = False, log=print) -> Path:
-    """Write one dataset folder (raw photos, or with ``undistorted`` the photos remapped by
-    ``cv2.undistort`` onto the same ``K`` without distortion, stored as PNG)."""
+def write_dataset(gt: dict, manifest: dict, files_dir, out_dir, marker: str = DEFAULT_MARKER,
+                  undistorted: bool = False, log=print) -> Path:
+    """Write one dataset folder for ``marker``: the raw photos, or with ``undistorted`` the
+    photos remapped by ``cv2.undistort`` onto the same ``K`` without distortion (PNG)."""
     from markerdepth.atomic import atomic_write_text
     from markerdepth.camera import Camera, load_camera_file, save_camera_file
     from markerdepth.labels import write_jsonl
 
     files_dir, out = Path(files_dir), Path(out_dir)
-    (out / "images").mkdir(parents=True, exist_ok=True)
-    (out / "absent").mkdir(exist_ok=True)
-    W_m, H_m = gt["marker_m"]
-    outer = outer_object_points(gt["square_m"])
+    for sub in ("images", "absent"):
+        if (out / sub).is_dir():
+            shutil.rmtree(out / sub)
+        (out / sub).mkdir(parents=True)
+    W_m, H_m = marker_size_m(marker, gt["square_m"])
+    outer = outer_object_points(marker, gt["square_m"])
     cams = {}
     for cam in CAMERAS:
         c = gt["cameras"][cam]
@@ -530,42 +626,45 @@ def write_dataset(gt: dict, manifest: dict, files_dir, out_dir, undistorted: boo
         dist = [0.0] * 5 if undistorted else c["dist"]
         camera = Camera(w, h, c["fx"], c["fy"], c["cx"], c["cy"], dist, "pinhole", f"{cam} camera")
         cams[cam] = camera
-        extra = {"camera_name": f"opencv_sample_{cam}", "calibration": "markerdepth benchmarks/real_photos.py: "
-                 f"cv2.calibrateCameraExtended, {len(c['photos'])} photos x 54 corners, 5 coefficients"
-                 + ("; images undistorted onto this ideal camera" if undistorted else "")}
+        extra = {"camera_name": f"opencv_sample_{cam}",
+                 "calibration": f"markerdepth benchmarks/real_photos.py: cv2.calibrateCameraExtended, "
+                                f"{len(c['photos'])} photos x 54 corners, k1 k2 p1 p2 k3"
+                                + ("; the images were undistorted onto this ideal camera" if undistorted else "")}
         save_camera_file(camera, out / f"camera_{cam}.yaml", rms_px=c["rms_px"], extra=extra)
-        atomic_write_text(out / f"camera_{cam}_ros.yaml", ros_camera_info_yaml(f"opencv_sample_{cam}", w, h, camera.K, dist))
+        atomic_write_text(out / f"camera_{cam}_ros.yaml",
+                          ros_camera_info_yaml(f"opencv_sample_{cam}", w, h, camera.K, dist))
         for f in (f"camera_{cam}.yaml", f"camera_{cam}_ros.yaml"):
             back = load_camera_file(out / f)
-            if not np.allclose(back.intrinsics, camera.intrinsics) or not np.allclose(back.dist or [0] * 5, dist):
+            if not np.allclose(back.intrinsics, camera.intrinsics) or not np.allclose(list(back.dist) or [0.0] * 5, dist):
                 raise RuntimeError(f"{f}: reads back differently: {back}")
     rows, per_cam = [], {cam: [] for cam in CAMERAS}
     for n, p in gt["photos"].items():
         cam = p["camera"]
         c = gt["cameras"][cam]
+        pm = p["markers"][marker]
         src = files_dir / n
         if undistorted:
-            img = cv2.imread(str(src), cv2.IMREAD_UNCHANGED)
-            K = np.array([[c["fx"], 0, c["cx"]], [0, c["fy"], c["cy"]], [0, 0, 1.0]])
-            und = cv2.undistort(img, K, np.array(c["dist"]), None, K)
+            K = _K(c)
+            und = cv2.undistort(cv2.imread(str(src), cv2.IMREAD_UNCHANGED), K, np.array(c["dist"]), None, K)
             name = f"images/{Path(n).stem}.png"
             cv2.imwrite(str(out / name), und)
-            corners = _project(outer, np.array(p["rvec"]), np.array(p["tvec_m"]), K, np.zeros(5))
+            corners = _project(outer, p["rvec"], p["tvec_m"], K, np.zeros(5))
         else:
             name = f"images/{n}"
             shutil.copyfile(src, out / name)
-            corners = np.asarray(p["corners_px"])
+            corners = np.asarray(pm["corners_px"])
         camera = cams[cam]
+        gt_err = {k: p[k] for k in ("reproj_rms_px", "pose_range_sigma_rel", "loo_range_rel", "stereo_loo_range_rel")
+                  if k in p}
+        gt_err.update({k: pm[k] for k in ("pose_corner_sigma_rms_px", "loo_corner_rms_px", "stereo_loo_corner_rms_px",
+                                          "outline_beyond_calibration_data") if k in pm})
         row = {"image": name, "range_m": p["range_m"], "depth_m": p["depth_m"],
                "view_angle_deg": p["view_angle_deg"], "tilt_deg": p["tilt_deg"], "pan_deg": p["pan_deg"],
                "roll_deg": p["roll_deg"], "corners_px": np.round(corners, 4).tolist(),
                "fx": camera.fx, "fy": camera.fy, "cx": camera.cx, "cy": camera.cy, "dist": list(camera.dist),
                "width": camera.width, "height": camera.height, "hfov_deg": camera.hfov_deg,
-               "camera": cam, "camera_file": f"camera_{cam}.yaml", "orientation": p["orientation"],
-               "corners_inside_image": bool(np.all((corners >= -0.5) & (corners <= np.array(camera.size) - 0.5))),
-               "gt_error": {k: p[k] for k in ("reproj_rms_px", "pose_range_sigma_rel", "pose_corner_sigma_rms_px",
-                                              "loo_range_rel", "loo_corner_rms_px", "stereo_loo_range_rel",
-                                              "stereo_loo_corner_rms_px", "outline_beyond_calibration_data") if k in p},
+               "camera": cam, "camera_file": f"camera_{cam}.yaml", "orientation": pm["orientation"],
+               "corners_inside_image": _inside(corners, camera.size), "gt_error": gt_err,
                "source": f"{manifest['package']} {manifest['version']}: {manifest['deb_path_prefix']}{n}"}
         rows.append(row)
         per_cam[cam].append(row)
@@ -578,18 +677,20 @@ def write_dataset(gt: dict, manifest: dict, files_dir, out_dir, undistorted: boo
     for cam in CAMERAS:
         write_jsonl(out / f"labels_{cam}.jsonl", per_cam[cam])
     write_jsonl(out / "labels_absent.jsonl", absent)
-    cv2.imwrite(str(out / "template.png"), render_template())
+    cv2.imwrite(str(out / "template.png"), render_template(marker))
     atomic_write_text(out / "marker.json", json.dumps(
-        {"name": MARKER_NAME, "width_m": W_m, "height_m": H_m, "squares": list(SQUARES), "square_m": gt["square_m"],
-         "note": "the printed 10 x 7 squares region (outer boundary of the outer squares); the TL square is "
-                 "black, TR and BR white; the sheet's white margin and the clipboard are not part of it; the "
-                 "square size is assumed (not in the data)"}, indent=2) + "\n")
+        {"name": MARKERS[marker]["name"], "width_m": W_m, "height_m": H_m, "squares": list(MARKERS[marker]["squares"]),
+         "square_m": gt["square_m"], "note": MARKERS[marker]["note"] + "; the square size is assumed (not in the data)"},
+        indent=2) + "\n")
     atomic_write_text(out / "ground_truth.json", json.dumps(
-        {"source": manifest, "undistorted": undistorted, **gt}, indent=2, allow_nan=False) + "\n")
+        {"source": manifest, "marker": marker, "undistorted": undistorted, **gt}, indent=2, allow_nan=False) + "\n")
     atomic_write_text(out / "SOURCE.txt", (
         f"Photos from the Debian package {manifest['package']} {manifest['version']} "
         f"({manifest['deb_path_prefix']}), licence {manifest['license']}.\n{manifest['license_note']}\n"
-        f"Built by markerdepth benchmarks/real_photos.py build; ground truth in ground_truth.json.\n"
-        + ("Images: cv2.undistort onto the calibrated K (no distortion), PNG.\n" if undistorted else "")))
-    log(f"dataset: {out} ({len(rows)} photos with the marker, {len(absent)} without)")
+        f"Marker: {MARKERS[marker]['name']}: {MARKERS[marker]['note']}.\n"
+        "Built by markerdepth benchmarks/real_photos.py build; ground truth and its own error in ground_truth.json.\n"
+        + ("Images: cv2.undistort onto the calibrated K (no distortion), PNG; camera files without distortion.\n"
+           if undistorted else "")))
+    log(f"dataset: {out} ({marker}{', undistorted' if undistorted else ''}: {len(rows)} photos with the marker, "
+        f"{len(absent)} without)")
     return out

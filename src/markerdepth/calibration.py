@@ -476,9 +476,9 @@ class CaptureOptions:
 
     Gates of ``auto`` (``fit_principal_point`` / ``fit_k1`` None): the principal point is
     fitted with at least ``min_views_pp`` (6) frames whose marker normals spread by at least
-    ``min_tilt_spread_deg`` (10 deg RMS) in both image directions, k1 with at least
+    ``min_tilt_spread_deg`` (8 deg RMS) in both image directions, k1 with at least
     ``min_views_k1`` (6) frames and ``min_far_corners`` (8) corners beyond ``far_radius``
-    (60 %) of the half-diagonal from the image centre; a parameter so fitted is dropped again
+    (50 %) of the half-diagonal from the image centre; a parameter so fitted is dropped again
     (held fixed) when its 1-sigma exceeds ``max_pp_std_frac`` (2 %) of the image width or
     ``max_k1_std`` (0.05).
 
@@ -490,10 +490,10 @@ class CaptureOptions:
     range_sigma_rel: float = 0.01
     min_views: int = 3
     min_views_pp: int = 6
-    min_tilt_spread_deg: float = 10.0
+    min_tilt_spread_deg: float = 8.0
     min_views_k1: int = 6
     min_far_corners: int = 8
-    far_radius: float = 0.6
+    far_radius: float = 0.5
     max_pp_std_frac: float = 0.02
     max_k1_std: float = 0.05
     max_rms_px: float = 2.0
@@ -665,8 +665,6 @@ def _start(initial: Camera | None, size) -> np.ndarray:
 
 def _ippe_poses(c: np.ndarray, data: _Frames) -> np.ndarray:
     """Each frame's pose ``(N, 6)`` (rvec, tvec) by IPPE on its undistorted corners."""
-    from .geometry import marker_object_points  # noqa: F401  (the object points are data.obj)
-
     cam = Camera(*data.size, c[0], c[0], c[1], c[2], [c[3]] if c[3] else (), PINHOLE, "start")
     ideal = cam.undistort_points(data.corners)
     K = cam.K
@@ -703,3 +701,114 @@ def _far_corners(data: _Frames) -> int:
     centre = np.array([(W - 1) / 2.0, (H - 1) / 2.0])
     r = np.linalg.norm(data.corners.reshape(-1, 2) - centre, axis=1) / math.hypot(W / 2.0, H / 2.0)
     return int((r > data.opts.far_radius).sum())
+
+
+def _gate(group: str, data: _Frames, poses: np.ndarray, c: np.ndarray) -> str:
+    """Why the frames do not constrain ``group`` (``pp`` or ``k1``); empty when they do."""
+    o, n = data.opts, len(poses)
+    if group == "pp":
+        spread = tilt_spread_deg(poses)
+        if n < o.min_views_pp or spread < o.min_tilt_spread_deg:
+            return (f"held at ({c[1]:.1f}, {c[2]:.1f}): the principal point needs >= {o.min_views_pp} frames tilted "
+                    f">= {o.min_tilt_spread_deg:g} deg RMS in both directions ({n} frames, {spread:.1f} deg)")
+        return ""
+    far = _far_corners(data)
+    if n < o.min_views_k1 or far < o.min_far_corners:
+        return (f"held at {c[3]:g}: k1 needs >= {o.min_views_k1} frames and >= {o.min_far_corners} corners beyond "
+                f"{o.far_radius:.0%} of the half-diagonal ({n} frames, {far} such corners)")
+    return ""
+
+
+def _stds(blocks, free: np.ndarray, n_views: int) -> dict:
+    """1-sigma of the free intrinsics: the marginal ``(J^T J)^-1`` under the assumed noise,
+    scaled by the reduced chi-square where that is above 1."""
+    cost, U, V, W = blocks[:4]
+    dof = max(3 * n_views - int(free.sum()), 1)
+    cov = _marginal_cov(U, V, W) * max(1.0, cost / dof)
+    names = [n for n, f in zip(_CAP_NAMES, free) if f]
+    return {n: float(math.sqrt(max(cov[i, i], 0.0))) for i, n in enumerate(names)}
+
+
+def _too_uncertain(group: str, std: dict, data: _Frames) -> str:
+    o = data.opts
+    if group == "pp":
+        s = max(std["cx"], std["cy"])
+        lim = o.max_pp_std_frac * data.size[0]
+        return f"fitted +- {s:.1f} px, above {lim:.1f} px ({o.max_pp_std_frac:.0%} of the width)" if s > lim else ""
+    return f"fitted +- {std['k1']:.3f}, above {o.max_k1_std:g}" if std["k1"] > o.max_k1_std else ""
+
+
+def _fit_groups(c, poses, data: _Frames, choices: dict):
+    """Fit f, then add the principal point and k1 where ``choices`` (group -> True / False /
+    None for auto) and the frames allow. Returns ``(c, poses, blocks, free, fixed)``."""
+    free = np.array([True, False, False, False])
+    c, poses, blocks = _lm(c, poses, data, free)
+    fixed = {}
+    for group, idx in (("pp", [1, 2]), ("k1", [3])):
+        keys = ("cx", "cy") if group == "pp" else ("k1",)
+        choice = choices[group]
+        why = "held fixed as asked" if choice is False else ("" if choice else _gate(group, data, poses, c))
+        if not why:
+            trial = free.copy()
+            trial[idx] = True
+            c2, p2, b2 = _lm(c, poses, data, trial)
+            why = "" if choice else _too_uncertain(group, _stds(b2, trial, len(poses)), data)
+            if not why:
+                c, poses, blocks, free = c2, p2, b2, trial
+                continue
+            why = f"held at {', '.join(f'{c[i]:.4g}' for i in idx)}: {why}"
+        elif choice is False:
+            why = f"held at {', '.join(f'{c[i]:.4g}' for i in idx)} as asked"
+        fixed.update({k: why for k in keys})
+    return c, poses, blocks, free, fixed
+
+
+def calibrate_from_captures(corners_list, ranges_m, image_size, width_m: float, height_m: float, names=None,
+                            fit_principal_point: bool | None = None, fit_k1: bool | None = None,
+                            initial: Camera | None = None,
+                            options: CaptureOptions = CaptureOptions()) -> CaptureCalibration:
+    """A camera from the marker's own frames at known ranges.
+
+    ``corners_list (N, 4, 2)``: the marker's corners TL TR BR BL in raw px of ``image_size``
+    ``(W, H)`` images; ``ranges_m (N,)``: the measured range to the marker's centre; the marker
+    is ``width_m`` x ``height_m``. Fits f (fx = fy) always; the principal point and k1 where the
+    frames constrain them (``None``: decided by the gates of :class:`CaptureOptions`; True /
+    False: forced), the rest held at ``initial``'s values (default: image centre, k1 = 0).
+    Levenberg-Marquardt over the intrinsics and every frame's pose, on the corners'
+    reprojection errors and the ranges. Raises ``InputError`` when refused."""
+    data, names = _check_captures(corners_list, ranges_m, image_size, width_m, height_m, names, options)
+    c = _initial_focal(_start(initial, data.size), data)
+    poses = _ippe_poses(c, data)
+    c, poses, blocks, free, fixed = _fit_groups(c, poses, data, {"pp": fit_principal_point, "k1": fit_k1})
+    std = _stds(blocks, free, len(poses))
+    R = blocks[6]
+    err_px = np.sqrt((R[:, :8] ** 2).reshape(-1, 4, 2).sum(2).mean(1)) * options.corner_sigma_px
+    err_rng = R[:, 8] * options.range_sigma_rel
+    rms_px = float(np.sqrt(np.mean(err_px ** 2)))
+    rng_rms = float(np.sqrt(np.mean(err_rng ** 2)))
+    W, H = data.size
+    camera = Camera(W, H, c[0], c[0], c[1], c[2], [c[3], 0.0, 0.0, 0.0, 0.0] if free[3] or c[3] else (), PINHOLE,
+                    f"calibration ({len(poses)} captured frames)")
+    problems = _capture_problems(camera, std, rms_px, rng_rms, options)
+    if problems:
+        raise InputError("calibration refused: " + "; ".join(problems) + ".")
+    notes = () if len(poses) >= 10 else (f"{len(poses)} frames: 10 or more at different ranges give steadier results",)
+    return CaptureCalibration(camera, tuple(n for n, f in zip(_CAP_NAMES, free) if f), fixed, std, rms_px, rng_rms,
+                              dict(zip(names, map(float, err_px))), dict(zip(names, map(float, err_rng))), notes)
+
+
+def _capture_problems(camera: Camera, std: dict, rms_px: float, rng_rms: float, o: CaptureOptions) -> list[str]:
+    out = []
+    if rms_px > o.max_rms_px:
+        out.append(f"RMS corner reprojection error {rms_px:.2f} px is above {o.max_rms_px:g} px (corners misdetected, "
+                   f"or the wrong --width-m / --height-m?)")
+    if rng_rms > o.max_range_rms_rel:
+        out.append(f"the ranges disagree with the corners by {rng_rms:.1%} RMS, above {o.max_range_rms_rel:.0%} "
+                   f"(ranges measured to another point than the marker's centre, or in another unit?)")
+    if std.get("f", 0.0) > o.max_focal_rel_std * camera.fx:
+        out.append(f"f is uncertain: +- {std['f']:.1f} px is {std['f'] / camera.fx:.1%} of {camera.fx:.1f} (limit "
+                   f"{o.max_focal_rel_std:.0%}; add frames at other ranges)")
+    W, H = camera.size
+    if not (-0.5 <= camera.cx <= W - 0.5 and -0.5 <= camera.cy <= H - 0.5):
+        out.append(f"principal point ({camera.cx:.1f}, {camera.cy:.1f}) lies outside the {W}x{H} image")
+    return out
