@@ -266,22 +266,34 @@ def canonical_grid(gray: np.ndarray, corners: np.ndarray) -> tuple[np.ndarray | 
 def find_corners(gray: np.ndarray) -> tuple[np.ndarray | None, dict]:
     """All 54 inner corners, sub-pixel, in the sheet's order (``(54, 2)`` px), or None.
 
-    ``cv2.findChessboardCorners`` (adaptive threshold + normalise, OpenCV's defaults) then
-    ``cv2.cornerSubPix`` with a half-window of min(11, 40 % of the smallest corner spacing)
-    px (11 is OpenCV's tutorial value on these very photos; the cap keeps a window inside its
-    own square), zero zone none, 100 iterations or 1e-4 px.
+    ``cv2.findChessboardCorners`` (adaptive threshold + normalise, OpenCV's defaults), the grid
+    put in the sheet's order (:func:`canonical_grid`), then ``cv2.cornerSubPix`` (zero zone
+    none, 100 iterations or 1e-4 px) with a half-window of min(11, 0.4 s) px for the inner
+    columns (s: the smallest corner spacing in the photo; 11 is OpenCV's tutorial value on these
+    very photos) and min(11, 0.25 s) for the two outer columns (grid columns 0 and 8): the
+    paper cuts the board's outer columns to about half a square, and a window reaching the paper's
+    edge pulls those corners by up to 3 px (right05: calibration RMS 0.249 px with one window for
+    all, 0.180 px so; the worst photo's pose RMS 0.64 -> 0.21 px).
     """
     ok, c = cv2.findChessboardCorners(gray, PATTERN, flags=cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE)
     if not ok:
         return None, {"reason": "findChessboardCorners failed"}
-    g = c.reshape(PATTERN[1], PATTERN[0], 2)
-    spacing = min(np.linalg.norm(np.diff(g, axis=0), axis=2).min(), np.linalg.norm(np.diff(g, axis=1), axis=2).min())
-    half = int(max(3, min(11, math.floor(0.4 * spacing))))
-    crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 100, 1e-4)
-    c = cv2.cornerSubPix(gray, c.astype(np.float32), (half, half), (-1, -1), crit)
     grid, info = canonical_grid(gray, c.reshape(-1, 2))
-    info.update({"subpix_half_window": half, "min_spacing_px": float(spacing)})
-    return grid, info
+    if grid is None:
+        return None, info
+    g = grid.reshape(PATTERN[1], PATTERN[0], 2)
+    spacing = float(min(np.linalg.norm(np.diff(g, axis=0), axis=2).min(), np.linalg.norm(np.diff(g, axis=1), axis=2).min()))
+    crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 100, 1e-4)
+    out = g.astype(np.float32).copy()
+    halves = {}
+    for name, cols, frac in (("outer_columns", [0, PATTERN[0] - 1], 0.25), ("inner_columns", list(range(1, PATTERN[0] - 1)), 0.4)):
+        half = int(max(2, min(11, math.floor(frac * spacing))))
+        pts = np.ascontiguousarray(out[:, cols].reshape(-1, 1, 2))
+        pts = cv2.cornerSubPix(gray, pts, (half, half), (-1, -1), crit)
+        out[:, cols] = pts.reshape(PATTERN[1], len(cols), 2)
+        halves[name] = half
+    info.update({"subpix_half_window": halves, "min_spacing_px": spacing})
+    return out.reshape(-1, 2).astype(np.float64), info
 
 
 # --------------------------------------------------------------------------- geometry
@@ -371,8 +383,9 @@ def ground_truth(files_dir, square_m: float = SQUARE_M, log=print) -> dict:
                                                  "size_m": list(marker_size_m(m, square_m)), "note": MARKERS[m]["note"]}
                                              for m in MARKERS},
            "method": {"corners": "cv2.findChessboardCorners (9 x 6, ADAPTIVE_THRESH | NORMALIZE_IMAGE) + "
-                                 "cv2.cornerSubPix (half-window min(11, 0.4 x corner spacing) px, 100 it / 1e-4 px); "
-                                 "grid put in the sheet's order (handedness + TL square black)",
+                                 "grid put in the sheet's order (handedness + TL square black); cv2.cornerSubPix (half-"
+                                 "window min(11, 0.4 s) px, the two outer columns min(11, 0.25 s); s the smallest corner "
+                                 "spacing; 100 it / 1e-4 px)",
                       "calibration": "cv2.calibrateCameraExtended per camera, all its photos x 54 corners, flags 0 "
                                      "(fx, fy, cx, cy, k1 k2 p1 p2 k3)",
                       "pose": "cv2.solvePnP (ITERATIVE) + solvePnPRefineLM on the photo's 54 corners",
@@ -449,6 +462,9 @@ def ground_truth(files_dir, square_m: float = SQUARE_M, log=print) -> dict:
                     "pose_corner_sigma_rms_px": float(math.sqrt(max(np.trace(cc), 0.0) / 4.0)),
                     "loo_corner_rms_px": _rms(c2, corners),
                     "loo_corner_max_px": float(np.linalg.norm(c2 - corners, axis=1).max())}
+                if m == "inner8x5":  # its outline corners are measured X-corners: fitted vs detected
+                    det = imgs[i][[0, PATTERN[0] - 1, PATTERN[0] * PATTERN[1] - 1, PATTERN[0] * (PATTERN[1] - 1)]]
+                    p["markers"][m]["detected_corner_diff_rms_px"] = _rms(corners, det)
                 loo[m].append(p["markers"][m]["loo_corner_rms_px"])
             out["photos"][n] = p
         cal["loo_range_rel"] = _summ(loo["range"])

@@ -132,3 +132,51 @@ def test_cli_infer_with_the_learned_detector(tiny_learned_model, tiny_model, tmp
     assert len(rows) == 3 and sum(r["found"] for r in rows) >= 2
     assert main(["infer", "--model", str(tiny_model), "--detector", "learned", str(p)]) == 2
     assert "no learned detector" in capsys.readouterr().err
+
+
+def _lens_scenes(n, seed, cam):
+    """Scenes rendered through ``cam``'s lens, and the same poses for its ideal (distortion-free) twin."""
+    from markerdepth.data_gen.render import SceneConfig, SceneRenderer
+
+    out = []
+    for c in (cam, cam.with_(dist=[])):
+        cfg = SceneConfig(hfov_deg=(c.hfov_deg,) * 2, camera=c.to_dict(), range_m=(0.7, 1.6), max_view_angle_deg=25.0,
+                          max_roll_deg=10.0, distractors=(1, 3), occlusion_prob=0.0, motion_blur_prob=0.0)
+        ren = SceneRenderer(default_template(), 0.40, 0.30, cfg, seed=seed)
+        out.append([ren.render_index(i) for i in range(n)])
+    return out
+
+
+def test_a_camera_file_ranges_distorted_frames_as_well_as_undistorted_ones(tiny_learned_model, tmp_path):
+    """Frames through a k1 = -0.3 lens, ranged with the camera's file, against the same poses
+    seen by its ideal twin: the same accuracy (the lens costs nothing); ranged as if the lens
+    were ideal (the camera matrix alone), they are biased."""
+    from markerdepth.camera import Camera, save_camera_file
+
+    cam = Camera(640, 480, 520.0, 520.0, 331.0, 236.0, [-0.3, 0.08, 0.0, 0.0, 0.0])
+    save_camera_file(cam, tmp_path / "cam.yaml")
+    lens, ideal = _lens_scenes(8, 21, cam)
+    with_file = Ranger(tiny_learned_model, camera=tmp_path / "cam.yaml")
+    no_lens = Ranger(tiny_learned_model, camera=cam.with_(dist=[]))
+    errs = {"lens": [], "ideal": [], "ignored": []}
+    for (img, lab), (img0, lab0) in zip(lens, ideal):
+        for key, r, frame, label in (("lens", with_file, img, lab), ("ideal", no_lens, img0, lab0),
+                                     ("ignored", no_lens, img, lab)):
+            res = r.range(frame)
+            if res["found"]:
+                errs[key].append(abs(res["range_m"] - label["range_m"]) / label["range_m"])
+                if key == "lens":  # corners stay raw, as the image shows them
+                    assert np.sqrt(((np.asarray(res["corners_px"]) - lab["corners_px"]) ** 2).sum(1).mean()) < 1.0
+    assert len(errs["lens"]) >= 6 and len(errs["ideal"]) >= 6
+    assert np.median(errs["lens"]) < max(0.01, 1.5 * np.median(errs["ideal"]))
+    assert not errs["ignored"] or np.median(errs["ignored"]) > np.median(errs["lens"])
+
+
+def test_grey_frames_are_found_like_colour_ones(tiny_learned_model):
+    import cv2
+
+    r = Ranger(tiny_learned_model, hfov_deg=62)
+    scenes = _scenes(10, seed=11)
+    colour = sum(r.range(img)["found"] for img, _ in scenes)
+    grey = sum(r.range(cv2.cvtColor(img, cv2.COLOR_BGR2GRAY))["found"] for img, _ in scenes)
+    assert grey >= colour - 1, f"grey {grey} / colour {colour} of 10"

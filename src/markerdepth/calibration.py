@@ -197,7 +197,9 @@ def detect_board_views(images, board: Board) -> tuple[list[BoardView], dict[str,
         try:
             name, gray = _load_gray(item, i)
         except MarkerDepthError as e:
-            rejected[str(item) if not isinstance(item, (tuple, np.ndarray)) else f"image {i}"] = str(e)
+            name = str(item[0] if isinstance(item, tuple) else item) if not isinstance(item, np.ndarray) else f"image {i}"
+            msg = str(e)
+            rejected[name] = msg[len(name) + 2:] if msg.startswith(name + ": ") else msg
             continue
         wh = (gray.shape[1], gray.shape[0])
         if size is None:
@@ -506,7 +508,7 @@ class CaptureCalibration:
     """Result of :func:`calibrate_from_captures`: the camera (fx = fy = f), which of ``f cx cy
     k1`` were fitted and which held fixed (name -> why, and at what value), their 1-sigma
     uncertainties (``std``; the fitted ones), the RMS corner reprojection error (px), the RMS
-    relative range misfit, and both per frame."""
+    relative range misfit, and both per frame (signed ``(range_fit - range) / range``)."""
 
     camera: Camera
     fitted: tuple
@@ -517,12 +519,14 @@ class CaptureCalibration:
     per_view_errors_px: dict
     per_view_range_error_rel: dict
     notes: tuple = ()
+    rejected: dict = field(default_factory=dict)  # frames the caller could not use: name -> why
 
     def to_json(self) -> dict:
         return {"method": "captures", "camera": self.camera.to_dict(), "fitted": list(self.fitted),
                 "fixed": dict(self.fixed), "std": dict(self.std), "rms_px": self.rms_px,
                 "range_rms_rel": self.range_rms_rel, "per_view_errors_px": dict(self.per_view_errors_px),
-                "per_view_range_error_rel": dict(self.per_view_range_error_rel), "notes": list(self.notes)}
+                "per_view_range_error_rel": dict(self.per_view_range_error_rel), "rejected": dict(self.rejected),
+                "notes": list(self.notes)}
 
 
 @dataclass(frozen=True)

@@ -18,6 +18,7 @@ COMMANDS = (
     "demo",
     "synth",
     "train",
+    "calibrate",
     "infer",
     "baseline",
     "evaluate",

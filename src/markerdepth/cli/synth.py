@@ -38,9 +38,12 @@ def register(subparsers) -> None:
     p.add_argument("--height-m", type=float, metavar="H", help="physical height of the marker, metres")
     p.add_argument("--out", required=True, metavar="DIR", help="output folder (created if needed)")
     p.add_argument("--n", type=int, default=100, help="number of scenes (default 100)")
-    p.add_argument("--hfov", type=float, default=62.0, metavar="DEG",
-                   help="horizontal angle of view of the camera, degrees (default 62)")
-    p.add_argument("--image-size", default="640x480", metavar="WxH", help="image size (default 640x480)")
+    p.add_argument("--hfov", type=float, default=None, metavar="DEG",
+                   help="horizontal angle of view of the camera, degrees (default 62; no distortion)")
+    p.add_argument("--camera", metavar="FILE",
+                   help="a real camera file (ROS camera_info YAML, OpenCV YAML/JSON/XML): its intrinsics, its "
+                        "size and its lens; scenes are seen through the lens (labels: raw corners, fx fy cx cy dist)")
+    p.add_argument("--image-size", default=None, metavar="WxH", help="image size (default 640x480, or the camera's)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p.add_argument("--range-m", type=float, nargs=2, default=(0.3, 10.0), metavar=("MIN", "MAX"),
                    help="camera-to-marker range, metres, sampled log-uniformly (default 0.3 10)")
@@ -81,7 +84,19 @@ def build_config(args):
     """A ``SceneConfig`` from the parsed arguments (raises ``InputError`` on bad values)."""
     from markerdepth.data_gen.render import SceneConfig, check_config
 
-    hfov = check_hfov(args.hfov)
+    camera = None
+    if args.camera is not None:
+        if args.hfov is not None:
+            raise InputError("give --camera FILE or --hfov DEG, not both")
+        from ..camera import load_camera_file
+
+        camera = load_camera_file(args.camera)
+        if args.image_size is not None:
+            camera = camera.scaled(*parse_image_size(args.image_size))
+        hfov = camera.hfov_deg
+    else:
+        hfov = check_hfov(62.0 if args.hfov is None else args.hfov)
+    size = camera.size if camera is not None else parse_image_size(args.image_size or "640x480")
     lo, hi = (float(v) for v in args.range_m)
     if not (math.isfinite(lo) and math.isfinite(hi)) or lo <= 0 or hi < lo:
         raise InputError(f"--range-m: {lo} {hi} must be positive with MIN <= MAX")
@@ -93,7 +108,8 @@ def build_config(args):
         raise InputError(f"--absent-fraction: {args.absent_fraction} must be between 0 and 1")
     if args.backgrounds is not None and not Path(args.backgrounds).is_dir():
         raise InputError(f"--backgrounds: {args.backgrounds} is not a folder")
-    cfg = SceneConfig(image_size=parse_image_size(args.image_size), hfov_deg=(hfov, hfov), range_m=(lo, hi),
+    cfg = SceneConfig(image_size=size, hfov_deg=(hfov, hfov), camera=None if camera is None else camera.to_dict(),
+                      range_m=(lo, hi),
                       max_view_angle_deg=float(args.max_view_angle), max_roll_deg=float(args.max_roll),
                       face_on=bool(args.face_on), allow_cut=bool(args.allow_cut),
                       absent_fraction=float(args.absent_fraction), background_dir=args.backgrounds)
