@@ -124,6 +124,15 @@ class Camera:
             vals.append(f)
         if vals[0] <= 0 or vals[1] <= 0:
             raise InputError(f"{source}: focal lengths must be positive (fx {vals[0]}, fy {vals[1]})")
+        # an angle of view of 0.5-179 degrees: beyond it the numbers are a unit mistake, not a lens
+        lo_f, hi_f = 0.5 * w / math.tan(math.radians(89.5)), 0.5 * w / math.tan(math.radians(0.25))
+        for name, f in (("fx", vals[0]), ("fy", vals[1] * w / h)):
+            if not lo_f <= f <= hi_f:
+                raise InputError(f"{source}: {name} {f:.6g} px is no camera's for a {w} px wide image "
+                                 f"(angle of view outside 0.5-179 degrees)")
+        if not (-w <= vals[2] <= 2 * w and -h <= vals[3] <= 2 * h):
+            raise InputError(f"{source}: principal point ({vals[2]:.6g}, {vals[3]:.6g}) is far outside the "
+                             f"{w}x{h} image")
         model = _MODEL_NAMES.get(str(model).lower()) if isinstance(model, str) else None
         if model is None:
             raise InputError(f"{source}: distortion model must be one of {', '.join(sorted(_MODEL_NAMES))}")

@@ -24,12 +24,26 @@ def _as_u8(img: np.ndarray, name: str) -> np.ndarray:
     if min(h, w) < MIN_SIDE:
         raise ImageReadError(f"{name}: image is {w}x{h} px, too small (at least {MIN_SIDE} px a side)")
     if img.dtype == np.uint16:
-        img = (img >> 8).astype(np.uint8)
+        img = (img >> (sensor_bits(img) - 8)).astype(np.uint8)
     elif img.dtype in (np.float32, np.float64):
-        img = np.clip(img * (255.0 if img.max() <= 1.0 else 1.0), 0, 255).astype(np.uint8)
+        finite = np.isfinite(img)
+        if not finite.any():
+            raise ImageReadError(f"{name}: no finite pixel value (all NaN or infinite)")
+        top = float(img[finite].max())
+        img = np.where(finite, img, 0.0)  # a NaN or infinite pixel is dark, not the scale of the rest
+        img = np.clip(img * (255.0 if top <= 1.0 else 1.0), 0, 255).astype(np.uint8)
     elif img.dtype != np.uint8:
         raise ImageReadError(f"{name}: unsupported pixel type {img.dtype}")
     return img
+
+
+def sensor_bits(img: np.ndarray) -> int:
+    """The bit depth a uint16 image's values fill: 10, 12, 14 or 16 (a 10- or 12-bit sensor's
+    frames are stored in 16-bit containers; scaling them as 16-bit would make them near-black).
+    Taken from the brightest pixel: an image darker than its container looks like fewer bits
+    and is brightened, which the detector's gain model absorbs."""
+    top = int(img.max()) if img.size else 0
+    return next(b for b in (10, 12, 14, 16) if top < (1 << b))
 
 
 def to_gray_u8(img: np.ndarray, name: str = "image") -> np.ndarray:

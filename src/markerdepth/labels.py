@@ -46,31 +46,37 @@ def read_labels(path, require_range: bool = True) -> list[LabelRecord]:
         raise InputError(f"{p}: labels file not found")
     base = p.parent
     out: list[LabelRecord] = []
-    with p.open("r", encoding="utf-8") as fh:
-        for i, raw in enumerate(fh, 1):
-            raw = raw.strip()
-            if not raw:
-                continue
-            try:
-                obj = json.loads(raw)
-            except json.JSONDecodeError as e:
-                raise InputError(f"{p}:{i}: not valid JSON ({e.msg})") from None
-            if not isinstance(obj, dict) or "image" not in obj:
-                raise InputError(f"{p}:{i}: each line must be an object with an 'image' key")
-            absent = bool(obj.get("absent", False))
-            rng = obj.get("range_m")
-            if rng is not None:
-                try:
-                    rng = float(rng)
-                except (TypeError, ValueError):
-                    raise InputError(f"{p}:{i}: range_m {obj.get('range_m')!r} is not a number") from None
-                if not math.isfinite(rng) or rng <= 0:
-                    raise InputError(f"{p}:{i}: range_m must be positive, got {obj.get('range_m')!r}")
-            elif require_range and not absent:
-                raise InputError(f"{p}:{i}: missing range_m for image {obj['image']!r}")
-            extra = {k: v for k, v in obj.items() if k not in ("image", "absent", "range_m")}
-            out.append(LabelRecord(image=(base / str(obj["image"])).resolve(), absent=absent,
-                                   range_m=rng, extra=extra, line=i))
+    try:
+        lines = p.read_text(encoding="utf-8").splitlines()
+    except UnicodeDecodeError as e:
+        raise InputError(f"{p}: not UTF-8 text (byte {e.start})") from None
+    for i, raw in enumerate(lines, 1):
+        raw = raw.strip()
+        if not raw:
+            continue
+        try:
+            obj = json.loads(raw)
+        except json.JSONDecodeError as e:
+            raise InputError(f"{p}:{i}: not valid JSON ({e.msg})") from None
+        if not isinstance(obj, dict) or "image" not in obj:
+            raise InputError(f"{p}:{i}: each line must be an object with an 'image' key")
+        if not isinstance(obj["image"], str) or not obj["image"]:
+            raise InputError(f"{p}:{i}: image {obj['image']!r} is not a file name")
+        absent = obj.get("absent", False)
+        if not isinstance(absent, bool):  # "false" is a string, and truthy: never guess
+            raise InputError(f"{p}:{i}: absent {absent!r} is not true or false")
+        rng = obj.get("range_m")
+        if rng is not None:
+            if isinstance(rng, bool) or not isinstance(rng, (int, float)):
+                raise InputError(f"{p}:{i}: range_m {obj.get('range_m')!r} is not a number")
+            rng = float(rng)
+            if not math.isfinite(rng) or rng <= 0:
+                raise InputError(f"{p}:{i}: range_m must be positive, got {obj.get('range_m')!r}")
+        elif require_range and not absent:
+            raise InputError(f"{p}:{i}: missing range_m for image {obj['image']!r}")
+        extra = {k: v for k, v in obj.items() if k not in ("image", "absent", "range_m")}
+        out.append(LabelRecord(image=(base / str(obj["image"])).resolve(), absent=absent,
+                               range_m=rng, extra=extra, line=i))
     if not out:
         raise InputError(f"{p}: no labelled images")
     return out

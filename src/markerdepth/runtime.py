@@ -219,6 +219,11 @@ class Ranger:
             var = float(propagated_variance(est["range_m"][None], cov[None])[0])
             res["range_sigma_m"] = float(np.hypot(res["range_sigma_m"], np.sqrt(var)))
             res["corner_sigma_px"] = np.round(corner_sigmas(det.extra.get("corner_cov", cov)), 3).tolist()
+        bad = [k for k in NUMERIC_FIELDS if not np.isfinite(res[k])]
+        if bad or not np.all(np.isfinite(est["position_m"][0])):
+            # a degenerate camera or quad: never a found result holding a non-finite number
+            return empty_result(name, ms=round((time.perf_counter() - t0) * 1000, 2),
+                                reason=f"non-finite estimate ({', '.join(bad) or 'position_m'}): check the camera")
         res["corners_px"] = np.round(det.corners, 3).tolist()
         res["score"] = round(float(det.score), 4)
         res["position_m"] = [float(v) for v in est["position_m"][0]]

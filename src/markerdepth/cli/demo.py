@@ -85,7 +85,7 @@ def run(args) -> int:
     n_found = 0
     with open(out / "results.jsonl", "w", encoding="utf-8") as fh:
         for res in ranger.range_many(paths):
-            fh.write(json.dumps(res) + "\n")
+            fh.write(json.dumps(res, allow_nan=False) + "\n")
             n_found += bool(res.get("found"))
     say(f"    {len(paths)} images, marker found in {n_found} -> {out / 'results.jsonl'}")
 

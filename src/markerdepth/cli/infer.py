@@ -102,7 +102,7 @@ def run(args) -> int:
                 for r, res in zip(rangers, results):
                     if len(rangers) > 1:
                         res["marker"] = r.marker.name
-                    out.write(json.dumps(res) + "\n")
+                    out.write(json.dumps(res, allow_nan=False) + "\n")
                 out.flush()
                 n_found += any(res.get("found") for res in results)
                 if results[0].get("error"):

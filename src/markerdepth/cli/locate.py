@@ -80,7 +80,7 @@ def run(args) -> int:
             obs.append(o)
     result = locate_camera(room, obs, use_bearings=not args.no_bearings, angle_sigma_rad=angle_sigma)
     out = {"image": str(args.image), **result.to_json(), "markers_seen": seen}
-    text = json.dumps(out, indent=2)
+    text = json.dumps(out, indent=2, allow_nan=False)
     print(text)
     if args.out:
         atomic_write_text(args.out, text + "\n")

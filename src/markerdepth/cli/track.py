@@ -195,7 +195,7 @@ def run(args) -> int:
             pos.append(p)
             corners.append(res["corners_px"] if found else [[math.nan] * 2] * 4)
             ranges.append(res["range_m"] if found else math.nan)
-            fh.write(json.dumps(res) + "\n")
+            fh.write(json.dumps(res, allow_nan=False) + "\n")
             bar.update()
     if not frames:
         raise InputError(f"{args.input}: no frames could be read")

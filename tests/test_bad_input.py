@@ -1,0 +1,81 @@
+"""Inputs that used to give a silent wrong answer: deep pixels, NaN pixels, string booleans in
+labels, a camera that makes the range non-finite. Each must give the right answer or a clear
+refusal naming the input."""
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from helpers import default_template, random_pose, warp_scene
+from markerdepth.camera import Camera, intrinsics_from_hfov
+from markerdepth.errors import ImageReadError, InputError
+from markerdepth.imageio import read_image, sensor_bits, to_gray_u8
+from markerdepth.labels import read_labels
+from markerdepth.runtime import Ranger
+
+
+@pytest.mark.parametrize("bits", [10, 12, 16])
+def test_deep_pixels_keep_their_brightness(bits, tmp_path):
+    rng = np.random.default_rng(bits)
+    img8 = rng.integers(0, 256, (40, 50), np.uint8)
+    deep = (img8.astype(np.uint16) << (bits - 8)) | rng.integers(0, 1 << (bits - 8), img8.shape).astype(np.uint16)
+    assert sensor_bits(deep) == bits
+    assert np.array_equal(to_gray_u8(deep), img8)
+    cv2.imwrite(str(tmp_path / "deep.png"), deep)
+    assert np.array_equal(read_image(tmp_path / "deep.png"), img8)
+
+
+def test_a_nan_pixel_does_not_darken_the_frame():
+    img = np.random.default_rng(0).random((30, 40)).astype(np.float32)
+    ref = to_gray_u8(img.copy())
+    img[3, 4] = np.nan
+    out = to_gray_u8(img)
+    assert out[3, 4] == 0 and np.array_equal(np.delete(out.ravel(), 3 * 40 + 4), np.delete(ref.ravel(), 3 * 40 + 4))
+    with pytest.raises(ImageReadError, match="no finite pixel"):
+        to_gray_u8(np.full((30, 40), np.nan, np.float32), "frame.tiff")
+
+
+@pytest.mark.parametrize("line, match", [
+    ({"image": "a.jpg", "absent": "false"}, "absent 'false' is not true or false"),
+    ({"image": "a.jpg", "range_m": "2.0"}, "range_m '2.0' is not a number"),
+    ({"image": "a.jpg", "range_m": True}, "range_m True is not a number"),
+    ({"image": 5, "range_m": 2.0}, "image 5 is not a file name")])
+def test_label_fields_of_the_wrong_type_are_refused_naming_the_line(tmp_path, line, match):
+    f = tmp_path / "labels.jsonl"
+    f.write_text(json.dumps({"image": "ok.jpg", "range_m": 1.0}) + "\n" + json.dumps(line) + "\n", encoding="utf-8")
+    with pytest.raises(InputError, match=match) as e:
+        read_labels(f)
+    assert f"{f}:2" in str(e.value)
+
+
+def test_labels_that_are_not_utf8_are_refused(tmp_path):
+    f = tmp_path / "labels.jsonl"
+    f.write_bytes(b'{"image": "\xff.jpg", "range_m": 1.0}\n')
+    with pytest.raises(InputError, match="not UTF-8"):
+        read_labels(f)
+
+
+def test_a_degenerate_camera_is_refused_and_a_non_finite_range_is_never_found(tiny_model, monkeypatch):
+    """A camera whose numbers are no lens's is refused naming the field; and should the model
+    ever return a non-finite number, the result is not found, with the reason, and strict JSON."""
+    with pytest.raises(InputError, match="fx 1e\\+39 px is no camera"):
+        Camera(640, 480, 1e39, 1e39, 319.5, 239.5, source="cam.yaml")
+    with pytest.raises(InputError, match="principal point"):
+        Camera(640, 480, 500, 500, 1e6, 239.5)
+    rng = np.random.default_rng(3)
+    R, t = random_pose(rng, 0.8, 1.5, max_angle=20)
+    img, _ = warp_scene(default_template(), R, t, intrinsics_from_hfov(62, 640, 480))
+    r = Ranger(tiny_model, hfov_deg=62)
+    assert r.range(img)["found"]
+    real = r.regress
+
+    def nan_range(corners, intrinsics):
+        out = real(corners, intrinsics)
+        out["range_m"] = out["range_m"] * np.nan
+        return out
+
+    monkeypatch.setattr(r, "regress", nan_range)
+    res = r.range(img)
+    assert not res["found"] and res["range_m"] is None and "non-finite" in res["reason"]
+    json.dumps(res, allow_nan=False)
