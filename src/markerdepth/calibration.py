@@ -102,7 +102,7 @@ def _check_charuco(board: Board) -> None:
     if not str(board.dictionary).startswith("DICT_") or not hasattr(cv2.aruco, str(board.dictionary)):
         raise InputError(f"--dictionary: {board.dictionary!r} is not a cv2.aruco dictionary (e.g. DICT_5X5_100)")
     n_markers = (board.cols * board.rows) // 2
-    size = int(str(board.dictionary).rsplit("_", 1)[-1]) if str(board.dictionary)[-1].isdigit() else 10 ** 6
+    size = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, board.dictionary)).bytesList.shape[0]
     if n_markers > size:
         raise InputError(f"--dictionary: {board.dictionary} has {size} markers, a {board.cols}x{board.rows} "
                          f"ChArUco board needs {n_markers}")
@@ -174,15 +174,22 @@ def find_board_corners(gray: np.ndarray, board: Board) -> tuple[tuple | None, st
     return ((board.object_points(), c), "") if c is not None else (None, why)
 
 
-def _load_gray(item, index: int) -> tuple[str, np.ndarray]:
-    """``(name, grey uint8 image)`` of a path, an array or a ``(name, array)`` pair."""
+def _item_name(item, index: int) -> str:
+    """The name of an image given as a path, an array (``image <index>``) or a ``(name, array)`` pair."""
+    if isinstance(item, tuple) and len(item) == 2:
+        return str(item[0])
+    return f"image {index}" if isinstance(item, np.ndarray) else str(item)
+
+
+def _load_gray(item, name: str) -> np.ndarray:
+    """The grey uint8 image of a path, an array or a ``(name, array)`` pair."""
     from .imageio import read_image, to_gray_u8
 
     if isinstance(item, tuple) and len(item) == 2:
-        return str(item[0]), to_gray_u8(np.asarray(item[1]), str(item[0]))
+        return to_gray_u8(np.asarray(item[1]), name)
     if isinstance(item, np.ndarray):
-        return f"image {index}", to_gray_u8(item, f"image {index}")
-    return str(item), read_image(Path(item), gray=True)
+        return to_gray_u8(item, name)
+    return read_image(Path(item), gray=True)
 
 
 def detect_board_views(images, board: Board) -> tuple[list[BoardView], dict[str, str], tuple[int, int] | None]:
@@ -194,10 +201,10 @@ def detect_board_views(images, board: Board) -> tuple[list[BoardView], dict[str,
     """
     views, rejected, size = [], {}, None
     for i, item in enumerate(images):
+        name = _item_name(item, i)
         try:
-            name, gray = _load_gray(item, i)
+            gray = _load_gray(item, name)
         except MarkerDepthError as e:
-            name = str(item[0] if isinstance(item, tuple) else item) if not isinstance(item, np.ndarray) else f"image {i}"
             msg = str(e)
             rejected[name] = msg[len(name) + 2:] if msg.startswith(name + ": ") else msg
             continue
@@ -365,7 +372,7 @@ def board_coverage(views, size: tuple[int, int]) -> float:
 
 def board_problems(camera: Camera, fit_rms: float, std: dict, limits: BoardLimits) -> list[str]:
     """Why a board calibration is not to be trusted (empty: it is accepted)."""
-    out = []
+    out = [f"the views do not constrain {k} (its deviation is {v})" for k, v in std.items() if not math.isfinite(v)]
     if fit_rms > limits.max_rms_px:
         out.append(f"RMS reprojection error {fit_rms:.3f} px is above {limits.max_rms_px:g} px (blurred or "
                    f"overexposed photos, a board that is not flat, or a wrong --cols/--rows/--square-m?)")
@@ -376,11 +383,12 @@ def board_problems(camera: Camera, fit_rms: float, std: dict, limits: BoardLimit
         out.append(f"fx / fy = {camera.fx / camera.fy:.3f}: pixels this far from square are implausible "
                    f"(more than {limits.max_aspect_dev:.0%} off)")
     for k, f in (("fx", camera.fx), ("fy", camera.fy)):
-        if k in std and std[k] > limits.max_focal_rel_std * f:
+        if k in std and math.isfinite(std[k]) and std[k] > limits.max_focal_rel_std * f:
             out.append(f"{k} is uncertain: +- {std[k]:.1f} px is {std[k] / f:.1%} of {f:.1f} (limit "
-                       f"{limits.max_focal_rel_std:.0%}; photograph the board tilted by 20-45 deg in several directions)")
+                       f"{limits.max_focal_rel_std:.0%}; photograph the board tilted by 20-45 deg in several "
+                       f"directions)")
     for k, n in (("cx", W), ("cy", H)):
-        if k in std and std[k] > limits.max_pp_std_frac * n:
+        if k in std and math.isfinite(std[k]) and std[k] > limits.max_pp_std_frac * n:
             out.append(f"{k} is uncertain: +- {std[k]:.1f} px is {std[k] / n:.1%} of the image size (limit "
                        f"{limits.max_pp_std_frac:.0%})")
     fold = lens_fold_radius(camera)
@@ -595,10 +603,16 @@ def _schur_step(U, V, W, gc, gp, lam: float):
     return dc, dp
 
 
-def _marginal_cov(U, V, W) -> np.ndarray:
-    """``(J^T J)^-1`` of the intrinsics with the poses marginalised: the inverse Schur complement."""
+def _marginal_cov(U, V, W) -> np.ndarray | None:
+    """``(J^T J)^-1`` of the intrinsics with the poses marginalised (the inverse Schur
+    complement), or None when the frames leave a combination of them unconstrained."""
     S = U - np.einsum("nkj,njl,nml->km", W, np.linalg.inv(V + 1e-12 * np.eye(6)), W)
-    return np.linalg.pinv(S)
+    d = np.sqrt(np.maximum(np.diag(S), 1e-300))
+    Sn = S / np.outer(d, d)
+    ev = np.linalg.eigvalsh(Sn)
+    if not ev[0] > 1e-10 * ev[-1]:
+        return None
+    return np.linalg.inv(Sn) / np.outer(d, d)
 
 
 def _lm(c, poses, data: _Frames, free: np.ndarray, max_iter: int = 100):
@@ -707,29 +721,33 @@ def _far_corners(data: _Frames) -> int:
     return int((r > data.opts.far_radius).sum())
 
 
-def _gate(group: str, data: _Frames, poses: np.ndarray, c: np.ndarray) -> str:
+def _gate(group: str, data: _Frames, poses: np.ndarray) -> str:
     """Why the frames do not constrain ``group`` (``pp`` or ``k1``); empty when they do."""
     o, n = data.opts, len(poses)
     if group == "pp":
         spread = tilt_spread_deg(poses)
         if n < o.min_views_pp or spread < o.min_tilt_spread_deg:
-            return (f"held at ({c[1]:.1f}, {c[2]:.1f}): the principal point needs >= {o.min_views_pp} frames tilted "
-                    f">= {o.min_tilt_spread_deg:g} deg RMS in both directions ({n} frames, {spread:.1f} deg)")
+            return (f"the principal point needs >= {o.min_views_pp} frames tilted >= {o.min_tilt_spread_deg:g} deg "
+                    f"RMS in both directions ({n} frames, {spread:.1f} deg)")
         return ""
     far = _far_corners(data)
     if n < o.min_views_k1 or far < o.min_far_corners:
-        return (f"held at {c[3]:g}: k1 needs >= {o.min_views_k1} frames and >= {o.min_far_corners} corners beyond "
+        return (f"k1 needs >= {o.min_views_k1} frames and >= {o.min_far_corners} corners beyond "
                 f"{o.far_radius:.0%} of the half-diagonal ({n} frames, {far} such corners)")
     return ""
 
 
 def _stds(blocks, free: np.ndarray, n_views: int) -> dict:
     """1-sigma of the free intrinsics: the marginal ``(J^T J)^-1`` under the assumed noise,
-    scaled by the reduced chi-square where that is above 1."""
+    scaled by the reduced chi-square where that is above 1; ``inf`` for all when the frames
+    leave them unconstrained."""
     cost, U, V, W = blocks[:4]
     dof = max(3 * n_views - int(free.sum()), 1)
-    cov = _marginal_cov(U, V, W) * max(1.0, cost / dof)
+    cov = _marginal_cov(U, V, W)
     names = [n for n, f in zip(_CAP_NAMES, free) if f]
+    if cov is None:
+        return {n: math.inf for n in names}
+    cov = cov * max(1.0, cost / dof)
     return {n: float(math.sqrt(max(cov[i, i], 0.0))) for i, n in enumerate(names)}
 
 
@@ -744,14 +762,14 @@ def _too_uncertain(group: str, std: dict, data: _Frames) -> str:
 
 def _fit_groups(c, poses, data: _Frames, choices: dict):
     """Fit f, then add the principal point and k1 where ``choices`` (group -> True / False /
-    None for auto) and the frames allow. Returns ``(c, poses, blocks, free, fixed)``."""
+    None for auto) and the frames allow. Returns ``(c, poses, blocks, free, fixed)``, ``fixed``
+    naming each parameter held, its value and why."""
     free = np.array([True, False, False, False])
     c, poses, blocks = _lm(c, poses, data, free)
     fixed = {}
-    for group, idx in (("pp", [1, 2]), ("k1", [3])):
-        keys = ("cx", "cy") if group == "pp" else ("k1",)
+    for group, idx, keys in (("pp", [1, 2], ("cx", "cy")), ("k1", [3], ("k1",))):
         choice = choices[group]
-        why = "held fixed as asked" if choice is False else ("" if choice else _gate(group, data, poses, c))
+        why = "as asked" if choice is False else ("" if choice else _gate(group, data, poses))
         if not why:
             trial = free.copy()
             trial[idx] = True
@@ -760,10 +778,8 @@ def _fit_groups(c, poses, data: _Frames, choices: dict):
             if not why:
                 c, poses, blocks, free = c2, p2, b2, trial
                 continue
-            why = f"held at {', '.join(f'{c[i]:.4g}' for i in idx)}: {why}"
-        elif choice is False:
-            why = f"held at {', '.join(f'{c[i]:.4g}' for i in idx)} as asked"
-        fixed.update({k: why for k in keys})
+        held = "held at " + ", ".join(f"{c[i]:.6g}" for i in idx)
+        fixed.update({k: f"{held} {why}" if why == "as asked" else f"{held}: {why}" for k in keys})
     return c, poses, blocks, free, fixed
 
 
@@ -802,14 +818,16 @@ def calibrate_from_captures(corners_list, ranges_m, image_size, width_m: float, 
 
 
 def _capture_problems(camera: Camera, std: dict, rms_px: float, rng_rms: float, o: CaptureOptions) -> list[str]:
-    out = []
+    loose = [k for k, v in std.items() if not math.isfinite(v)]
+    out = [f"the frames do not constrain {', '.join(loose)} together (too few or too alike; let "
+           f"--fit-principal-point / --fit-k1 decide)"] if loose else []
     if rms_px > o.max_rms_px:
         out.append(f"RMS corner reprojection error {rms_px:.2f} px is above {o.max_rms_px:g} px (corners misdetected, "
                    f"or the wrong --width-m / --height-m?)")
     if rng_rms > o.max_range_rms_rel:
         out.append(f"the ranges disagree with the corners by {rng_rms:.1%} RMS, above {o.max_range_rms_rel:.0%} "
                    f"(ranges measured to another point than the marker's centre, or in another unit?)")
-    if std.get("f", 0.0) > o.max_focal_rel_std * camera.fx:
+    if math.isfinite(std.get("f", 0.0)) and std.get("f", 0.0) > o.max_focal_rel_std * camera.fx:
         out.append(f"f is uncertain: +- {std['f']:.1f} px is {std['f'] / camera.fx:.1%} of {camera.fx:.1f} (limit "
                    f"{o.max_focal_rel_std:.0%}; add frames at other ranges)")
     W, H = camera.size

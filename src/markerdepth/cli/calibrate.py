@@ -54,7 +54,8 @@ def register(sub) -> None:
     src.add_argument("--rows", type=int, help="chessboard: inner corners down; charuco: squares down")
     src.add_argument("--square-m", type=float, help="side of one square, metres")
     src.add_argument("--marker-m", type=float, help="charuco: side of the ArUco markers, metres")
-    src.add_argument("--dictionary", default="DICT_5X5_100", help="charuco: cv2.aruco dictionary (default DICT_5X5_100)")
+    src.add_argument("--dictionary", default="DICT_5X5_100",
+                     help="charuco: cv2.aruco dictionary (default DICT_5X5_100)")
     src.add_argument("--legacy", action="store_true", help="charuco: board made by OpenCV < 4.6 (legacy pattern)")
     src.add_argument("--lens", choices=("standard", "no-k3", "rational", "fisheye"), default="standard",
                      help="distortion model (default standard: k1 k2 p1 p2 k3)")
@@ -99,9 +100,25 @@ def board_from_args(args):
     return Board(args.board, args.cols, args.rows, args.square_m, args.marker_m, args.dictionary, args.legacy)
 
 
-def run(args) -> int:
+def check_mode(args) -> None:
+    """Exactly one of --board / --captures, and no option of the other one."""
     if bool(args.board) == bool(args.captures):
         raise InputError("give either --board (with photos of the board) or --captures LABELS.jsonl")
+    if args.board:
+        stray = [n for n, v in (("--model", args.model), ("--width-m", args.width_m), ("--height-m", args.height_m))
+                 if v is not None]
+        stray += [n for n, v in (("--fit-principal-point", args.fit_principal_point), ("--fit-k1", args.fit_k1))
+                  if v != "auto"]
+    else:
+        stray = ["--lens"] if args.lens != "standard" else []
+        stray += [n for n, v in (("--cols", args.cols), ("--rows", args.rows), ("--square-m", args.square_m),
+                                 ("--marker-m", args.marker_m)) if v is not None]
+    if stray:
+        raise InputError(f"{', '.join(stray)}: not an option of --{'board' if args.board else 'captures'}")
+
+
+def run(args) -> int:
+    check_mode(args)
     out = check_writable(args.out)
     if args.max_rms is not None and not args.max_rms > 0:
         raise InputError(f"--max-rms: {args.max_rms} must be a positive number of pixels")
@@ -130,7 +147,6 @@ def run_board(args):
 
 def run_captures(args):
     from ..calibration import CaptureOptions, calibrate_from_captures
-    from ..imageio import read_image
 
     if args.inputs:
         raise InputError("--captures takes its images from the labels file; drop the image arguments")
@@ -140,13 +156,9 @@ def run_captures(args):
 
         ranger = Ranger(args.model)
     width_m, height_m = marker_size(args, ranger)
-    frames, rejected = load_captures(args.captures, ranger, read_image)
+    frames, rejected = load_captures(args.captures, ranger)
     if not frames:
         raise InputError(f"{args.captures}: no usable frames." + _why(rejected))
-    sizes = {f[3] for f in frames}
-    if len(sizes) > 1:
-        raise InputError(f"{args.captures}: frames of several sizes ({', '.join(f'{w}x{h}' for w, h in sorted(sizes))});"
-                         f" one calibration is for one image size")
     opts = CaptureOptions() if args.max_rms is None else CaptureOptions(max_rms_px=args.max_rms)
     try:
         res = calibrate_from_captures([f[1] for f in frames], [f[2] for f in frames], frames[0][3], width_m, height_m,
@@ -184,9 +196,12 @@ def marker_size(args, ranger) -> tuple[float, float]:
     return m.width_m, m.height_m
 
 
-def load_captures(labels, ranger, read_image) -> tuple[list, dict]:
+def load_captures(labels, ranger) -> tuple[list, dict]:
     """``([(name, corners (4, 2), range_m, (W, H)), ...], rejected)`` from a labels file:
-    ``corners_px`` of each line, or the ``ranger``'s detection in its image."""
+    ``corners_px`` of each line, or the ``ranger``'s detection in its image. Frames of another
+    size than the most common one are rejected (one calibration, one image size)."""
+    from collections import Counter
+
     from ..labels import read_labels, relpath
 
     frames, rejected = [], {}
@@ -196,17 +211,26 @@ def load_captures(labels, ranger, read_image) -> tuple[list, dict]:
             continue
         name = relpath(rec.image, base)
         try:
-            corners, size = _frame(rec, ranger, read_image)
+            corners, size = _frame(rec, ranger)
         except MarkerDepthError as e:
-            rejected[name] = str(e)
+            msg = str(e)
+            rejected[name] = msg.split(": ", 1)[1] if msg.startswith(str(rec.image) + ": ") else msg
             continue
         frames.append((name, corners, rec.range_m, size))
+    if frames:
+        common = Counter(f[3] for f in frames).most_common(1)[0][0]
+        for f in frames:
+            if f[3] != common:
+                rejected[f[0]] = f"image is {f[3][0]}x{f[3][1]}, most frames are {common[0]}x{common[1]}"
+        frames = [f for f in frames if f[3] == common]
     return frames, rejected
 
 
-def _frame(rec, ranger, read_image):
+def _frame(rec, ranger):
     """``(corners (4, 2), (W, H))`` of one label line."""
     import numpy as np
+
+    from ..imageio import read_image
 
     if ranger is not None:
         img = read_image(rec.image, gray=not ranger.wants_colour)
@@ -262,9 +286,14 @@ def format_result(res) -> str:
 
 
 def _param_lines(res) -> list[str]:
+    """``name = value +- sigma`` lines; a parameter held fixed says why (captures model k1 only)."""
     cam = res.camera
-    names = ("k1", "k2", "k3", "k4") if cam.model == "fisheye" else ("k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6")
-    vals = [("fx", cam.fx), ("fy", cam.fy), ("cx", cam.cx), ("cy", cam.cy)] + list(zip(names, cam.dist))
+    if cam.model == "fisheye":
+        names = ("k1", "k2", "k3", "k4")
+    else:
+        names = ("k1",) if hasattr(res, "fitted") else ("k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6")
+    dist = list(cam.dist) + [0.0] * (len(names) - len(cam.dist))
+    vals = [("fx", cam.fx), ("fy", cam.fy), ("cx", cam.cx), ("cy", cam.cy)] + list(zip(names, dist))
     fixed = res.fixed if isinstance(res.fixed, dict) else {k: "held at 0" for k in res.fixed}
     std = dict(res.std)
     if "f" in std:
