@@ -6,21 +6,25 @@ Debian package ``opencv-doc`` 4.6.0+dfsg-12 (Debian 12 "bookworm"; upstream Open
 ``/usr/share/doc/opencv-doc/examples/data/`` (upstream ``samples/data/``). Licence
 **Apache-2.0 AND BSD-3-Clause** (the package's ``debian/copyright``, stanza ``Files: *``;
 ``samples/data`` is not listed apart). Fetched with Debian's ordinary client
-(``apt-get download opencv-doc``, 96 MB), of which only 56 files (1.9 MB) are kept in the
-cache; the photos are never committed. The same files are in the ``opencv-python`` sdist on
-PyPI (``opencv/samples/data/``, also ~95 MB, and pip would build it to read its metadata);
-``opencv-data`` (1.3 MB) holds only cascades. No smaller package on PyPI, Debian or npm was found
-to ship these photos; scikit-image's data has photos but no calibration target or geometry.
+(``apt-get download opencv-doc``, 96 MB), of which only 56 files (5.3 MB) are kept in the
+cache; the photos are never committed.
 
 * 26 photos with the marker: ``left01..09, 11..14.jpg`` and ``right...`` (upstream has no
   ``*10``): a stereo pair of real 640x480 grey cameras (simultaneous views; the rig has a
   3.3-square baseline), a printed chessboard of 9 x 6 inner corners on a clipboard, hand-held
-  at 0.27-0.43 m (at the assumed square size), view angle 12-50 deg, in landscape (7 photos) and
-  portrait (19) poses, strong barrel distortion (k1 ~ -0.28 / -0.30). The background shows a
+  at 0.27-0.43 m (at the assumed square size), view angle 12-50 deg, in landscape (8 photos) and
+  portrait (18) poses, strong barrel distortion (k1 -0.285 / -0.299). The background shows a
   monitor with chessboard pictures on it (a real distractor).
 * 28 real photos from the same folder without the chessboard (``aero1.jpg``, ``building.jpg``,
   ``box_in_scene.png``, ...; every one was looked at; renders, drawings and paintings left out):
   ``absent`` lines, for false alarms.
+
+Other packages looked at: Debian ``opencv-data`` 4.6.0 (1.3 MB: cascades only); the PyPI wheels
+of ``pycbd``, ``checkerboard``, ``libcbdetect``, ``bbo-calibcam``, ``opencv-calibrate`` (no
+images); Debian ``visp-images-data`` 3.5.0-1 (GPL-2, 75 MB: four real photos of a 6 x 6 dot grid,
+``calibration/grid36-0[1-4].pgm``, and one real photo of 12 AprilTags whose reference poses are
+ViSP's own detector's output, not independent; not used here). The ``opencv-python`` sdist on
+PyPI is said to carry the same ``samples/data``; not fetched (pip builds an sdist's metadata).
 
 The marker (what was found about the sheet)
 -------------------------------------------
@@ -53,38 +57,46 @@ camera's photos (flags 0: fx, fy, cx, cy, k1 k2 p1 p2 k3); each photo's board po
 board's centre); ``corners_px`` = the marker's outline projected with the lens distortion (raw
 pixels, as the conventions want).
 
-Its own error, as measured (``python benchmarks/real_photos.py build``, 2026-12; numbers in
-``results/real_photos_ground_truth.json``):
+Its own error, as measured (``python benchmarks/real_photos.py build``; every number below is
+in ``results/real_photos_ground_truth.json``; "%" of range):
 
-==========================================  ==================  ==================
-check                                       left camera         right camera
-==========================================  ==================  ==================
-calibration RMS reprojection                0.181 px            0.249 px
-per-photo pose-fit RMS (median / max)       0.19 / 0.24 px      0.19 / 0.64 px
-focal length 1-sigma (calibration)          0.08 %              0.11 %
-range 1-sigma from the pose fit (median)    0.018 %             0.020 %
-leave-one-out calibration: range |diff|     0.017 / 0.059 %     0.016 / 0.218 %
-  (median / max over photos)
-leave-one-out: outline corners RMS diff     inner8x5: 0.01 / 0.03 px; full10x7: 0.03 / 0.72
-  (median / max, left; right)               (left), 0.02 / 0.05 and 0.07 / 0.85 px (right)
-other calibration flags (fix aspect, fix    <= 0.10 % range                 <= 0.17 %
-  k3, zero tangential, rational 8)
-held-out stereo: right range predicted                          0.053 / 0.083 %
-  from the left pose (median / max)                             (13 pairs)
-held-out stereo: right outline predicted                        inner8x5 0.22 / 0.56 px,
-  (RMS median / max)                                            full10x7 0.26 / 0.68 px
-OpenCV's own shipped calibration            +0.56 % (0.51-0.59 %), one sign: its fx is
-  (left_intrinsics.yml): range differs      0.49 % larger (another corner finder, aspect
-                                            fixed, one view at 1.18 px)
-==========================================  ==================  ==================
+=============================================  =====================  =====================
+check                                          left camera            right camera
+=============================================  =====================  =====================
+calibration RMS reprojection (13 x 54 corners) 0.177 px               0.180 px
+per-photo pose-fit RMS, median / max           0.17 / 0.23 px         0.18 / 0.21 px
+focal length 1-sigma (calibration)             0.075 %                0.078 %
+range 1-sigma of the pose fit, median          0.017 %                0.019 %
+leave-one-out calibration (calibrate without   range 0.015 / 0.041 %  range 0.023 / 0.121 %
+the photo, pose it): median / max |diff|       inner8x5 corners       inner8x5 corners
+                                               0.02 / 0.05 px;        0.03 / 0.06 px;
+                                               full10x7 0.03 / 0.78   full10x7 0.06 / 0.73
+other calibration flags (fix aspect, fix k3,   <= 0.08 % range        <= 0.15 % range
+zero tangential, rational 8), max |diff|
+inner8x5 corners: fitted (projected) vs the    0.26 / 0.35 px         0.24 / 0.35 px
+detected X-corners, median / max RMS
+held-out stereo: each pair's right-camera      range 0.035 / 0.078 % (13 pairs, signed median
+range and outline predicted from the left      -0.02 %); outline RMS inner8x5 0.20 / 0.57 px,
+pose through the rig fitted on the other 12    full10x7 0.23 / 0.68 px
+OpenCV's own calibration shipped beside the    ranges +0.63 % (0.60-0.65 %, all one sign): its
+photos (left_intrinsics.yml, another corner    fx 535.92 against our 533.01; corners 0.11 px
+finder, aspect fixed, one view at 1.18 px)     (inner8x5), 0.24 px (full10x7) median
+=============================================  =====================  =====================
 
-So, relative to the assumed square size, the ground-truth ranges are good to about 0.1-0.2 %
-(consistency checks), with a common-scale uncertainty of about 0.5 % (the spread between our
-calibration and OpenCV's own of the same photos; a focal-length error scales both cameras' ranges
-alike and is invisible to the stereo check); the inner8x5 corners to about 0.1-0.5 px; the
-full10x7 corners up to 0.9 px where its outline reaches beyond the radius the calibration's
-corners cover (``outline_beyond_calibration_data``) and off the image in 9 of the 26 photos
-(``corners_inside_image`` false).
+The corner finder's window matters at the sheet's cut outer columns: one window for all corners
+(min(11, 0.4 s)) gave calibration RMS 0.181 / 0.249 px, a pose RMS of 0.64 px on right05 (its
+outer-column corners pulled up to 3 px by the paper edge), and focal lengths 0.05 % / 0.14 %
+longer; the narrower window on those columns is what is used.
+
+So, relative to the assumed square size, the ground-truth ranges are consistent to about
+0.05-0.15 % (leave-one-out, stereo, calibration flags), with a common-scale uncertainty of up to
+about 0.6 % (our calibration against OpenCV's own of the same photos: a focal-length error scales
+every range of a camera alike, and the stereo check cannot see it); the inner8x5 corners are good
+to about 0.1-0.3 px (0.57 px worst, stereo-predicted); the full10x7 corners to about 0.8 px where
+its outline reaches beyond the radius the calibration's corners cover
+(``outline_beyond_calibration_data``, 14 of 26 photos), and its outline leaves the image in 9 of
+the 26 photos (``corners_inside_image`` false). Range 0.27-0.43 m (at 0.025 m squares), view angle
+12-50 deg, 8 landscape and 18 portrait views.
 
 Running it
 ----------
@@ -114,9 +126,23 @@ per camera and per orientation; beside it, on the same photos: the project's key
 (``detector="classical"``); issue 2's classical reference (``_common.ClassicalReference``: SIFT +
 MAGSAC) with IPPE on its quad; and two chessboard-free classical rangers applied to the model's
 own detected quad after undistorting it with the camera file: ``cv2.solvePnP`` IPPE on the 4
-corners (``baselines.pnp_range``) and the thesis' pinhole formula (``baselines.formula_range``).
+corners (``baselines.pnp_range``), the thesis' pinhole formula (``baselines.formula_range``: its
+axis-aligned box, so it breaks for the rolled, portrait views) and the same formula on the quad's
+edge lengths (``pinhole_edges_on_model_quad``, roll-proof; no view-angle correction).
 The power fit needs face-on captures of known distance, which these photos are not; it is left
 out. Markdown to stdout; JSON to ``--json`` (default ``results/real_photos_<dataset>.json``).
+
+The model must be made for the dataset's ``template.png`` and ``marker.json`` (a different
+marker size is warned about: ranges then scale by the ratio). No model was trained for it yet.
+A first run with the untrained physics model (``export.onnx_export.export_physics_model`` on the
+template; only the keypoint detector) found 0 of 26 photos on inner8x5, inner8x5_undistorted and
+full10x7 (mostly "quad not convex or mirrored" and "photometric check failed": keypoints on a
+repetitive chessboard match the wrong squares), and issue 2's SIFT reference 0 of 26; neither
+false-alarmed on the 28 absent photos (``results/real_photos_*_physics_untrained.json``). With
+the true corners fed to the same Ranger (a throwaway check), ``Ranger(camera=...)`` gives back
+``range_m`` to 0.00 % on every photo of all three folders: labels, camera files and the runtime's
+lens handling agree. Note for training on inner8x5: on the sheet the squares go on beyond its
+outline (one more row of full squares above and below, half-squares left and right).
 """
 from __future__ import annotations
 
@@ -125,7 +151,6 @@ import json
 import math
 import sys
 import time
-import warnings
 from pathlib import Path
 
 import numpy as np
@@ -239,11 +264,12 @@ def print_gt_tables(s: dict) -> None:
     rows = []
     for cam in rpd.CAMERAS:
         x = c[cam]
-        rows.append([cam, len(x["photos"]), f(x["rms_px"]), f"{f(x['reproj_rms_px']['median'], 2)} / {f(x['reproj_rms_px']['max'], 2)}",
+        rows.append([cam, len(x["photos"]), f(x["rms_px"]),
+                     f"{f(x['reproj_rms_px']['median'], 2)} / {f(x['reproj_rms_px']['max'], 2)}",
                      p(x["fx_rel_sigma"]), p(x["pose_range_sigma_rel"]["median"]),
                      f"{p(x['loo_range_rel']['median'])} / {p(x['loo_range_rel']['max'])}",
-                     " ; ".join(f"{m} {f(x['loo_corner_rms_px'][m]['median'], 2)} / {f(x['loo_corner_rms_px'][m]['max'], 2)}"
-                                for m in rpd.MARKERS),
+                     " ; ".join(f"{m} {f(x['loo_corner_rms_px'][m]['median'], 2)} / "
+                                f"{f(x['loo_corner_rms_px'][m]['max'], 2)}" for m in rpd.MARKERS),
                      p(max(v["max"] for v in x["calib_flag_range_rel"].values()), 2)])
     print(md_table(["camera", "photos", "calib RMS px", "pose RMS px median / max", "fx 1-sigma",
                     "range sigma (pose fit) median", "LOO range diff median / max", "LOO outline RMS px median / max",
@@ -308,7 +334,6 @@ def make_ranger(model, camera_file, camera, detector: str, log=print):
             raise
         msg = (f"WARNING: this markerdepth's Ranger takes no camera= ({e}); falling back to hfov_deg="
                f"{camera.hfov_deg:.3f} of {Path(camera_file).name}: no lens distortion, principal point at the centre")
-        warnings.warn(msg, stacklevel=1)
         log(msg)
         return Ranger(model, hfov_deg=camera.hfov_deg, threads=1, detector=detector), "hfov_fallback"
 
@@ -321,6 +346,17 @@ def _quad_size(c) -> float:
     from markerdepth.geometry import shoelace_area
 
     return math.sqrt(max(float(shoelace_area(np.asarray(c))), 1e-9))
+
+
+def pinhole_edges_range(ideal, intr, spec) -> float:
+    """The thesis' pinhole formula on the quad's edge lengths instead of its axis-aligned box
+    (so that it survives roll): mean of ``W fx / mean(top, bottom edge)`` and ``H fy /
+    mean(left, right edge)``, ideal pixels. No pose, no view-angle correction."""
+    from markerdepth.geometry import edge_lengths
+
+    e = edge_lengths(np.asarray(ideal)[None])[0]  # TL-TR, TR-BR, BR-BL, BL-TL
+    fx, fy = float(intr[0]), float(intr[1])
+    return 0.5 * (spec.width_m * fx / (0.5 * (e[0] + e[2])) + spec.height_m * fy / (0.5 * (e[1] + e[3])))
 
 
 def summarize(rows: list[dict], n_absent: int, fa: int) -> dict:
@@ -382,7 +418,8 @@ def cmd_evaluate(a) -> int:
             sift = ClassicalReference(tpl)
         except ValueError as e:
             print(f"SIFT reference: not usable on this template ({e})")
-    methods = [f"model_{d}" for d in detectors] + ["ippe_on_model_quad", "formula_on_model_quad"] \
+    methods = [f"model_{d}" for d in detectors] + ["ippe_on_model_quad", "formula_on_model_quad",
+                                                   "pinhole_edges_on_model_quad"] \
         + (["sift_reference_ippe"] if sift is not None else [])
     per = {m: [] for m in methods}
     t0 = time.time()
@@ -416,7 +453,7 @@ def cmd_evaluate(a) -> int:
             c = np.asarray(res["corners_px"], np.float64) if res.get("found") else None
             add(f"model_{det}", res.get("found"), c, res.get("range_m"),
                 {"ms": res.get("ms"), "score": res.get("score"), "range_sigma_m": res.get("range_sigma_m"),
-                 **({"error": res["error"]} if "error" in res else {})})
+                 **{k: res[k] for k in ("error", "reason") if res.get(k)}})
             if det == "auto":
                 quad = c
         if quad is not None:
@@ -425,9 +462,10 @@ def cmd_evaluate(a) -> int:
                 float(pnp_range(ideal[None], cam.intrinsics, spec.width_m, spec.height_m)["range_m"][0]))
             add("formula_on_model_quad", True, quad,
                 float(formula_range(ideal[None], cam.intrinsics, spec.width_m, spec.height_m)[0]))
+            add("pinhole_edges_on_model_quad", True, quad, pinhole_edges_range(ideal, cam.intrinsics, spec))
         else:
-            add("ippe_on_model_quad", False)
-            add("formula_on_model_quad", False)
+            for m in ("ippe_on_model_quad", "formula_on_model_quad", "pinhole_edges_on_model_quad"):
+                add(m, False)
         if sift is not None:
             img = read_image(rec.image, gray=True)
             d = sift.detect(img)
@@ -453,7 +491,8 @@ def cmd_evaluate(a) -> int:
                 found = bool(rg.detect(read_image(rec.image, gray=not rg.wants_colour)).found)
             row[f"model_{det}"] = found
             fa[f"model_{det}"] += found
-        fa["ippe_on_model_quad"] = fa["formula_on_model_quad"] = fa["model_auto"]
+        for m in ("ippe_on_model_quad", "formula_on_model_quad", "pinhole_edges_on_model_quad"):
+            fa[m] = fa["model_auto"]
         if sift is not None:
             found = bool(sift.detect(read_image(rec.image, gray=True)).found)
             row["sift_reference_ippe"] = found
@@ -468,7 +507,8 @@ def cmd_evaluate(a) -> int:
                    for g, f in groups.items()} for m in methods}
     out = {"schema": "markerdepth-real-photos/1", "dataset": str(ds), "model": str(a.model), "marker": spec.to_json(),
            "camera_mode": {f"{d}/{c}": v for (d, c), v in modes.items()},
-           "wrong_corners_rule": f"found with corner RMS > min({a.wrong_px} px, {a.wrong_frac:.0%} of sqrt(true quad area))",
+           "wrong_corners_rule": f"found with corner RMS > min({a.wrong_px} px, {a.wrong_frac:.0%} of "
+                                 "sqrt(true quad area))",
            "n_present": len(present), "n_absent": len(absent), "summary": summary, "photos": per,
            "absent": absent_rows, "seconds": round(time.time() - t0, 1), "host": host_info()}
     gt_path = ds / "ground_truth.json"

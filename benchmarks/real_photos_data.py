@@ -27,7 +27,6 @@ import os
 import shutil
 import subprocess
 import tarfile
-import tempfile
 from pathlib import Path
 
 import cv2
@@ -286,7 +285,8 @@ def find_corners(gray: np.ndarray) -> tuple[np.ndarray | None, dict]:
     crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 100, 1e-4)
     out = g.astype(np.float32).copy()
     halves = {}
-    for name, cols, frac in (("outer_columns", [0, PATTERN[0] - 1], 0.25), ("inner_columns", list(range(1, PATTERN[0] - 1)), 0.4)):
+    for name, cols, frac in (("outer_columns", [0, PATTERN[0] - 1], 0.25),
+                             ("inner_columns", list(range(1, PATTERN[0] - 1)), 0.4)):
         half = int(max(2, min(11, math.floor(frac * spacing))))
         pts = np.ascontiguousarray(out[:, cols].reshape(-1, 1, 2))
         pts = cv2.cornerSubPix(gray, pts, (half, half), (-1, -1), crit)
@@ -445,7 +445,8 @@ def ground_truth(files_dir, square_m: float = SQUARE_M, log=print) -> dict:
                  "pose_range_sigma_rel": float(math.sqrt(g @ cov @ g) / np.linalg.norm(tvec)),
                  "loo_range_rel": float(np.linalg.norm(tv2) / np.linalg.norm(tvec) - 1.0),
                  "loo_rvec": rv2.tolist(), "loo_tvec_m": tv2.tolist(), "corner_info": grids[n][1],
-                 "calib_flag_range_rel": {k: float(v["range_rel"][i] / np.linalg.norm(tvec) - 1.0) for k, v in sens.items()},
+                 "calib_flag_range_rel": {k: float(v["range_rel"][i] / np.linalg.norm(tvec) - 1.0)
+                                          for k, v in sens.items()},
                  "markers": {}}
             loo["range"].append(p["loo_range_rel"])
             for m, outer in outers.items():
@@ -580,7 +581,8 @@ def printed_extent(files_dir, gt: dict, square_m: float = SQUARE_M) -> dict:
             xy = np.asarray(xy, np.float64).reshape(-1, 2)
             uv = _project(np.concatenate([xy * square_m, np.zeros((len(xy), 1))], 1), p["rvec"], p["tvec_m"], K, D)
             ok = np.all((uv >= 0) & (uv <= size - 1), axis=1)
-            v = cv2.remap(im, uv[:, None, 0].astype(np.float32), uv[:, None, 1].astype(np.float32), cv2.INTER_LINEAR).ravel()
+            v = cv2.remap(im, uv[:, None, 0].astype(np.float32), uv[:, None, 1].astype(np.float32),
+                          cv2.INTER_LINEAR).ravel()
             return np.where(ok, v, np.nan)
 
         def edge(start, d, white_pt):
