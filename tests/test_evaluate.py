@@ -152,13 +152,26 @@ def test_area_table_mode_area_model_not_worse_than_power_fit(tmp_path):
     m = json.loads((out / "metrics.json").read_text())
     assert set(m["tables"]) == {"clock", "scenery", "art_box"}
     assert m["tables"]["clock"]["power_fit"]["b"] == pytest.approx(-0.1892, rel=0.01)
+    assert m["lam"] is None and m["prior_selection"] == "cross-validation"
+    tie = 1e-9  # the same fit up to float rounding
     for name, t in m["tables"].items():
-        assert t["loo"]["power_fit"]["n"] == t["n"] and t["loo"]["area_model"]["n"] == t["n"]
-        # the learned variant must not be worse than the power fit (mean relative error, LOO)
-        assert t["loo"]["area_model"]["mean_rel_err"] <= t["loo"]["power_fit"]["mean_rel_err"], name
+        loo = t["loo"]
+        assert loo["power_fit"]["n"] == t["n"] and loo["area_model"]["n"] == t["n"]
+        # the learned variant, its prior chosen inside every fold, must not be worse than the
+        # power fit on the held-out rows (thesis accuracy and mean / median relative error, LOO)
+        assert loo["area_model"]["thesis_accuracy_pct"] >= loo["power_fit"]["thesis_accuracy_pct"] - tie, name
+        assert loo["area_model"]["mean_rel_err"] <= loo["power_fit"]["mean_rel_err"] + tie, name
+        assert loo["area_model"]["median_rel_err"] <= loo["power_fit"]["median_rel_err"] + tie, name
+        li = t["loo_interior"]
+        assert li["area_model"]["thesis_accuracy_pct"] >= li["power_fit"]["thesis_accuracy_pct"] - tie, name
+        pc = t["area_model"]["prior_choice"]
+        assert pc["n_candidates"] > 2 and pc["cv_mean_rel_err"] is not None and pc["reason"]
+        assert all(r["area_model_prior"] for r in t["rows"])
+        assert m["verdict"][name] == {"mean_rel_err": True, "median_rel_err": True}
     assert m["verdict"]["pooled"] == {"mean_rel_err": True, "median_rel_err": True}
     assert (out / "loo_est_vs_actual.png").stat().st_size > 0
-    assert "leave-one-out" in (out / "report.md").read_text()
+    report = (out / "report.md").read_text()
+    assert "leave-one-out" in report and "chosen prior" in report and "power fit (no prior)" in report
 
 
 def test_area_model_recovers_the_pinhole_law():

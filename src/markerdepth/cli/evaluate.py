@@ -19,7 +19,9 @@ The power fit comes from --fit-baseline (face-on captures with range_m, and corn
 images) or else from the fit stored in the model at training time.
 
 Area-table mode (--tables): leave-one-out comparison of the power fit and the area-only
-learned model on captured area tables (needs torch).
+learned model on captured area tables (needs torch). The area model's prior (strength,
+exponent centre, residual weighting; the power fit itself is a candidate) is chosen by
+cross-validation inside every fold; --lam fixes the former pinhole prior instead.
 
 examples:
   markerdepth evaluate --model run/marker.onnx --labels test/labels.jsonl \\
@@ -38,7 +40,9 @@ def register(sub) -> None:
     p.add_argument("--area", default="box", choices=("box", "quad"),
                    help="area for the curves: the thesis' box (default) or the true quad")
     p.add_argument("--tables", nargs="+", metavar="TABLE.csv", help="area-table mode: captured area tables")
-    p.add_argument("--lam", type=float, default=None, help="area-table mode: the area model's regularisation")
+    p.add_argument("--lam", type=float, default=None,
+                   help="area-table mode: fix the area model's pinhole prior at this strength "
+                        "(default: the prior is chosen by cross-validation)")
     p.add_argument("--out", required=True, metavar="REPORT", help="output folder")
     p.set_defaults(func=run)
 
@@ -52,6 +56,11 @@ def run(args) -> int:
         from ..evaluate_tables import evaluate_tables
 
         metrics = evaluate_tables(args.tables, args.out, args.lam)
+        for name, t in metrics["tables"].items():
+            pc = t["area_model"].get("prior_choice")
+            if pc is not None:
+                cv = "—" if pc["cv_mean_rel_err"] is None else f"{100 * pc['cv_mean_rel_err']:.2f} %"
+                print(f"{name}: area model prior {pc['prior']['name']} (CV mean rel. err {cv}; {pc['reason']})")
     else:
         if not args.model or not args.labels:
             raise InputError("give --model RUN/marker.onnx and --labels TEST/labels.jsonl (or --tables CSV...)")
