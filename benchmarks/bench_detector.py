@@ -99,6 +99,11 @@ def main(argv=None) -> int:
     ap.add_argument("--refine", metavar="JSON", help='override refiner settings, e.g. \'{"max_pixels": 600}\'')
     ap.add_argument("--proposer", metavar="JSON", help='override the learned detector\'s settings (ProposerConfig), '
                     'e.g. \'{"region_level_match": true}\'')
+    ap.add_argument("--grey", action="store_true", help="range grey copies of the frames (a mono sensor)")
+    ap.add_argument("--k1", type=float, default=0.0,
+                    help="render the frames through a lens with this radial distortion (e.g. -0.3) and range them "
+                         "with that camera (Ranger(camera=...)); 0: an ideal pinhole camera")
+    ap.add_argument("--max-roll", type=float, default=20.0, help="largest roll of the held-out scenes (default 20)")
     ap.add_argument("--json", help="also write the numbers as JSON here")
     args = ap.parse_args(argv)
     if args.frames < 1 or args.absent < 0 or args.repeat < 1:
@@ -140,15 +145,25 @@ def main(argv=None) -> int:
     w_m, h_m = float(m["width_m"]), float(m["height_m"])
     hfov = args.hfov if args.hfov is not None else float(meta["camera"].get("hfov_deg") or
                                                          meta["camera"].get("calibrated_hfov_deg"))
+    from markerdepth.camera import Camera
+
+    camera = Camera.from_hfov(hfov, 640, 480)
+    if args.k1:  # the same intrinsics, a real lens: the frames rendered through it, ranged with its camera file
+        camera = camera.with_(dist=[args.k1, 0.0, 0.0, 0.0, 0.0])
     for r in rangers.values():
-        r.hfov_deg = hfov
+        r.hfov_deg, r.camera = (None, camera) if args.k1 else (hfov, None)
+        r._cameras.clear()
     tpl = decode_template(meta["template"], args.model)
     tpl = tpl if tpl.ndim == 3 else cv2.cvtColor(tpl, cv2.COLOR_GRAY2BGR)
     k = w_m / 0.40
-    cfg = heldout_config(hfov_deg=(hfov, hfov), range_m=(0.6 * k, 6.0 * k))
+    cam = {"camera": camera.to_dict()} if args.k1 else {}
+    cfg = heldout_config(hfov_deg=(hfov, hfov), range_m=(0.6 * k, 6.0 * k), max_roll_deg=args.max_roll, **cam)
     frames, labels = render_set(tpl, w_m, h_m, cfg, args.frames, SEED_FRAMES + args.seed, "render scenes")
-    absent, _ = render_set(tpl, w_m, h_m, heldout_config(hfov_deg=(hfov, hfov), absent_fraction=1.0), args.absent,
-                           SEED_ABSENT + args.seed, "render absent scenes")
+    absent, _ = render_set(tpl, w_m, h_m, heldout_config(hfov_deg=(hfov, hfov), absent_fraction=1.0, **cam),
+                           args.absent, SEED_ABSENT + args.seed, "render absent scenes")
+    if args.grey:
+        frames = [cv2.cvtColor(f, cv2.COLOR_BGR2GRAY) for f in frames]
+        absent = [cv2.cvtColor(f, cv2.COLOR_BGR2GRAY) for f in absent]
     for f in frames[:3]:
         for r in rangers.values():
             r.range(f)
@@ -179,6 +194,7 @@ def main(argv=None) -> int:
             scores[n]["per_frame_ratio_vs_classical"] = float(np.median(np.asarray(ms[n][:nf]) /
                                                                        np.asarray(ms["classical"][:nf])))
     out = {"benchmark": "bench_detector", "model": str(args.model), "marker": m, "hfov_deg": hfov,
+           "grey": bool(args.grey), "k1": args.k1, "max_roll_deg": args.max_roll,
            "range_m": [0.6 * k, 6.0 * k], "frames": nf, "absent": len(absent), "targets_issue4": TARGETS,
            "seeds": [SEED_FRAMES + args.seed, SEED_ABSENT + args.seed], "repeat": args.repeat,
            "overrides": {"refine": args.refine, "proposer": args.proposer}, "detectors": scores,
@@ -192,8 +208,10 @@ def main(argv=None) -> int:
 
 def report(out: dict) -> None:
     s = out["detectors"]
+    extra = "".join(f", {t}" for t, on in (("grey frames", out.get("grey")), (f"lens k1 {out.get('k1')}", out.get("k1")),
+                                           (f"roll <= {out.get('max_roll_deg')}", True)) if on)
     print(f"\n#### bench_detector: {out['marker'].get('name')} ({out['marker']['width_m']} x "
-          f"{out['marker']['height_m']} m), hfov {out['hfov_deg']:g}, {out['frames']} scenes + "
+          f"{out['marker']['height_m']} m), hfov {out['hfov_deg']:g}{extra}, {out['frames']} scenes + "
           f"{out['absent']} without the marker\n")
     rows = []
     for n, v in s.items():

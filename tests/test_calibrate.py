@@ -129,13 +129,15 @@ def test_board_recovers_the_lens_and_agrees_with_opencv(result):
 def test_unreadable_and_boardless_images_are_reported_the_rest_used(photos, tmp_path):
     broken = tmp_path / "broken.png"
     broken.write_bytes(b"\x89PNG not really")
+    stray = ("stray", np.full((459, 612), 128, np.uint8))  # first, another size, no board: decides nothing
     blank = ("blank", np.full((480, 640), 128, np.uint8))
-    small = ("small", np.full((240, 320), 128, np.uint8))
-    res = calibrate_board([broken, blank, small] + photos[:6], BOARD)
+    first = photos[0][1] if isinstance(photos[0], tuple) else cv2.imread(str(photos[0]), cv2.IMREAD_GRAYSCALE)
+    small = ("small", cv2.resize(first, (320, 240), interpolation=cv2.INTER_AREA))  # a board, another camera
+    res = calibrate_board([stray, broken, blank, small] + photos[:6], BOARD)
     assert "not a readable image" in res.rejected[str(broken)]
-    assert "not found" in res.rejected["blank"]
+    assert "not found" in res.rejected["blank"] and "not found" in res.rejected["stray"]
     assert "320x240" in res.rejected["small"] and "640x480" in res.rejected["small"]
-    assert len(res.used) + len(res.rejected) == 9 and len(res.used) >= 4
+    assert len(res.used) + len(res.rejected) == 10 and len(res.used) >= 4
     assert abs(res.camera.fx / TRUE.fx - 1) < 0.005
 
 

@@ -195,11 +195,12 @@ def _load_gray(item, name: str) -> np.ndarray:
 def detect_board_views(images, board: Board) -> tuple[list[BoardView], dict[str, str], tuple[int, int] | None]:
     """Find the board in every image (paths, arrays or ``(name, array)`` pairs).
 
-    Returns ``(views, rejected, image_size)``: an image that cannot be read, whose size differs
-    from the first readable one, or where the board is not found goes to ``rejected``
-    (name -> reason); ``image_size`` is ``(W, H)`` of the first readable image (None if none).
+    Returns ``(views, rejected, image_size)``: an image that cannot be read, where the board is
+    not found, or whose size differs from that of most photos showing the board goes to
+    ``rejected`` (name -> reason); ``image_size`` is ``(W, H)`` of those (None if none). A stray
+    photo of another size (even the first) does not decide the camera.
     """
-    views, rejected, size = [], {}, None
+    found, rejected = [], {}
     for i, item in enumerate(images):
         name = _item_name(item, i)
         try:
@@ -208,17 +209,21 @@ def detect_board_views(images, board: Board) -> tuple[list[BoardView], dict[str,
             msg = str(e)
             rejected[name] = msg[len(name) + 2:] if msg.startswith(name + ": ") else msg
             continue
-        wh = (gray.shape[1], gray.shape[0])
-        if size is None:
-            size = wh
-        if wh != size:
-            rejected[name] = f"image is {wh[0]}x{wh[1]}, the first was {size[0]}x{size[1]} (one camera, one size)"
-            continue
         pts, why = find_board_corners(gray, board)
         if pts is None:
             rejected[name] = why
         else:
-            views.append(BoardView(name, pts[0], pts[1]))
+            found.append(((gray.shape[1], gray.shape[0]), BoardView(name, pts[0], pts[1])))
+    if not found:
+        return [], rejected, None
+    sizes = [wh for wh, _ in found]
+    size = max(set(sizes), key=lambda wh: (sizes.count(wh), -sizes.index(wh)))
+    views = []
+    for wh, view in found:
+        if wh == size:
+            views.append(view)
+        else:
+            rejected[view.name] = f"image is {wh[0]}x{wh[1]}, most board photos are {size[0]}x{size[1]} (one camera, one size)"
     return views, rejected, size
 
 
@@ -471,7 +476,8 @@ def calibrate_board(images, board: Board, lens: str = "standard",
         raise InputError(f"--lens: {lens!r} is not one of {', '.join(LENSES)}")
     views, rejected, size = detect_board_views(images, board)
     if size is None:
-        raise InputError("calibration refused: no readable image." + _rejected_summary(rejected))
+        raise InputError(f"calibration refused: 0 usable view(s) of the {board.describe()} (none readable "
+                         "with the board found)." + _rejected_summary(rejected))
     return calibrate_views(views, size, board, lens, limits, rejected)
 
 
