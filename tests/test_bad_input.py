@@ -79,3 +79,25 @@ def test_a_degenerate_camera_is_refused_and_a_non_finite_range_is_never_found(ti
     res = r.range(img)
     assert not res["found"] and res["range_m"] is None and "non-finite" in res["reason"]
     json.dumps(res, allow_nan=False)
+
+
+def test_output_paths_are_checked_before_any_work(tmp_path, capsys):
+    """A path that is a file where a folder is wanted (or the reverse), or a folder that cannot
+    be written: every command refuses at once, naming the option, and trains nothing."""
+    import time
+
+    from markerdepth.cli import main
+
+    blocker = tmp_path / "a_file"
+    blocker.write_text("x", encoding="utf-8")
+    t0 = time.perf_counter()
+    assert main(["train", "--template", "nope.png", "--width-m", "0.4", "--height-m", "0.3", "--hfov", "62",
+                 "--out", str(blocker)]) == 2
+    assert "--out" in capsys.readouterr().err
+    assert main(["infer", "--model", "m.onnx", "--out", str(tmp_path), "x.jpg"]) == 2
+    assert "is a folder" in capsys.readouterr().err
+    assert main(["infer", "--model", "m.onnx", "--annotate", str(blocker), "x.jpg"]) == 2
+    assert "--annotate" in capsys.readouterr().err
+    assert main(["evaluate", "--tables", "t.csv", "--out", str(blocker)]) == 2
+    assert "not a folder" in capsys.readouterr().err
+    assert time.perf_counter() - t0 < 10

@@ -36,3 +36,40 @@ def atomic_write_bytes(path, data: bytes) -> None:
 def atomic_write_text(path, text: str) -> None:
     with atomic_write(path, "w") as fh:
         fh.write(text)
+
+
+def check_output_dir(path, option: str = "--out") -> Path:
+    """Make sure ``path`` is (or can become) a writable folder, before any work is done:
+    created if missing, probed with a temporary file. Raises ``InputError`` naming ``option``
+    (a file in the way, no permission, a read-only disk)."""
+    from .errors import InputError
+
+    p = Path(path)
+    if p.exists() and not p.is_dir():
+        raise InputError(f"{option} {p}: exists and is not a folder")
+    try:
+        p.mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(prefix=".markerdepth-probe-", dir=p)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as e:
+        raise InputError(f"{option} {p}: cannot write there ({e.strerror or e})") from None
+    return p
+
+
+def check_output_file(path, option: str = "--out") -> Path:
+    """Make sure the file ``path`` can be written (its folder made and probed, the path not a
+    folder, an existing file writable), before any work is done; ``InputError`` otherwise."""
+    from .errors import InputError
+
+    p = Path(path)
+    if p.is_dir():
+        raise InputError(f"{option} {p}: is a folder, not a file")
+    check_output_dir(p.parent if str(p.parent) else Path("."), option)
+    if p.exists():
+        try:
+            with open(p, "ab"):
+                pass
+        except OSError as e:
+            raise InputError(f"{option} {p}: cannot write it ({e.strerror or e})") from None
+    return p

@@ -53,7 +53,9 @@ def run(args) -> int:
     from ..runtime import Ranger
 
     t0 = time.perf_counter()
-    out = Path(args.out)
+    from ..atomic import check_output_dir
+
+    out = check_output_dir(args.out)
     assets = resources.files("markerdepth") / "assets"
     template = read_image(Path(str(assets / "default_marker.png")), gray=False)
     marker = read_marker_json(Path(str(assets / "default_marker.json")))

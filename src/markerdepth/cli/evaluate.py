@@ -49,6 +49,9 @@ def register(sub) -> None:
 
 def run(args) -> int:
     from .. import report
+    from ..atomic import check_output_dir
+
+    check_output_dir(args.out)
 
     if args.tables:
         if args.model or args.labels:

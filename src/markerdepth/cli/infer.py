@@ -86,13 +86,15 @@ def run(args) -> int:
     from ..runtime import Ranger
     from ._progress import Progress
 
+    from ..atomic import check_output_dir, check_output_file
+
+    if args.out:
+        check_output_file(args.out)
+    ann = check_output_dir(args.annotate, "--annotate") if args.annotate else None
     camera = camera_from_args(args)
     rangers = [Ranger(m, hfov_deg=args.hfov, camera=camera, threads=args.threads, detector=args.detector)
                for m in args.model]
     paths = expand_image_inputs(args.inputs)
-    ann = Path(args.annotate) if args.annotate else None
-    if ann:
-        ann.mkdir(parents=True, exist_ok=True)
     out = open(args.out, "w", encoding="utf-8") if args.out else sys.stdout
     n_found = n_err = 0
     try:

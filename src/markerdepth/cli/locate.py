@@ -57,6 +57,10 @@ def run(args) -> int:
     from ..locate import locate_camera, observation_from_result, read_room_map
     from ..runtime import Ranger
 
+    from ..atomic import check_output_file
+
+    if args.out:
+        check_output_file(args.out)
     room = read_room_map(args.map)
     angle_sigma = check_positive(args.angle_sigma, "--angle-sigma")
     rangers = {}

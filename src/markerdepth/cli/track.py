@@ -144,7 +144,9 @@ def run(args) -> int:
         raise InputError(f"--max-reject: {args.max_reject} must be between 0 and 1")
     if args.window < 3:
         raise InputError(f"--window: {args.window} must be at least 3 frames")
-    out = Path(args.out)
+    from ..atomic import check_output_dir
+
+    out = check_output_dir(args.out)
     if out.exists() and not out.is_dir():
         raise InputError(f"--out: {out} exists and is not a folder")
     src = open_frames(args.input, max_frames=args.max_frames)

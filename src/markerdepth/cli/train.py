@@ -73,6 +73,9 @@ def run(args) -> int:
     from ..imageio import read_image
     from ..labels import make_marker_spec
 
+    from ..atomic import check_output_dir
+
+    check_output_dir(args.out)  # before 6-10 minutes of training, not after
     template = read_image(args.template, gray=False)
     marker = make_marker_spec(args.name or Path(args.template).stem, args.width_m, args.height_m)
     if args.hfov is not None:
