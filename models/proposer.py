@@ -113,8 +113,7 @@ def make_targets(corners: torch.Tensor, present: torch.Tensor, h: int, w: int):
 
 def proposer_loss(out: torch.Tensor, heat: torch.Tensor, off: torch.Tensor, weight: torch.Tensor,
                   reg_weight: float = 1.0) -> tuple[torch.Tensor, dict]:
-    """CenterNet focal loss on the heatmap plus a heat-weighted smooth-L1 on the regression
-    (the shape's under its best cyclic corner relabelling).
+    """CenterNet focal loss on the heatmap plus a heat-weighted smooth-L1 on the regression.
 
     out: ``(B, 12, h, w)``; heat, weight: ``(B, h, w)``; off: ``(B, 11, h, w)`` (``make_targets``).
     """
@@ -127,13 +126,8 @@ def proposer_loss(out: torch.Tensor, heat: torch.Tensor, off: torch.Tensor, weig
     pos_loss = -(((1 - p) ** 2) * torch.log(p))[pos].sum()
     neg_loss = -(((1 - heat) ** 4) * (p ** 2) * torch.log(1 - p))[~pos].sum()
     focal = (pos_loss + neg_loss) / n_pos
-    d = F.smooth_l1_loss(out[:, 1:4], off[:, :3], beta=0.02, reduction="none")
-    # the shape under the corner labelling it is nearest to: the four cyclic relabellings of the
-    # target (the same outline) compete, so the network learns the outline, not which corner
-    # is the template's TL (told apart photometrically at run time, see LearnedDetector.turns)
-    shape = torch.stack([F.smooth_l1_loss(out[:, 4:], torch.roll(off[:, 3:], 2 * k, dims=1), beta=0.02,
-                                          reduction="none").sum(1) for k in range(4)]).min(0).values
-    reg = 0.5 * d[:, 0:2].sum(1) + d[:, 2] + 4.0 * shape
+    d = F.smooth_l1_loss(out[:, 1:], off, beta=0.02, reduction="none")
+    reg = 0.5 * d[:, 0:2].sum(1) + d[:, 2] + 4.0 * d[:, 3:].sum(1)
     reg = (reg * weight).sum() / weight.sum().clamp(min=1e-6)
     return focal + reg_weight * reg, {"focal": float(focal.detach()), "reg": float(reg.detach())}
 

@@ -237,3 +237,56 @@ def test_a_turned_tag_proposed_with_relabelled_corners_is_found():
         assert not res.found or _rms(res.corners, q) > 100
     finally:
         TPL = saved
+
+
+class RollLimitedProposer:
+    """Proposes the marker like a network trained for rolls up to 45 deg: only in the view (the
+    working frame as given, or turned by quarter turns) where its TL -> TR edge points right
+    within 45 deg; the corners exact, in the template's order, in that view's pixels."""
+
+    def __init__(self, quad, frame_size):
+        W, H = frame_size
+        w, h, sx, sy = working_size(W, H)
+        self.q = np.stack([(quad[:, 0] + 0.5) * sx - 0.5, (quad[:, 1] + 0.5) * sy - 0.5], 1)
+        self.size = (w, h)
+        self.views = []
+
+    def __call__(self, x):
+        _, h, w, _ = x.shape
+        # which turn is this view? (np.rot90 counter-clockwise by k: (x, y) -> (y, W - 1 - x) for k = 1)
+        W, H = self.size
+        maps = {0: lambda p: p, 1: lambda p: np.c_[p[:, 1], W - 1 - p[:, 0]],
+                2: lambda p: np.c_[W - 1 - p[:, 0], H - 1 - p[:, 1]], 3: lambda p: np.c_[H - 1 - p[:, 1], p[:, 0]]}
+        ks = [k for k in maps if (w, h) == ((W, H) if k % 2 == 0 else (H, W))]
+        out = np.zeros((12, h // 8, w // 8), np.float32)
+        for k in ks:
+            q = maps[k](self.q)
+            e = q[1] - q[0]
+            if abs(np.degrees(np.arctan2(e[1], e[0]))) <= 45 and self._is_view(x, k):
+                heat, reg, _ = make_targets(torch.from_numpy(q[None].astype(np.float32)), torch.tensor([True]),
+                                            h // 8, w // 8)
+                out[0], out[1:] = heat[0].numpy(), reg[0].numpy()
+                self.views.append(k)
+        return out
+
+    def _is_view(self, x, k):
+        return getattr(self, "small", None) is None or np.array_equal(x[0], np.rot90(self.small, k).astype(np.float32))
+
+
+@pytest.mark.parametrize("roll", [90, 180, 270])
+def test_a_turned_marker_is_found_by_turning_the_frame(roll):
+    c = np.array([320.0, 240.0])
+    base = _quad(0, 0, 200, 150, skew=5)
+    a = np.radians(roll)
+    R = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+    q = base @ R.T + c  # template order kept: TL is wherever the roll took it
+    img = _scene([q], seed=3)
+    small = cv2.resize(img, (320, 240), interpolation=cv2.INTER_AREA)  # the detector's working frame
+    prop = RollLimitedProposer(q, (640, 480))
+    prop.small = small
+    det = _detector(prop, any_roll=True).detect(img)
+    assert det.found, det.reason
+    assert _rms(det.corners, q) < 0.3 and prop.views == [roll // 90]  # in the turned view, the template's order
+    fixed = RollLimitedProposer(q, (640, 480))
+    fixed.small = small
+    assert not _detector(fixed, any_roll=False).detect(img).found

@@ -47,6 +47,7 @@ class TrainOptions:
     epochs: int = 300
     captured_weight: float = 5.0
     proposer: bool = True  # train the learned detector's proposer network (else: classical detector only)
+    any_roll: bool = True  # the learned detector also looks in the frame turned by quarter turns (portrait cameras)
     proposer_options: ProposerOptions = field(default_factory=ProposerOptions)
 
 
@@ -129,15 +130,16 @@ def _run(opt: TrainOptions, progress_factory, det_cfg, detector, captured_files,
                   "intrinsics": [f, f, (W - 1) / 2, (H - 1) / 2], "calibrated_hfov_deg": hfov,
                   "calibrated_from": len(captured.range_m)}
 
+    any_roll = bool(opt.proposer) and opt.any_roll
     base = dict(image_size=(W, H), hfov_deg=(hfov, hfov), range_m=tuple(opt.range_m),
                 max_view_angle_deg=opt.max_view_angle_deg, background_dir=opt.background_dir, camera=lens)
-    if opt.proposer:  # the learned detector is trained for rolls up to max_roll_deg: so is the regressor
+    if opt.proposer and not any_roll:  # the learned detector finds rolls up to max_roll_deg: so is the regressor trained
         base["max_roll_deg"] = float(opt.proposer_options.max_roll_deg)
 
     # 2. the learned detector's proposer; the regressor then learns from that detector's corners
     detect_with = det_cfg
     proposer = patch_net = proposer_report = None
-    pcfg = ProposerConfig(any_roll=bool(opt.proposer) and opt.proposer_options.max_roll_deg > 45.0)
+    pcfg = ProposerConfig(any_roll=any_roll)
     if opt.proposer:
         proposer, patch_net, proposer_report = train_proposer_stage(opt, SceneConfig(**base), hfov, progress_factory)
         meta = build_metadata(_template_for_file(opt.template_bgr, detector), opt.marker.to_json(), camera,

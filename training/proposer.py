@@ -30,7 +30,7 @@ class ProposerOptions:
     crop: tuple[int, int] = (160, 128)  # (w, h) training crops, multiples of 8
     lr: float = 3e-3
     absent_fraction: float = 0.12
-    max_roll_deg: float = 180.0  # any roll (portrait cameras): the networks learn the outline, any labelling
+    max_roll_deg: float = 45.0  # the networks' rolls; others are found by turning the frame (ProposerConfig.any_roll)
     grey_fraction: float = 0.3  # training crops and patches shown as grey (mono sensors)
     hfov_spread: float = 0.25  # scenes use hfov * (1 -+ spread): the net must not learn one lens
     seed: int = 0
@@ -172,11 +172,10 @@ def evaluate_proposer(model, stack: SceneStack, stride: int, size_norm: float, b
                     if np.linalg.norm(c.mean(0) - truth.mean(0)) < 0.25 * size:
                         best = (sc, c)
                         break
-                if best is not None:  # corner error under the nearest labelling (any-roll networks)
+                if best is not None:
                     hits += 1
                     top_present.append(best[0])
-                    errs.append(min(float(np.sqrt(((np.roll(best[1], -k, axis=0) - truth) ** 2).sum(1).mean()))
-                                    for k in range(4)))
+                    errs.append(float(np.sqrt(((best[1] - truth) ** 2).sum(1).mean())))
     errs_a = np.asarray(errs) if errs else np.full(1, np.nan)
     return {"recall_top3": hits / max(1, n_present), "n_present": n_present, "n_absent": len(scores_absent),
             "corner_rms_median_px": float(np.median(errs_a)), "corner_rms_p90_px": float(np.percentile(errs_a, 90)),
@@ -246,10 +245,7 @@ def patch_batch(stack: SceneStack, idx: np.ndarray, rng: np.random.Generator):
     """``(patches (N, 64, 64, 3) float32, target (N, 8) float32)`` from perturbed true corners."""
     from markerdepth.detect.proposals import extract_patches, patch_square
 
-    # each pair relabelled by a random cyclic shift: the network refines an outline whatever
-    # corner it starts from (the proposer's labelling is any at any roll)
-    turns = rng.integers(0, 4, len(idx))
-    truth = [np.roll(stack.corners[i].astype(np.float64), -int(k), axis=0) for i, k in zip(idx, turns)]
+    truth = [stack.corners[i].astype(np.float64) for i in idx]
     starts = np.stack([_perturb(t, rng) for t in truth])
     patches = np.empty((len(idx), 64, 64, 3), np.float32)
     target = np.empty((len(idx), 8), np.float32)

@@ -54,11 +54,13 @@ def register(sub) -> None:
     p.add_argument("--proposer-epochs", type=int, default=8, help="proposer training epochs (default 8)")
     p.add_argument("--patch-steps", type=int, default=1000,
                    help="training steps of the patch network, 128 patches each (default 1000)")
-    p.add_argument("--max-roll", type=float, default=180.0,
-                   help="largest camera roll the detector is trained for, degrees (default 180: any roll, "
-                        "portrait cameras included; the networks learn the outline and every corner "
-                        "labelling is screened photometrically). Below 45 the old template-ordered "
-                        "training is kept")
+    p.add_argument("--max-roll", type=float, default=45.0,
+                   help="largest roll the detector networks are trained for, degrees (default 45). Any other "
+                        "roll (a portrait camera, a marker upside down) is found by proposing again in the "
+                        "frame turned by 90, 270 and 180 degrees when nothing is found as it is (see --fixed-roll)")
+    p.add_argument("--fixed-roll", action="store_true",
+                   help="do not look in turned frames (a camera that is never rolled by more than --max-roll: "
+                        "faster on frames without the marker); the range model is then trained for --max-roll only")
     p.set_defaults(func=run)
 
 
@@ -101,7 +103,7 @@ def run(args) -> int:
                        image_size=size, captured=args.captured, seed=args.seed, n_train=args.n_train,
                        n_val=args.n_val, range_m=(lo, hi), max_view_angle_deg=args.max_view_angle,
                        background_dir=args.backgrounds, workers=max(1, args.workers), epochs=args.epochs,
-                       proposer=not args.no_proposer,
+                       proposer=not args.no_proposer, any_roll=not args.fixed_roll,
                        proposer_options=ProposerOptions(n_train=args.proposer_scenes, epochs=args.proposer_epochs,
                                                         max_roll_deg=args.max_roll, patch_steps=args.patch_steps,
                                                         seed=args.seed))

@@ -70,8 +70,8 @@ class ProposerConfig:
     region_ecc_fallback: bool = False  # a keypoint quad the refiner refuses gets the keypoint detector's ECC (slow)
     try_rotations: bool = True   # each proposal refined is first screened with its corners relabelled by the
     # quarter turns under which the template looks alike (a tag: its border), see ``self_similar_turns``
-    any_roll: bool = False       # the networks were trained at any roll to find the outline whatever its
-    # labelling: every quarter turn is screened (models before this flag: False)
+    any_roll: bool = False       # nothing found at the networks' rolls (training's --max-roll, 45 deg): the
+    # working frame turned by 90, 270 and 180 deg and proposed again (portrait cameras; older models: False)
     check_slips: bool = True     # a fit must beat the template's slipped copies of itself (``self_similar_moves``)
     slip_min_corr: float = 0.8   # ... the copies that correlate with the template at least this much
     slip_margin: float = 0.02    # ... by at least this much unweighted correlation
@@ -131,7 +131,7 @@ class LearnedDetector:
         self.keypoints = keypoints
         self.refiner = refiner
         self.config = config or ProposerConfig()
-        self.turns = (1, 2, 3) if self.config.any_roll else self_similar_turns(refiner.template)
+        self.turns = self_similar_turns(refiner.template)
         self._moves: list | None = None  # self_similar_moves, made on first use
 
     @property
@@ -149,16 +149,32 @@ class LearnedDetector:
         small, scale, props = self._peaks(bgr)
         return [(s, self._corrected(small, scale, c)) for s, c in props]
 
-    def _peaks(self, bgr: np.ndarray):
-        """``(working frame, (sx, sy) frame px per working px, [(score, corners (4, 2)
-        working px)])``: the proposer's peaks as decoded, best first."""
+    def _working(self, bgr: np.ndarray):
+        """``(working frame, (sx, sy) working px per frame px)``."""
         cfg = self.config
         H, W = bgr.shape[:2]
         w, h, sx, sy = working_size(W, H, cfg.stride, cfg.work_pixels)
         small = bgr if (w, h) == (W, H) else cv2.resize(
             bgr, (w, h), interpolation=cv2.INTER_AREA if w < W else cv2.INTER_LINEAR)
-        out = self.run_proposer(small[None].astype(np.float32))
-        return small, (sx, sy), decode_proposals(out, cfg.stride, cfg.size_norm, cfg.min_score, cfg.max_candidates)
+        return small, (sx, sy)
+
+    def _peaks(self, bgr: np.ndarray, turn: int = 0, small=None):
+        """``(working frame, (sx, sy) frame px per working px, [(score, corners (4, 2)
+        working px)])``: the proposer's peaks as decoded, best first; ``turn``: the working frame
+        turned by ``turn`` quarter turns (counter-clockwise) first, the corners mapped back (the
+        networks know rolls up to their training's; the turned frames cover the others)."""
+        cfg = self.config
+        if small is None:
+            small, scale = self._working(bgr)
+        else:
+            small, scale = small
+        view = np.ascontiguousarray(np.rot90(small, turn)) if turn else small
+        out = self.run_proposer(view[None].astype(np.float32))
+        props = decode_proposals(out, cfg.stride, cfg.size_norm, cfg.min_score, cfg.max_candidates)
+        if turn:
+            A = _affine_from_grids(*(np.rot90(g, turn) for g in np.mgrid[0:small.shape[0], 0:small.shape[1]][::-1]))
+            props = [(sc, c @ A[:, :2].T + A[:, 2]) for sc, c in props]
+        return small, scale, props
 
     def _corrected(self, small: np.ndarray, scale: tuple[float, float], corners: np.ndarray) -> np.ndarray:
         """One peak's corners ``(4, 2)`` working px after ``patch_iters`` passes of the patch
@@ -302,14 +318,44 @@ class LearnedDetector:
             if fit.corners is not None:
                 return self._found(fit, 1.0, [], t0, "track")
         small, scale, props = self._peaks(bgr)
-        accepted, reasons = [], [] if props else ["no proposal above the score threshold"]
+        accepted, reasons = self._candidates(gray, small, scale, props, lens)
+        for turn in ((1, 3, 2) if self.config.any_roll and not accepted else ()):
+            # nothing at the networks' rolls: the frame turned (a portrait camera, a marker upside down);
+            # there every candidate is screened first and none gets the keypoint search (time on absent frames)
+            _, _, props = self._peaks(bgr, turn, (small, scale))
+            accepted, more = self._candidates(gray, small, scale, props, lens, first_pass=False)
+            reasons += more
+            if accepted:
+                break
+        if not accepted and self.config.fallback_classical:
+            det = self.keypoints.detect(gray)
+            if det.found:
+                fit = self._verified(gray, self._refine_direct(gray, det.corners, self.config.min_ecc, lens),
+                                     self.config.min_ecc, lens)
+                if fit.corners is None and not self.moves:
+                    fit = Fit(det.corners, det.ecc, "", None, _to_ideal(det.corners, lens), None)
+                if fit.corners is not None:
+                    return self._found(fit, det.score, [], t0, "classical")
+            reasons.append(f"classical: {det.reason or 'refused'}")
+        if not accepted:
+            reasons = reasons or ["no proposal above the score threshold"]
+            return Detection(False, reason="; ".join(reasons[:2]), ecc=None, ms=(time.perf_counter() - t0) * 1000)
+        accepted.sort(key=lambda a: -a[0])
+        _, fit, score, how = accepted[0]
+        return self._found(fit, score, [a[1].corners for a in accepted[1:]], t0, how)
+
+    def _candidates(self, gray: np.ndarray, small: np.ndarray, scale, props, lens, first_pass: bool = True):
+        """The proposals confirmed: ``([(ecc * score, Fit, score, how)], reasons of the refused)``.
+        In the ``first_pass`` the first proposal is refined unscreened and may get the keypoint
+        search; later proposals (and every one of a later pass) are screened first."""
+        accepted, reasons = [], []
         for score, raw in props:
             if accepted and score < self.config.copy_min_score:
                 break  # one marker found; weaker peaks are not looked at as copies
             corners = self._corrected(small, scale, raw)
             if any(np.linalg.norm(corners.mean(0) - a[1].corners.mean(0)) < 0.3 * _size(a[1].corners) for a in accepted):
                 continue  # a second peak on the marker already found
-            first = not reasons and not accepted
+            first = first_pass and not reasons and not accepted
             if not first and self.config.screen_min > 0:
                 sc = self._screen(gray, corners, lens)
                 if sc < self.config.screen_min:
@@ -323,21 +369,7 @@ class LearnedDetector:
             if any(np.linalg.norm(c.mean(0) - a[1].corners.mean(0)) < 0.5 * _size(a[1].corners) for a in accepted):
                 continue  # the same marker proposed twice
             accepted.append((fit.ecc * score, fit, score, how))
-        if not accepted and self.config.fallback_classical:
-            det = self.keypoints.detect(gray)
-            if det.found:
-                fit = self._verified(gray, self._refine_direct(gray, det.corners, self.config.min_ecc, lens),
-                                     self.config.min_ecc, lens)
-                if fit.corners is None and not self.moves:
-                    fit = Fit(det.corners, det.ecc, "", None, _to_ideal(det.corners, lens), None)
-                if fit.corners is not None:
-                    return self._found(fit, det.score, [], t0, "classical")
-            reasons.append(f"classical: {det.reason or 'refused'}")
-        if not accepted:
-            return Detection(False, reason="; ".join(reasons[:2]), ecc=None, ms=(time.perf_counter() - t0) * 1000)
-        accepted.sort(key=lambda a: -a[0])
-        _, fit, score, how = accepted[0]
-        return self._found(fit, score, [a[1].corners for a in accepted[1:]], t0, how)
+        return accepted, reasons
 
     @staticmethod
     def _found(fit: Fit, score, others, t0, mode) -> Detection:
