@@ -117,9 +117,7 @@ K without distortion (PNG), their corners projected without distortion and camer
 zero distortion: the comparison of a lens-aware run with one on ideal images.
 
 ``evaluate`` runs, per photo, ``markerdepth.runtime.Ranger(model, camera=CAMERA_FILE,
-threads=1).range(path)`` (the camera's file; a runtime without ``camera=`` gets the calibrated
-camera's ``hfov_deg`` instead, with a warning: then neither the lens nor the principal point is
-known to it) and reports found rate, false alarms on the 28 absent photos, corner RMS against
+threads=1).range(path)`` (the camera's file) and reports found rate, false alarms on the 28 absent photos, corner RMS against
 ``corners_px``, range relative error median / p90 / max, and "wrong corners" (found with corner
 RMS above min(10 px, 5 % of the marker's size): counted as false alarms, not as detections),
 per camera and per orientation; beside it, on the same photos: the project's keypoint detector
@@ -323,19 +321,10 @@ def cmd_build(a) -> int:
 
 # --------------------------------------------------------------------------- evaluate
 def make_ranger(model, camera_file, camera, detector: str, log=print):
-    """``Ranger(model, camera=CAMERA_FILE, threads=1)``; a runtime without ``camera=`` gets the
-    camera's ``hfov_deg`` (a warning: then no lens and no principal point)."""
+    """``(Ranger(model, camera=CAMERA_FILE, threads=1), "camera_file")``."""
     from markerdepth.runtime import Ranger
 
-    try:
-        return Ranger(model, camera=str(camera_file), threads=1, detector=detector), "camera_file"
-    except TypeError as e:
-        if "camera" not in str(e):
-            raise
-        msg = (f"WARNING: this markerdepth's Ranger takes no camera= ({e}); falling back to hfov_deg="
-               f"{camera.hfov_deg:.3f} of {Path(camera_file).name}: no lens distortion, principal point at the centre")
-        log(msg)
-        return Ranger(model, hfov_deg=camera.hfov_deg, threads=1, detector=detector), "hfov_fallback"
+    return Ranger(model, camera=str(camera_file), threads=1, detector=detector), "camera_file"
 
 
 def _corner_rms(found, truth) -> float:

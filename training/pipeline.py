@@ -139,7 +139,7 @@ def _run(opt: TrainOptions, progress_factory, det_cfg, detector, captured_files,
     # 2. the learned detector's proposer; the regressor then learns from that detector's corners
     detect_with = det_cfg
     proposer = patch_net = proposer_report = None
-    pcfg = ProposerConfig(any_roll=any_roll)
+    pcfg = ProposerConfig(any_roll=any_roll, grey_networks=bool(opt.proposer_options.grey))
     if opt.proposer:
         proposer, patch_net, proposer_report = train_proposer_stage(opt, SceneConfig(**base), hfov, progress_factory)
         meta = build_metadata(_template_for_file(opt.template_bgr, detector), opt.marker.to_json(), camera,
@@ -273,7 +273,7 @@ def train_proposer_stage(opt: TrainOptions, base, hfov: float, progress_factory)
     bar = progress_factory("train patch network", popt.patch_steps)
     patch_net, phist = train_patch_net(train, popt, steps=popt.patch_steps, progress=bar.update)
     bar.close()
-    ev = evaluate_proposer(model, val, 8, 32.0)
+    ev = evaluate_proposer(model, val, 8, 32.0, grey=popt.grey)
     absent, present = ev.pop("absent_scores"), ev.pop("present_scores")
     report = {"working_size": [w, h], "scenes": popt.n_train, "epochs": popt.epochs, "steps": steps,
               "seconds_render": round(t_render, 1), "seconds_train": round(hist["seconds"], 1),

@@ -31,7 +31,7 @@ class ProposerOptions:
     lr: float = 3e-3
     absent_fraction: float = 0.12
     max_roll_deg: float = 45.0  # the networks' rolls; others are found by turning the frame (ProposerConfig.any_roll)
-    grey_fraction: float = 0.3  # training crops and patches shown as grey (mono sensors)
+    grey: bool = True  # the networks see grey frames (replicated to BGR): colour and mono cameras alike
     hfov_spread: float = 0.25  # scenes use hfov * (1 -+ spread): the net must not learn one lens
     seed: int = 0
 
@@ -130,22 +130,24 @@ def _crop_batch(stack: SceneStack, idx: np.ndarray, crop: tuple[int, int], rng: 
     return imgs, corners, stack.present[idx] & inside
 
 
-def _photometric(imgs: np.ndarray, rng: np.random.Generator, grey_fraction: float = 0.0) -> np.ndarray:
-    """Cheap extra brightness / contrast jitter per crop (the renderer already damages scenes);
-    ``grey_fraction`` of the crops become grey in all three channels (a mono sensor's frame as
-    the runtime feeds it: a grey frame is replicated to BGR), with a random spectral weighting
-    (mono sensors do not weigh colours as BT.601 does)."""
+def _photometric(imgs: np.ndarray, rng: np.random.Generator, grey: bool = False) -> np.ndarray:
+    """Cheap extra brightness / contrast jitter per crop (the renderer already damages scenes).
+    ``grey``: every crop made grey in all three channels, as the runtime feeds grey networks
+    (``grey_view``); half of them with random channel weights instead of BT.601's, as a mono
+    sensor weighs the spectrum its own way."""
     x = imgs.astype(np.float32)
-    grey = rng.random(len(x)) < grey_fraction
-    if grey.any():
-        w = rng.dirichlet((3.0, 6.0, 4.0), int(grey.sum())).astype(np.float32)  # B, G, R weights near BT.601
-        x[grey] = (x[grey] * w[:, None, None, :]).sum(-1, keepdims=True)
+    if grey:
+        w = np.tile(np.float32([0.114, 0.587, 0.299]), (len(x), 1))  # B, G, R: OpenCV's BGR2GRAY
+        own = rng.random(len(x)) < 0.5
+        w[own] = rng.dirichlet((3.0, 6.0, 4.0), int(own.sum())).astype(np.float32)
+        x = np.repeat((x * w[:, None, None, :]).sum(-1, keepdims=True), 3, axis=-1)
     g = rng.uniform(0.75, 1.25, (len(x), 1, 1, 1)).astype(np.float32)
     b = rng.uniform(-20, 20, (len(x), 1, 1, 1)).astype(np.float32)
     return np.clip(x * g + b, 0, 255)
 
 
-def evaluate_proposer(model, stack: SceneStack, stride: int, size_norm: float, batch: int = 32) -> dict:
+def evaluate_proposer(model, stack: SceneStack, stride: int, size_norm: float, batch: int = 32,
+                      grey: bool = False) -> dict:
     """Top-1 proposals on full working frames: recall (centre within 25 % of the marker's size),
     median / p90 corner RMS error (working px) of the recalled ones, and the best peak's score on
     absent scenes (what the false-alarm threshold is set against)."""
@@ -155,7 +157,12 @@ def evaluate_proposer(model, stack: SceneStack, stride: int, size_norm: float, b
     scores_absent, errs, hits, n_present, top_present = [], [], 0, 0, []
     with torch.no_grad():
         for s in range(0, len(stack.images), batch):
-            out = model(torch.from_numpy(stack.images[s:s + batch].astype(np.float32))).numpy()
+            x = stack.images[s:s + batch]
+            if grey:
+                from markerdepth.detect.learned import grey_view
+
+                x = np.stack([grey_view(im) for im in x])
+            out = model(torch.from_numpy(x.astype(np.float32))).numpy()
             for k in range(out.shape[0]):
                 i = s + k
                 o = out[k].copy()
@@ -208,7 +215,7 @@ def train_proposer(train: SceneStack, opt: ProposerOptions, progress=None):
         for s in range(steps_per_epoch):
             idx = perm[s * opt.batch:(s + 1) * opt.batch]
             imgs, corners, present = _crop_batch(train, idx, opt.crop, rng)
-            x = torch.from_numpy(_photometric(imgs, rng, opt.grey_fraction))
+            x = torch.from_numpy(_photometric(imgs, rng, opt.grey))
             heat, off, wgt = make_targets(torch.from_numpy(corners), torch.from_numpy(present), ch // 8, cw // 8)
             out = model(x)
             loss, parts = proposer_loss(out, heat, off, wgt)
@@ -280,7 +287,7 @@ def train_patch_net(train: SceneStack, opt: ProposerOptions, steps: int = 2000, 
     for _ in range(steps):
         idx = rng.choice(present, size=batch)
         p, t = patch_batch(train, idx, rng)
-        out = model(torch.from_numpy(_photometric(p, rng, opt.grey_fraction)))
+        out = model(torch.from_numpy(_photometric(p, rng, opt.grey)))
         loss = F.smooth_l1_loss(out, torch.from_numpy(t), beta=0.5)
         optim.zero_grad(set_to_none=True)
         loss.backward()

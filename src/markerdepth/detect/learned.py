@@ -72,6 +72,8 @@ class ProposerConfig:
     # quarter turns under which the template looks alike (a tag: its border), see ``self_similar_turns``
     any_roll: bool = False       # nothing found at the networks' rolls (training's --max-roll, 45 deg): the
     # working frame turned by 90, 270 and 180 deg and proposed again (portrait cameras; older models: False)
+    grey_networks: bool = False  # the networks see the frame grey (replicated to BGR): trained so, colour and
+    # mono cameras give the same proposals (older models: colour)
     check_slips: bool = True     # a fit must beat the template's slipped copies of itself (``self_similar_moves``)
     slip_min_corr: float = 0.8   # ... the copies that correlate with the template at least this much
     slip_margin: float = 0.02    # ... by at least this much unweighted correlation
@@ -304,14 +306,12 @@ class LearnedDetector:
         ``lens``: the frame's camera when it has distortion (see the class docstring)."""
         t0 = time.perf_counter()
         img = np.asarray(image)
-        if img.ndim == 2:
-            bgr, gray = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR), img
-        elif img.ndim == 3 and img.shape[2] == 3:
-            bgr, gray = img, cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
-        else:
+        if not (img.ndim == 2 or (img.ndim == 3 and img.shape[2] == 3)):
             raise InputError(f"image: expected (H, W) grey or (H, W, 3) BGR, got shape {img.shape}")
         if img.dtype != np.uint8:
             raise InputError(f"image: expected uint8 pixels, got {img.dtype}")
+        gray = img if img.ndim == 2 else cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+        bgr = img if img.ndim == 3 and not self.config.grey_networks else cv2.cvtColor(gray, cv2.COLOR_GRAY2BGR)
         if hint is not None:
             fit = self._refine_direct(gray, np.asarray(hint, np.float64).reshape(4, 2), self.config.track_min_ecc, lens)
             fit = self._verified(gray, fit, self.config.track_min_ecc, lens)
@@ -383,6 +383,12 @@ class LearnedDetector:
             extra["others"] = [np.round(o, 3).tolist() for o in others]
         return Detection(True, corners=np.asarray(fit.corners, np.float64), score=conf, ecc=ecc,
                          ms=(time.perf_counter() - t0) * 1000, extra=extra)
+
+
+def grey_view(bgr: np.ndarray) -> np.ndarray:
+    """What grey networks see of a BGR (or grey) uint8 frame: its grey level in all three channels."""
+    g = bgr if bgr.ndim == 2 else cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY)
+    return cv2.cvtColor(g, cv2.COLOR_GRAY2BGR)
 
 
 def _to_ideal(raw: np.ndarray, lens) -> np.ndarray:
