@@ -64,6 +64,10 @@ class ProposerConfig:
     small_min_ecc: float = 0.9   # ... rising linearly to this at min_side_px (0.7 -> 0.9 over 30 -> 8 px)
     min_side_px: float = 8.0
     track_min_ecc: float = 0.6   # a tracked quad (previous frame's) is kept at this correlation
+    max_corner_sigma_px: float = 3.0  # a fit whose corners are this uncertain (1 sigma, the refiner's covariance) ...
+    max_corner_sigma_frac: float = 0.02  # ... or this share of its shortest side, whichever is larger, is refused:
+    # the template does not pin it down (measured, 289 held-out scenes + 1500 absent: right fits at most 2.9 px,
+    # wrong regions that pass the correlation gate 3.0 px and more)
     min_visible_frac: float = 0.5  # a quad mostly outside the frame is refused (extrapolated corners)
     fallback_classical: bool = False  # search the whole frame with keypoints when no proposal is confirmed (slow)
     screen_min: float = 0.3      # proposals after the first are refined only when the quick screen reaches this
@@ -210,9 +214,16 @@ class LearnedDetector:
             vis = visible_fraction(raw, size)
             if vis < self.config.min_visible_frac:
                 why = f"marker mostly outside the frame ({100 * vis:.0f} % inside)"
+        cov = _cov_to_raw(res.corner_cov, res.corners, lens)
+        if not why and cov is not None:
+            sig = float(np.sqrt(np.max(np.diag(cov))))
+            side = float(np.linalg.norm(np.roll(raw, -1, axis=0) - raw, axis=1).min())
+            limit = max(self.config.max_corner_sigma_px, self.config.max_corner_sigma_frac * side)
+            if sig > limit:
+                why = f"corners not pinned down (sigma {sig:.1f} px > {limit:.1f})"
         if why:
             return Fit(None, res.ecc, why)
-        return Fit(raw, res.ecc, "", _cov_to_raw(res.corner_cov, res.corners, lens), res.corners, res.corner_cov)
+        return Fit(raw, res.ecc, "", cov, res.corners, res.corner_cov)
 
     def _verified(self, gray: np.ndarray, fit: Fit, min_ecc: float, lens=None) -> Fit:
         """``fit`` checked against the template's slipped copies (``moves``): the unweighted
