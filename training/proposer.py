@@ -24,7 +24,7 @@ _STATE: dict = {}
 class ProposerOptions:
     n_train: int = 6000
     n_val: int = 400
-    epochs: int = 8
+    epochs: int = 16  # grey networks need the steps: 8 epochs 96.0 %, 16 epochs 97.7 % detected (bench_detector)
     batch: int = 32
     patch_steps: int = 1000  # training steps of the patch network (batches of 128 patches)
     crop: tuple[int, int] = (160, 128)  # (w, h) training crops, multiples of 8

@@ -51,7 +51,7 @@ def register(sub) -> None:
                    help="skip the learned detector (proposer and patch networks); the model then uses keypoints")
     p.add_argument("--proposer-scenes", type=int, default=6000,
                    help="320x240 scenes the proposer network is trained on (default 6000)")
-    p.add_argument("--proposer-epochs", type=int, default=8, help="proposer training epochs (default 8)")
+    p.add_argument("--proposer-epochs", type=int, default=16, help="proposer training epochs (default 16)")
     p.add_argument("--patch-steps", type=int, default=1000,
                    help="training steps of the patch network, 128 patches each (default 1000)")
     p.add_argument("--max-roll", type=float, default=45.0,

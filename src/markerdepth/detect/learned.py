@@ -332,9 +332,9 @@ class LearnedDetector:
         accepted, reasons = self._candidates(gray, small, scale, props, lens)
         for turn in ((1, 3, 2) if self.config.any_roll and not accepted else ()):
             # nothing at the networks' rolls: the frame turned (a portrait camera, a marker upside down);
-            # there every candidate is screened first and none gets the keypoint search (time on absent frames)
+            # there the best peak only, screened first, without the keypoint search (time on absent frames)
             _, _, props = self._peaks(bgr, turn, (small, scale))
-            accepted, more = self._candidates(gray, small, scale, props, lens, first_pass=False)
+            accepted, more = self._candidates(gray, small, scale, props[:1], lens, first_pass=False)
             reasons += more
             if accepted:
                 break
