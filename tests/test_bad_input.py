@@ -101,3 +101,34 @@ def test_output_paths_are_checked_before_any_work(tmp_path, capsys):
     assert main(["evaluate", "--tables", "t.csv", "--out", str(blocker)]) == 2
     assert "not a folder" in capsys.readouterr().err
     assert time.perf_counter() - t0 < 10
+
+
+def test_infer_batch_goes_on_past_a_missing_path_and_keeps_every_annotation(tiny_model, tmp_path):
+    from markerdepth.cli import main
+
+    rng = np.random.default_rng(5)
+    R, t = random_pose(rng, 0.8, 1.5, max_angle=20)
+    img, _ = warp_scene(default_template(), R, t, intrinsics_from_hfov(62, 640, 480))
+    for sub, name in (("a", "x.jpg"), ("a", "x.png"), ("b", "x.jpg")):
+        (tmp_path / sub).mkdir(exist_ok=True)
+        cv2.imwrite(str(tmp_path / sub / name), img)
+    out, ann = tmp_path / "r.jsonl", tmp_path / "ann"
+    inputs = [str(tmp_path / "a" / "x.jpg"), str(tmp_path / "nope.jpg"), str(tmp_path / "a" / "x.png"),
+              str(tmp_path / "b" / "x.jpg")]
+    assert main(["infer", "--model", str(tiny_model), "--hfov", "62", "--out", str(out), "--annotate", str(ann),
+                 *inputs]) == 0
+    rows = [json.loads(x) for x in out.read_text().splitlines()]
+    assert [r["image"] for r in rows] == inputs and "error" in rows[1] and not rows[1]["found"]
+    assert sum(r["found"] for r in rows) == 3
+    assert len(list(ann.iterdir())) == 3  # one annotated copy each, none overwritten
+    assert not (tmp_path / "r.jsonl.partial").exists()
+
+
+def test_a_results_file_another_run_is_writing_is_refused(tiny_model, tmp_path, capsys):
+    from markerdepth.cli import main
+
+    out = tmp_path / "r.jsonl"
+    out.write_text("old\n", encoding="utf-8")
+    (tmp_path / "r.jsonl.partial").write_text("", encoding="utf-8")
+    assert main(["infer", "--model", str(tiny_model), "--hfov", "62", "--out", str(out), str(tmp_path)]) == 2
+    assert "another run" in capsys.readouterr().err and out.read_text() == "old\n"

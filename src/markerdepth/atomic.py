@@ -73,3 +73,36 @@ def check_output_file(path, option: str = "--out") -> Path:
         except OSError as e:
             raise InputError(f"{option} {p}: cannot write it ({e.strerror or e})") from None
     return p
+
+
+@contextlib.contextmanager
+def results_writer(path):
+    """Write a results file the one way every command does: lines go to ``PATH.partial``
+    (created exclusively: a second run writing the same ``PATH`` is refused while the first
+    runs), which is moved onto ``PATH`` when the block ends normally. An interrupt or a crash
+    leaves ``PATH.partial`` with every line written so far, and ``PATH`` as it was. ``None``:
+    standard output."""
+    import sys
+
+    from .errors import InputError
+
+    if path is None:
+        yield sys.stdout
+        return
+    p = Path(path)
+    part = p.with_name(p.name + ".partial")
+    try:
+        fh = open(part, "x", encoding="utf-8")
+    except FileExistsError:
+        raise InputError(f"{p}: {part.name} exists: another run is writing it, or one was interrupted "
+                         "(keep what it holds, or remove it)") from None
+    except OSError as e:
+        raise InputError(f"{p}: cannot write ({e.strerror or e})") from None
+    ok = False
+    try:
+        yield fh
+        ok = True
+    finally:
+        fh.close()
+        if ok:
+            os.replace(part, p)

@@ -173,22 +173,43 @@ def read_area_table(path) -> AreaTable:
 IMAGE_EXTS = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp", ".pgm", ".ppm"}
 
 
-def expand_image_inputs(inputs) -> list[Path]:
+def expand_image_inputs(inputs, keep_missing: bool = False) -> list[Path]:
     """Files and folders (searched non-recursively, sorted) to a list of image paths.
 
     Files are kept whatever their extension (so a broken file is reported, not skipped);
-    folders contribute files with image extensions. A missing path raises ``InputError``.
+    folders contribute files with image extensions. A missing path raises ``InputError``, or
+    with ``keep_missing`` is kept (its reading then fails, and a batch reports it and goes on).
     """
     out: list[Path] = []
     for item in inputs:
         p = Path(item)
         if p.is_dir():
             out.extend(sorted(q for q in p.iterdir() if q.is_file() and q.suffix.lower() in IMAGE_EXTS))
-        elif p.exists():
+        elif p.exists() or keep_missing:
             out.append(p)
         else:
             raise InputError(f"{p}: no such file or folder")
     return out
+
+
+def unique_names(paths, suffix: str) -> list[str]:
+    """One output file name per input path: ``stem + suffix``, with as many parent folders (and
+    the extension) as it takes to keep inputs that share a stem apart (``a/x.jpg``, ``a/x.png``,
+    ``b/x.jpg`` -> ``a__x.jpg`` ...)."""
+    paths = [Path(p) for p in paths]
+    names = [p.stem for p in paths]
+    for depth in range(0, 64):
+        counts: dict[str, int] = {}
+        for n in names:
+            counts[n] = counts.get(n, 0) + 1
+        clash = {n for n, c in counts.items() if c > 1}
+        if not clash:
+            break
+        for i, p in enumerate(paths):
+            if names[i] in clash:
+                parts = p.resolve().parts
+                names[i] = "__".join([*parts[max(1, len(parts) - 1 - depth):-1], p.name])
+    return [n + suffix for n in names]
 
 
 def relpath(p, start) -> str:

@@ -13,7 +13,10 @@ ONNX model. Writes one JSON line per image (fields: image, found, range_m, depth
 view_angle_deg, tilt_deg, pan_deg, corners_px, corner_sigma_px, score, range_sigma_m,
 position_m, rotation; range_sigma_m includes the corners' own uncertainty, corner_sigma_px, where
 the learned detector fixed them).
-An image that cannot be read gets an "error" field and the run goes on.
+An image that cannot be read (or a path that does not exist) gets an "error" field and the run
+goes on. --out is written as OUT.partial and moved into place when the run ends: an interrupted
+run leaves OUT.partial (what was ranged so far, marked partial by its name) and never a
+half-written OUT; a second run writing the same OUT meanwhile is refused.
 Needs only numpy, opencv and onnxruntime."""
 
 
@@ -34,7 +37,7 @@ def register(sub) -> None:
     p.set_defaults(func=run)
 
 
-def annotate(image_path, results: list[dict], out_dir: Path) -> None:
+def annotate(image_path, results: list[dict], out_file: Path) -> None:
     """Draw each found quadrilateral (TL corner in red) with its range and sigma."""
     import cv2
     import numpy as np
@@ -58,7 +61,7 @@ def annotate(image_path, results: list[dict], out_dir: Path) -> None:
         cv2.putText(img, text, org, cv2.FONT_HERSHEY_SIMPLEX, 0.6, (0, 0, 0), 3, cv2.LINE_AA)
         cv2.putText(img, text, org, cv2.FONT_HERSHEY_SIMPLEX, 0.6, (255, 255, 255), 1, cv2.LINE_AA)
     ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 90])
-    atomic_write_bytes(out_dir / (Path(image_path).stem + "_annotated.jpg"), buf.tobytes())
+    atomic_write_bytes(out_file, buf.tobytes())
 
 
 def range_with_all(rangers, path) -> list[dict]:
@@ -82,11 +85,10 @@ def range_with_all(rangers, path) -> list[dict]:
 
 
 def run(args) -> int:
-    from ..labels import expand_image_inputs
+    from ..atomic import check_output_dir, check_output_file, results_writer
+    from ..labels import expand_image_inputs, unique_names
     from ..runtime import Ranger
     from ._progress import Progress
-
-    from ..atomic import check_output_dir, check_output_file
 
     if args.out:
         check_output_file(args.out)
@@ -94,27 +96,23 @@ def run(args) -> int:
     camera = camera_from_args(args)
     rangers = [Ranger(m, hfov_deg=args.hfov, camera=camera, threads=args.threads, detector=args.detector)
                for m in args.model]
-    paths = expand_image_inputs(args.inputs)
-    out = open(args.out, "w", encoding="utf-8") if args.out else sys.stdout
+    paths = expand_image_inputs(args.inputs, keep_missing=True)
+    names = unique_names(paths, "_annotated.jpg") if ann else []
     n_found = n_err = 0
-    try:
-        with Progress(len(paths), "infer", enabled=None if args.out else False) as bar:
-            for path in paths:
-                results = range_with_all(rangers, path)
-                for r, res in zip(rangers, results):
-                    if len(rangers) > 1:
-                        res["marker"] = r.marker.name
-                    out.write(json.dumps(res, allow_nan=False) + "\n")
-                out.flush()
-                n_found += any(res.get("found") for res in results)
-                if results[0].get("error"):
-                    n_err += 1
-                    print(f"markerdepth infer: {results[0]['error']}", file=sys.stderr)
-                elif ann:
-                    annotate(path, results, ann)
-                bar.update()
-    finally:
-        if out is not sys.stdout:
-            out.close()
+    with results_writer(args.out) as out, Progress(len(paths), "infer", enabled=None if args.out else False) as bar:
+        for i, path in enumerate(paths):
+            results = range_with_all(rangers, path)
+            for r, res in zip(rangers, results):
+                if len(rangers) > 1:
+                    res["marker"] = r.marker.name
+                out.write(json.dumps(res, allow_nan=False) + "\n")
+            out.flush()
+            n_found += any(res.get("found") for res in results)
+            if results[0].get("error"):
+                n_err += 1
+                print(f"markerdepth infer: {results[0]['error']}", file=sys.stderr)
+            elif ann:
+                annotate(path, results, ann / names[i])
+            bar.update()
     print(f"markerdepth infer: {len(paths)} images, marker found in {n_found}, {n_err} unreadable", file=sys.stderr)
     return 0
