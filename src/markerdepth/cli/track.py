@@ -16,7 +16,8 @@ clean the path with the GFV paper's adaptive sigma gate and smooth it.
 
 Writes into DIR:
   frames.jsonl     one result per frame (infer's fields plus "frame"; unreadable frames
-                   get "error"), written as the frames come
+                   get "error"), written as the frames come into frames.jsonl.partial and
+                   moved into place when all are ranged: Ctrl-C keeps the partial file
   trajectory.csv   frame, found, inlier, x_m, y_m, z_m, xs_m, ys_m, zs_m
                    --mode camera: the camera in the marker's frame (origin at its centre,
                    x right along its width, y down its height, z out of its face towards
@@ -24,7 +25,8 @@ Writes into DIR:
                    xs/ys/zs are the smoothed path (empty where undefined)
   trajectory_gfv.csv  the GFV paper's pan-only formulas on the same frames (baseline;
                    camera mode only)
-  trajectory.png   top view (x against z): raw, rejected and smoothed points
+  trajectory.png   top view (x against z): raw, rejected and smoothed points (with
+                   matplotlib, the train or plots extra; skipped with a note without it)
   summary.json     chosen gate, rejection rate per gate, smoothing (orders, R^2), counts
 Memory stays constant over long videos (frames are read one at a time)."""
 
@@ -126,7 +128,7 @@ def plot_top_view(path: Path, raw, inlier, rejected, smooth, mode: str) -> None:
 def run(args) -> int:
     import numpy as np
 
-    from ..atomic import atomic_write, atomic_write_text
+    from ..atomic import atomic_write_text, results_writer
     from ..errors import InputError, MarkerDepthError
     from ..runtime import Ranger, empty_result
     from ..geometry import choose_consistent_rotation, pose_ippe_candidates
@@ -155,7 +157,7 @@ def run(args) -> int:
     out.mkdir(parents=True, exist_ok=True)
     frames, pos, corners, ranges, n_err = [], [], [], [], 0
     cxcy = None
-    with atomic_write(out / "frames.jsonl", "w") as fh, Progress(len(src), "track") as bar:
+    with results_writer(out / "frames.jsonl") as fh, Progress(len(src), "track") as bar:
         prev_R = None
         rots, trans = {}, {}
         for fr in src:
@@ -182,8 +184,9 @@ def run(args) -> int:
                 if cxcy is not None:
                     # planar pose ambiguity: keep the IPPE solution consistent with the last frame
                     h, w = fr.image.shape[:2]
-                    cands = pose_ippe_candidates(res["corners_px"], ranger.intrinsics(w, h),
-                                                 ranger.marker.width_m, ranger.marker.height_m)
+                    cam = ranger.camera_for(w, h)  # the pose from the ideal camera's corners (a lens bends raw ones)
+                    cands = pose_ippe_candidates(cam.undistort_points(np.asarray(res["corners_px"], float)),
+                                                 cam.intrinsics, ranger.marker.width_m, ranger.marker.height_m)
                     pick = choose_consistent_rotation(cands, prev_R)
                     if pick is not None and not np.allclose(pick[0], R, atol=1e-3):
                         R = pick[0]
@@ -224,7 +227,14 @@ def run(args) -> int:
         gfv[found] = gfv_camera_path(pts, gfv_pan_angle(c))
         write_csv(out / "trajectory_gfv.csv", f, found, found, gfv, np.full_like(raw, np.nan))
     if not args.no_plot:
-        plot_top_view(out / "trajectory.png", raw, traj.gate.inlier, traj.gate.rejected, traj.smoothed, args.mode)
+        try:
+            import matplotlib  # noqa: F401  (the train / plots extra; a device install has none)
+        except ImportError:
+            print("markerdepth track: no plot (matplotlib is not installed: pip install 'markerdepth[plots]')",
+                  file=sys.stderr)
+        else:
+            plot_top_view(out / "trajectory.png", raw, traj.gate.inlier, traj.gate.rejected, traj.smoothed,
+                          args.mode)
     summary = traj.summary()
     summary.update(mode=args.mode, model=str(args.model), input=str(args.input), source=src.kind,
                    frames_expected=src.expected, frames_read=src.n_read, ended_early=src.ended_early,
