@@ -329,13 +329,21 @@ class SceneRenderer:
         wm, hm = self.width_m + 2 * grow_m, self.height_m + 2 * grow_m
         return project_points(marker_object_points(wm, hm), pose["R"], pose["t"], intr)
 
+    def _in_front(self, pose: dict, grow_m: float) -> bool:
+        """Whether the marker's outline grown by ``grow_m`` (a picture frame around it) lies well in
+        front of the camera (a large marker seen close and steeply may have its frame beside or
+        behind the camera: then no frame is drawn)."""
+        pts = marker_object_points(self.width_m + 2 * grow_m, self.height_m + 2 * grow_m)
+        z = (pts @ np.asarray(pose["R"]).T + np.asarray(pose["t"]).reshape(1, 3))[:, 2]
+        return bool(np.all(z > 0.2 * float(np.asarray(pose["t"])[2])))
+
     def _draw_marker(self, canvas: np.ndarray, rng, pose: dict, intr) -> Patch | None:
         cfg = self.config
         W, H = cfg.image_size
         quad = self._project(pose, intr)
         shadow_src = None
-        if rng.random() < cfg.frame_prob:
-            margin = rng.uniform(0.03, 0.12) * min(self.width_m, self.height_m)
+        margin = rng.uniform(0.03, 0.12) * min(self.width_m, self.height_m)
+        if rng.random() < cfg.frame_prob and self._in_front(pose, margin):
             colour = tuple(bg.wall_color(rng) / 255.0) if rng.random() < 0.5 else tuple(rng.uniform(0, 1, 3))
             fq = self._project(pose, intr, margin)
             wood_tex = to_tensor(np.clip(bg.wood(rng, 64, 64), 0, 255).astype(np.uint8)) if rng.random() < 0.35 else None

@@ -132,3 +132,16 @@ def test_a_results_file_another_run_is_writing_is_refused(tiny_model, tmp_path, 
     (tmp_path / "r.jsonl.partial").write_text("", encoding="utf-8")
     assert main(["infer", "--model", str(tiny_model), "--hfov", "62", "--out", str(out), str(tmp_path)]) == 2
     assert "another run" in capsys.readouterr().err and out.read_text() == "old\n"
+
+
+@pytest.mark.parametrize("opt, val, match", [("--epochs", "0", "--epochs 0"), ("--patch-steps", "10", "--patch-steps"),
+                                             ("--proposer-scenes", "200", "fewer than 20 training steps")])
+def test_train_refuses_numbers_that_would_crash_later(tmp_path, capsys, opt, val, match):
+    from markerdepth.cli import main
+
+    from helpers import DEFAULT_MARKER
+
+    extra = ["--proposer-epochs", "1"] if opt == "--proposer-scenes" else []
+    assert main(["train", "--template", str(DEFAULT_MARKER), "--width-m", "0.4", "--height-m", "0.3", "--hfov", "62",
+                 "--out", str(tmp_path / "run"), opt, val, *extra]) == 2
+    assert match in capsys.readouterr().err

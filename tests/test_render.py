@@ -258,3 +258,18 @@ def test_photometric_helpers():
     assert data[:2] == b"\xff\xd8" and np.abs(dec.astype(int) - 100).max() <= 2
     with pytest.raises(ValueError):
         jpeg_round_trip(img, 0)
+
+
+def test_a_large_marker_seen_close_never_puts_its_frame_behind_the_camera():
+    """A 2.6 x 2.0 m mural at 0.3-10 m, hfov 50, 800x640 (a report of a crash: "a point is behind
+    the camera" when its picture frame was drawn): every scene renders."""
+    from markerdepth.data_gen.render import SceneConfig, SceneRenderer
+
+    from helpers import default_template
+
+    cfg = SceneConfig(image_size=(800, 640), hfov_deg=(50.0, 50.0), range_m=(0.3, 10.0), frame_prob=1.0,
+                      max_view_angle_deg=60.0, distractors=(0, 1))
+    ren = SceneRenderer(default_template(), 2.6, 2.0, cfg, seed=0)
+    for i in range(40):
+        img, lab = ren.render_index(i)
+        assert img.shape == (640, 800, 3) and len(lab["corners_px"]) == 4

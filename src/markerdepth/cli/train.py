@@ -85,9 +85,18 @@ def run(args) -> int:
     size = parse_image_size(args.image_size)
     if args.n_train < 100 or args.n_val < 40:
         raise InputError("--n-train must be at least 100 and --n-val at least 40")
-    if args.proposer_scenes < 200 or args.proposer_epochs < 1 or args.patch_steps < 10:
+    if args.proposer_scenes < 200 or args.proposer_epochs < 1 or args.patch_steps < 20:
         raise InputError("--proposer-scenes must be at least 200, --proposer-epochs at least 1 "
-                         "and --patch-steps at least 10")
+                         "and --patch-steps at least 20")
+    if args.proposer_scenes // 32 * args.proposer_epochs < 20:  # the one-cycle schedule's warm-up needs them
+        raise InputError(f"--proposer-scenes {args.proposer_scenes} x --proposer-epochs {args.proposer_epochs} "
+                         "give fewer than 20 training steps (32 scenes each); raise one of them")
+    if args.epochs < 1:
+        raise InputError(f"--epochs {args.epochs}: must be at least 1")
+    if args.workers < 1:
+        raise InputError(f"--workers {args.workers}: must be at least 1")
+    if not 0 <= args.max_view_angle < 90:
+        raise InputError(f"--max-view-angle {args.max_view_angle}: must be in [0, 90) degrees")
     if not 0 <= args.max_roll <= 180:
         raise InputError(f"--max-roll {args.max_roll}: must be between 0 and 180 degrees")
     lo, hi = args.range_m
