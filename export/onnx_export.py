@@ -136,6 +136,9 @@ def export_onnx(model: RangeRegressor, metadata: dict, path, proposer: torch.nn.
         parts = [proto, _to_onnx(_ProposerWrapper(proposer), args[2:3], ["image"], [PROPOSAL_OUTPUT], dyn),
                  _to_onnx(patch_net, args[3:], ["patch"], [PATCH_OUTPUT], dyn)]
         proto = compose_parts(parts, part_defaults(), OPSET)
+    from markerdepth.model_file import graph_digest
+
+    metadata["graph_sha256"] = graph_digest(proto.SerializeToString())
     entry = proto.metadata_props.add()
     entry.key = METADATA_KEY
     entry.value = json.dumps(metadata, allow_nan=False)
@@ -143,6 +146,8 @@ def export_onnx(model: RangeRegressor, metadata: dict, path, proposer: torch.nn.
     proto.doc_string = f"markerdepth range model for marker {metadata['marker'].get('name')!r}"
     onnx.checker.check_model(proto, full_check=True)
     data = proto.SerializeToString()
+    if graph_digest(data) != metadata["graph_sha256"]:
+        raise RuntimeError("export_onnx: the graph's checksum changed when the metadata was added")
     report = verify_against_torch(model, data, proposer, patch_net)
     atomic_write_bytes(Path(path), data)
     report["bytes"] = len(data)

@@ -89,3 +89,29 @@ def test_onnx_of_unknown_schema(tmp_path):
     _plain_onnx(p, "{not json")
     with pytest.raises(ModelFileError, match="not valid JSON"):
         load_session_and_metadata(p)
+
+
+def test_a_model_whose_weights_changed_is_refused(tmp_path):
+    """A few bytes of the weights changed (here: one weight edited, the metadata kept): the
+    graph's SHA-256 in the metadata no longer matches, and loading refuses it."""
+    import onnx
+    from onnx import numpy_helper
+
+    from helpers import default_template
+    from markerdepth.export.onnx_export import export_physics_model
+    from markerdepth.model_file import graph_digest, load_session_and_metadata
+
+    path = export_physics_model(default_template(), "m", 0.4, 0.3, tmp_path / "m.onnx")
+    data = path.read_bytes()
+    _, meta = load_session_and_metadata(path)
+    assert meta["graph_sha256"] == graph_digest(data) and len(meta["graph_sha256"]) == 64
+    proto = onnx.load_from_string(data)
+    init = max(proto.graph.initializer, key=lambda t: numpy_helper.to_array(t).size)
+    arr = numpy_helper.to_array(init).copy()
+    arr.flat[arr.size // 2] += 1.0
+    init.CopyFrom(numpy_helper.from_array(arr, init.name))
+    bad = tmp_path / "bad.onnx"
+    bad.write_bytes(proto.SerializeToString())
+    with pytest.raises(ModelFileError, match="checksum"):
+        load_session_and_metadata(bad)
+    assert graph_digest(b"\x00\x01garbage") is None

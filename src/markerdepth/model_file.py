@@ -24,7 +24,8 @@ load)::
              "proposal_output": "proposal", "patch_output": "patch_delta",
              "part_input": "part", "parts": {"range": 0, "proposal": 1, "patch": 2}  # learned detector only},
       "power_fit": {"a", "b", "c", "area": "box", "unit": "m", "n": int} | null,
-      "training": {...summary: sizes, seconds, validation errors}
+      "training": {...summary: sizes, seconds, validation errors},
+      "graph_sha256": "hex"   # SHA-256 of the serialized graph (nodes and weights), checked at load
     }
 
 With a learned detector the graph holds three parts: the range model (``corners``,
@@ -130,6 +131,55 @@ def validate_metadata(meta, source: str = "model") -> dict:
     return meta
 
 
+GRAPH_FIELD = 7  # ModelProto.graph: the nodes and every weight
+
+
+def graph_digest(data: bytes) -> str | None:
+    """SHA-256 (hex) of the serialized ``ModelProto.graph`` inside ONNX file bytes: the wire
+    format's top-level fields are walked (no ONNX library needed), so the digest covers every
+    node and weight and none of the metadata. None when the bytes are not a protobuf with one
+    graph field."""
+    import hashlib
+
+    def varint(i):
+        shift = value = 0
+        while True:
+            if i >= len(data) or shift > 63:
+                raise ValueError("truncated varint")
+            b = data[i]
+            value |= (b & 0x7F) << shift
+            i += 1
+            if not b & 0x80:
+                return value, i
+            shift += 7
+
+    i, found = 0, None
+    try:
+        while i < len(data):
+            key, i = varint(i)
+            field, wire = key >> 3, key & 7
+            if wire == 0:
+                _, i = varint(i)
+            elif wire == 1:
+                i += 8
+            elif wire == 5:
+                i += 4
+            elif wire == 2:
+                n, i = varint(i)
+                if i + n > len(data):
+                    return None
+                if field == GRAPH_FIELD:
+                    if found is not None:
+                        return None
+                    found = hashlib.sha256(data[i:i + n]).hexdigest()
+                i += n
+            else:
+                return None
+    except ValueError:
+        return None
+    return found
+
+
 def load_session_and_metadata(path, threads: int = 1):
     """Open a markerdepth ONNX file: ``(onnxruntime.InferenceSession, metadata dict)``.
 
@@ -149,7 +199,11 @@ def load_session_and_metadata(path, threads: int = 1):
     so.add_session_config_entry("session.inter_op.allow_spinning", "0")
     so.log_severity_level = 3
     try:
-        sess = ort.InferenceSession(str(p), sess_options=so, providers=["CPUExecutionProvider"])
+        data = p.read_bytes()
+    except OSError as e:
+        raise ModelFileError(f"{p}: cannot be read ({e.strerror})") from None
+    try:
+        sess = ort.InferenceSession(data, sess_options=so, providers=["CPUExecutionProvider"])
     except Exception as e:  # ORT raises its own pybind exception types; report them as ours
         raise ModelFileError(f"{p}: not a loadable ONNX model ({str(e).splitlines()[0][:200]})") from None
     custom = sess.get_modelmeta().custom_metadata_map
@@ -160,6 +214,10 @@ def load_session_and_metadata(path, threads: int = 1):
     except json.JSONDecodeError as e:
         raise ModelFileError(f"{p}: markerdepth metadata is not valid JSON ({e.msg})") from None
     validate_metadata(meta, str(p))
+    want = meta.get("graph_sha256")
+    if want is not None and graph_digest(data) != want:
+        raise ModelFileError(f"{p}: the model's weights do not match their checksum (the file is corrupted or "
+                             "was edited); export it again")
     names = [o.name for o in sess.get_outputs()]
     wanted = list(meta["io"].get("outputs", []))
     if meta["detector"]["kind"] == "learned":
