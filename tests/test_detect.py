@@ -75,9 +75,15 @@ def test_roi_search_returns_full_frame_corners(detector):
     assert np.abs(det.corners - truth).max() < 2.0
 
 
-def test_config_round_trip():
+def test_config_round_trip_and_strict_keys():
+    from markerdepth.errors import InputError
+
     cfg = DetectorConfig(ratio=0.7)
-    assert DetectorConfig.from_dict({**cfg.to_dict(), "unknown": 1}) == cfg
+    assert DetectorConfig.from_dict(cfg.to_dict()) == cfg
+    with pytest.raises(InputError, match="unknown setting 'rato'; did you mean 'ratio'"):
+        DetectorConfig.from_dict({"rato": 0.7})
+    with pytest.raises(InputError, match="ratio: '0.7' is not a number"):
+        DetectorConfig.from_dict({"ratio": "0.7"})
 
 
 def test_large_frames_are_searched_downscaled_and_refined(detector):

@@ -11,8 +11,9 @@ from markerdepth.model_file import (FORMAT, METADATA_KEY, SCHEMA_VERSION, decode
 
 def _meta(**over):
     m = {"schema_version": SCHEMA_VERSION, "format": FORMAT, "marker": {"name": "m", "width_m": 0.4, "height_m": 0.3},
-         "template": {}, "detector": {"kind": "sift-magsac-ecc", "config": {}}, "camera": {"mode": "hfov", "hfov_deg": 62.0, "image_size": [640, 480]},
-         "io": {"outputs": []}}
+         "template": {"png_base64": ""}, "detector": {"kind": "sift-magsac-ecc", "config": {}},
+         "camera": {"mode": "hfov", "hfov_deg": 62.0, "image_size": [640, 480]},
+         "io": {"inputs": {}, "outputs": ["range_m"]}}
     m.update(over)
     return m
 
@@ -25,7 +26,17 @@ def test_valid_metadata_passes():
     ({"schema_version": SCHEMA_VERSION + 1}, "newer"),
     ({"schema_version": "1"}, "schema_version"),
     ({"format": "yolo"}, "format"),
-    ({"marker": {"name": "m", "width_m": -1, "height_m": 0.3}}, "positive"),
+    ({"marker": {"name": "m", "width_m": -1, "height_m": 0.3}}, "width_m"),
+    # the kinds of malformed metadata a user met (issue 12): one error naming the field each
+    ({"camera": [640, 480]}, "camera is list"),
+    ({"camera": {"mode": "hfov", "hfov_deg": "wide", "image_size": [640, 480]}}, "hfov_deg 'wide'"),
+    ({"camera": {"mode": "calibrated", "intrinsics": [500, 500], "image_size": [640, 480]}}, "intrinsics"),
+    ({"io": None}, "io is NoneType"),
+    ({"io": {"inputs": {}, "outputs": []}}, "io.outputs"),
+    ({"detector": {"kind": "sift-magsac-ecc", "config": [1, 2]}}, "detector.config is list"),
+    ({"schema_version": 10 ** 5000}, "digits"),
+    ({"marker": "m"}, "marker entry"),
+    ({"template": {"png_base64": 5}}, "template"),
     ({"camera": {"mode": "magic", "image_size": [640, 480]}}, "camera mode"),
     ({"camera": {"mode": "hfov", "image_size": [640]}}, "image_size"),
     ({"detector": {"kind": "yolo"}}, "detector kind"),

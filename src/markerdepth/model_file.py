@@ -40,6 +40,7 @@ from __future__ import annotations
 
 import base64
 import json
+import math
 from pathlib import Path
 
 import cv2
@@ -74,49 +75,29 @@ def decode_template(entry: dict, source: str) -> np.ndarray:
     return img
 
 
-def validate_metadata(meta, source: str = "model") -> dict:
-    """Check a metadata dict; schema version first. Returns it or raises ``ModelFileError``."""
-    if not isinstance(meta, dict):
-        raise ModelFileError(f"{source}: metadata is not a JSON object")
-    version = meta.get("schema_version")
-    if not isinstance(version, int):
-        raise ModelFileError(f"{source}: metadata has no integer schema_version")
-    if version > SCHEMA_VERSION:
-        raise ModelFileError(
-            f"{source}: schema version {version} is newer than this markerdepth understands "
-            f"({SCHEMA_VERSION}); upgrade markerdepth")
-    if version < 1:
-        raise ModelFileError(f"{source}: unknown schema version {version}")
-    if meta.get("format") != FORMAT:
-        raise ModelFileError(f"{source}: metadata format is {meta.get('format')!r}, not {FORMAT!r}")
-    missing = [k for k in REQUIRED if k not in meta]
-    if missing:
-        raise ModelFileError(f"{source}: metadata lacks {', '.join(missing)}")
-    m = meta["marker"]
-    try:
-        if not (float(m["width_m"]) > 0 and float(m["height_m"]) > 0):
-            raise ModelFileError(f"{source}: marker size must be positive, got {m}")
-    except (KeyError, TypeError, ValueError):
-        raise ModelFileError(f"{source}: marker entry malformed: {m!r}") from None
-    det = meta["detector"]
-    if not isinstance(det, dict) or det.get("kind") not in DETECTOR_KINDS:
-        kind = det.get("kind") if isinstance(det, dict) else det
-        raise ModelFileError(f"{source}: detector kind {kind!r} is not one of {', '.join(DETECTOR_KINDS)}")
-    if det["kind"] == "learned":
-        io = meta["io"] if isinstance(meta["io"], dict) else {}
-        if not isinstance(det.get("proposer"), dict) or not {"image", "patch"} <= set(io.get("inputs", {})) \
-                or not io.get("proposal_output") or not io.get("patch_output"):
-            raise ModelFileError(f"{source}: a learned detector needs detector.proposer, 'image' and 'patch' "
-                                 "inputs, io.proposal_output and io.patch_output")
-        parts = io.get("parts")
-        if version >= 3 and (not io.get("part_input") or not isinstance(parts, dict)
-                             or set(parts) != {"range", "proposal", "patch"}):
-            raise ModelFileError(f"{source}: a version-3 learned detector needs io.part_input and io.parts "
-                                 "(range, proposal, patch)")
-    cam = meta["camera"]
-    if not isinstance(cam, dict) or cam.get("mode") not in ("hfov", "calibrated", "file"):
-        mode = cam.get("mode") if isinstance(cam, dict) else cam
-        raise ModelFileError(f"{source}: camera mode {mode!r} is not 'hfov', 'calibrated' or 'file'")
+def _number(v, name: str, source: str, lo: float = -math.inf, hi: float = math.inf) -> float:
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(float(v)) or not lo <= v <= hi:
+        raise ModelFileError(f"{source}: {name} {v!r} is not a number in [{lo:g}, {hi:g}]")
+    return float(v)
+
+
+def _check_camera(cam, source: str) -> None:
+    if not isinstance(cam, dict):
+        raise ModelFileError(f"{source}: camera is {type(cam).__name__}, not an object")
+    if cam.get("mode") not in ("hfov", "calibrated", "file"):
+        raise ModelFileError(f"{source}: camera mode {cam.get('mode')!r} is not 'hfov', 'calibrated' or 'file'")
+    size = cam.get("image_size")
+    if not (isinstance(size, list) and len(size) == 2
+            and all(isinstance(v, int) and not isinstance(v, bool) and 8 <= v <= 65536 for v in size)):
+        raise ModelFileError(f"{source}: camera image_size malformed: {size!r}")
+    if cam.get("hfov_deg") is not None or cam["mode"] == "hfov":
+        _number(cam.get("hfov_deg"), "camera hfov_deg", source, 1.0, 179.0)
+    intr = cam.get("intrinsics")
+    if intr is not None or cam["mode"] != "hfov":
+        if not (isinstance(intr, list) and len(intr) == 4):
+            raise ModelFileError(f"{source}: camera intrinsics {intr!r} are not [fx, fy, cx, cy]")
+        for name, v in zip(("fx", "fy", "cx", "cy"), intr):
+            _number(v, f"camera intrinsics {name}", source, 1e-6 if name in ("fx", "fy") else -math.inf)
     if cam.get("lens") is not None or cam["mode"] == "file":
         from .camera import Camera
         from .errors import InputError
@@ -125,9 +106,71 @@ def validate_metadata(meta, source: str = "model") -> dict:
             Camera.from_dict(cam.get("lens"), f"{source}: camera.lens")
         except InputError as e:
             raise ModelFileError(str(e)) from None
-    size = cam.get("image_size")
-    if not (isinstance(size, list) and len(size) == 2 and all(isinstance(v, int) and v > 0 for v in size)):
-        raise ModelFileError(f"{source}: camera image_size malformed: {size!r}")
+
+
+def _check_io(io, learned: bool, version: int, source: str) -> None:
+    if not isinstance(io, dict):
+        raise ModelFileError(f"{source}: io is {type(io).__name__}, not an object")
+    outs = io.get("outputs")
+    if not (isinstance(outs, list) and outs and all(isinstance(o, str) and o for o in outs)):
+        raise ModelFileError(f"{source}: io.outputs {outs!r} is not a list of output names")
+    if not isinstance(io.get("inputs"), dict):
+        raise ModelFileError(f"{source}: io.inputs is not an object")
+    if not learned:
+        return
+    if not {"image", "patch"} <= set(io["inputs"]) or not isinstance(io.get("proposal_output"), str) \
+            or not isinstance(io.get("patch_output"), str):
+        raise ModelFileError(f"{source}: a learned detector needs 'image' and 'patch' inputs, io.proposal_output "
+                             "and io.patch_output")
+    parts = io.get("parts")
+    if version >= 3 and (not isinstance(io.get("part_input"), str) or not isinstance(parts, dict)
+                         or set(parts) != {"range", "proposal", "patch"}
+                         or not all(isinstance(v, int) and not isinstance(v, bool) for v in parts.values())):
+        raise ModelFileError(f"{source}: a version-3 learned detector needs io.part_input and io.parts "
+                             "(range, proposal, patch: integers)")
+
+
+def validate_metadata(meta, source: str = "model") -> dict:
+    """Check a metadata dict completely (schema version first); returns it or raises one
+    ``ModelFileError`` naming the field. The detector's settings are checked, strictly, when
+    the runtime reads them (``markerdepth.config``)."""
+    if not isinstance(meta, dict):
+        raise ModelFileError(f"{source}: metadata is not a JSON object")
+    version = meta.get("schema_version")
+    if not isinstance(version, int) or isinstance(version, bool):
+        raise ModelFileError(f"{source}: metadata has no integer schema_version")
+    if version > SCHEMA_VERSION:
+        shown = version if version < 10 ** 6 else f"of about {int(version.bit_length() * 0.30103) + 1} digits"
+        raise ModelFileError(f"{source}: schema version {shown} is newer than this markerdepth understands "
+                             f"({SCHEMA_VERSION}); upgrade markerdepth")
+    if version < 1:
+        raise ModelFileError(f"{source}: unknown schema version {version}")
+    if meta.get("format") != FORMAT:
+        raise ModelFileError(f"{source}: metadata format is {meta.get('format')!r}, not {FORMAT!r}")
+    missing = [k for k in REQUIRED if k not in meta]
+    if missing:
+        raise ModelFileError(f"{source}: metadata lacks {', '.join(missing)}")
+    m = meta["marker"]
+    if not isinstance(m, dict):
+        raise ModelFileError(f"{source}: marker entry malformed: {m!r}")
+    _number(m.get("width_m"), "marker width_m", source, 1e-6)
+    _number(m.get("height_m"), "marker height_m", source, 1e-6)
+    t = meta["template"]
+    if not (isinstance(t, dict) and isinstance(t.get("png_base64"), str)):
+        raise ModelFileError(f"{source}: template entry malformed (no png_base64 text)")
+    det = meta["detector"]
+    if not isinstance(det, dict) or det.get("kind") not in DETECTOR_KINDS:
+        kind = det.get("kind") if isinstance(det, dict) else det
+        raise ModelFileError(f"{source}: detector kind {kind!r} is not one of {', '.join(DETECTOR_KINDS)}")
+    for key in ("config", "proposer", "refine"):
+        if det.get(key) is not None and not isinstance(det[key], dict):
+            raise ModelFileError(f"{source}: detector.{key} is {type(det[key]).__name__}, not an object")
+    if det["kind"] == "learned" and not isinstance(det.get("proposer"), dict):
+        raise ModelFileError(f"{source}: a learned detector needs detector.proposer")
+    _check_io(meta["io"], det["kind"] == "learned", version, source)
+    _check_camera(meta["camera"], source)
+    if meta.get("graph_sha256") is not None and not isinstance(meta["graph_sha256"], str):
+        raise ModelFileError(f"{source}: graph_sha256 is not text")
     return meta
 
 
@@ -213,6 +256,8 @@ def load_session_and_metadata(path, threads: int = 1):
         meta = json.loads(custom[METADATA_KEY])
     except json.JSONDecodeError as e:
         raise ModelFileError(f"{p}: markerdepth metadata is not valid JSON ({e.msg})") from None
+    except ValueError as e:  # e.g. an integer of more digits than Python converts
+        raise ModelFileError(f"{p}: markerdepth metadata cannot be read ({str(e)[:120]})") from None
     validate_metadata(meta, str(p))
     want = meta.get("graph_sha256")
     if want is not None and graph_digest(data) != want:

@@ -17,7 +17,7 @@ from .camera import Camera, camera_from_metadata, check_hfov, load_camera_file
 from .detect import Detection, DetectorConfig, TemplateDetector
 from .detect.learned import LearnedDetector, ProposerConfig, default_refine_config
 from .detect.refine import QuadRefiner, RefineConfig
-from .errors import InputError, MarkerDepthError
+from .errors import InputError, MarkerDepthError, ModelFileError
 from .imageio import read_image, to_bgr_u8, to_gray_u8
 from .labels import MarkerSpec
 from .model_file import decode_template, load_session_and_metadata
@@ -65,7 +65,7 @@ class Ranger:
         self._model_camera = camera_from_metadata(self.metadata["camera"], str(self.model_path))
         self._cameras: dict[tuple[int, int], Camera] = {}
         template = decode_template(self.metadata["template"], str(self.model_path))
-        cfg = detector_config or DetectorConfig.from_dict(self.metadata["detector"].get("config"))
+        cfg = detector_config or self._config(DetectorConfig, "config")
         self.detector = TemplateDetector(template, cfg, name=f"{self.model_path} template")
         self.output_names = list(self.metadata["io"]["outputs"])
         self._hint: np.ndarray | None = None
@@ -89,13 +89,19 @@ class Ranger:
                               "proposal": {k: dummy[k] for k in ("patch", "corners", "intrinsics")},
                               "patch": {k: dummy[k] for k in ("image", "corners", "intrinsics")}}
             if detector != "classical":
-                pcfg = ProposerConfig.from_dict(self.metadata["detector"].get("proposer"))
+                pcfg = self._config(ProposerConfig, "proposer")
                 tpl = template if template.shape[:2] == self.detector.template.shape else cv2.resize(
                     template, (self.detector.tw, self.detector.th), interpolation=cv2.INTER_AREA)
-                rdict = self.metadata["detector"].get("refine") or default_refine_config().to_dict()
-                refiner = QuadRefiner(tpl, RefineConfig.from_dict(rdict))
+                refiner = QuadRefiner(tpl, self._config(RefineConfig, "refine", default_refine_config().to_dict()))
                 self.learned = LearnedDetector(self._run_proposer, self._run_patch, self.detector, refiner, config=pcfg)
         self.detector_kind = "learned" if self.learned is not None else "classical"
+
+    def _config(self, cls, key: str, default=None):
+        """The model's ``detector.<key>`` settings as ``cls``, strictly (a bad file: ``ModelFileError``)."""
+        try:
+            return cls.from_dict(self.metadata["detector"].get(key) or default, f"{self.model_path}: detector.{key}")
+        except InputError as e:
+            raise ModelFileError(str(e)) from None
 
     @property
     def wants_colour(self) -> bool:

@@ -48,10 +48,11 @@ class DetectorConfig:
     view_foreshortening: float = 0.45  # simulated oblique template views (0 disables)  # template pyramid levels described by SIFT
 
     @classmethod
-    def from_dict(cls, d: dict | None) -> "DetectorConfig":
-        d = dict(d or {})
-        known = {f for f in cls.__dataclass_fields__}
-        return cls(**{k: v for k, v in d.items() if k in known})
+    def from_dict(cls, d: dict | None, source: str = "DetectorConfig") -> "DetectorConfig":
+        """Strictly: unknown keys and mistyped values are errors (``markerdepth.config``)."""
+        from ..config import from_dict
+
+        return from_dict(cls, d, source)
 
     def to_dict(self) -> dict:
         return asdict(self)

@@ -83,10 +83,11 @@ class ProposerConfig:
     slip_margin: float = 0.02    # ... by at least this much unweighted correlation
 
     @classmethod
-    def from_dict(cls, d: dict | None) -> "ProposerConfig":
-        d = dict(d or {})
-        known = set(cls.__dataclass_fields__)
-        return cls(**{k: v for k, v in d.items() if k in known})
+    def from_dict(cls, d: dict | None, source: str = "ProposerConfig") -> "ProposerConfig":
+        """Strictly: unknown keys and mistyped values are errors (``markerdepth.config``)."""
+        from ..config import from_dict
+
+        return from_dict(cls, d, source)
 
     def to_dict(self) -> dict:
         return asdict(self)

@@ -87,9 +87,11 @@ class RefineConfig:
     # the median Mahalanobis distance of the learned detector's corners on 2 x 300 held-out scenes: 2.64 and 2.30)
 
     @classmethod
-    def from_dict(cls, d: dict | None) -> RefineConfig:
-        d = dict(d or {})
-        return cls(**{k: v for k, v in d.items() if k in cls.__dataclass_fields__})
+    def from_dict(cls, d: dict | None, source: str = "RefineConfig") -> "RefineConfig":
+        """Strictly: unknown keys and mistyped values are errors (``markerdepth.config``)."""
+        from ..config import from_dict
+
+        return from_dict(cls, d, source)
 
     def to_dict(self) -> dict:
         return asdict(self)
