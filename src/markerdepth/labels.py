@@ -138,6 +138,8 @@ def read_area_table(path) -> AreaTable:
         text = p.read_text(encoding="utf-8")
     except OSError as e:
         raise InputError(f"{p}: cannot read area table ({e.strerror})") from None
+    except UnicodeDecodeError:
+        raise InputError(f"{p}: area table is not UTF-8 text") from None
     rows = list(csv.reader(text.splitlines()))
     if not rows:
         raise InputError(f"{p}: empty area table")

@@ -168,6 +168,8 @@ def read_room_map(path) -> RoomMap:
         raise InputError(f"{p}: cannot read room map ({e.strerror})") from None
     except json.JSONDecodeError as e:
         raise InputError(f"{p}: room map is not valid JSON ({e.msg}, line {e.lineno})") from None
+    except (UnicodeDecodeError, ValueError) as e:
+        raise InputError(f"{p}: room map is not UTF-8 JSON text ({str(e)[:80]})") from None
     room = parse_room_map(obj, str(p))
     room.path = p
     return room

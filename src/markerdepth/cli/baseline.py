@@ -109,8 +109,8 @@ def run_predict(args) -> int:
     p = Path(args.coeffs)
     try:
         obj = json.loads(p.read_text(encoding="utf-8"))
-    except (OSError, json.JSONDecodeError) as e:
-        raise InputError(f"--coeffs {p}: cannot read fit JSON ({e})") from None
+    except (OSError, ValueError) as e:  # ValueError: not JSON, not UTF-8
+        raise InputError(f"--coeffs {p}: cannot read fit JSON ({str(e)[:120]})") from None
     fit = CurveFit.from_json(obj, f"--coeffs {p}")
     areas = list(args.areas)
     if args.table:
@@ -135,6 +135,8 @@ def _areas_from_csv(path) -> list[float]:
         rows = list(csv.reader(p.read_text(encoding="utf-8").splitlines()))
     except OSError as e:
         raise InputError(f"--table {p}: cannot read ({e.strerror})") from None
+    except UnicodeDecodeError:
+        raise InputError(f"--table {p}: not UTF-8 text") from None
     if not rows or "area_px" not in [h.strip() for h in rows[0]]:
         raise InputError(f"--table {p}: needs a header with an area_px column")
     i = [h.strip() for h in rows[0]].index("area_px")
