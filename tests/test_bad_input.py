@@ -145,3 +145,16 @@ def test_train_refuses_numbers_that_would_crash_later(tmp_path, capsys, opt, val
     assert main(["train", "--template", str(DEFAULT_MARKER), "--width-m", "0.4", "--height-m", "0.3", "--hfov", "62",
                  "--out", str(tmp_path / "run"), opt, val, *extra]) == 2
     assert match in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("areas", [(1e-300, 1e300, 5.0), (1e-300, 1e-299, 1e300, 1e301)])
+def test_baseline_fit_with_extreme_areas_answers_or_says_why(tmp_path, capsys, areas):
+    from markerdepth.cli import main
+
+    f = tmp_path / "t.csv"
+    f.write_text("area_px,distance_m\n" + "".join(f"{a},{i + 1}\n" for i, a in enumerate(areas)), encoding="utf-8")
+    rc = main(["baseline", "fit", str(f)])
+    err = capsys.readouterr().err
+    assert rc in (0, 2) and "Traceback" not in err
+    if rc == 2:
+        assert str(f) in err or "power fit" in err

@@ -168,8 +168,14 @@ def _finish(curve: str, x, y, p, converged: bool, message: str, unit: str, extra
 
 def _power_profile(u: np.ndarray, y: np.ndarray, b: float) -> tuple[float, float, float]:
     """For a fixed exponent the power curve is linear in ``(a, c)``: solve it; ``(ssr, a, c)``."""
-    X = np.stack([np.power(u, b), np.ones_like(u)], axis=1)
-    coef, *_ = np.linalg.lstsq(X, y, rcond=None)
+    with np.errstate(all="ignore"):
+        X = np.stack([np.power(u, b), np.ones_like(u)], axis=1)
+    if not np.all(np.isfinite(X)):  # areas over too many orders of magnitude for this exponent
+        return math.inf, math.nan, math.nan
+    try:
+        coef, *_ = np.linalg.lstsq(X, y, rcond=None)
+    except np.linalg.LinAlgError:
+        return math.inf, math.nan, math.nan
     r = X @ coef - y
     return float(r @ r), float(coef[0]), float(coef[1])
 
@@ -194,6 +200,9 @@ def fit_power(area, distance, unit: str = "") -> CurveFit:
     grid = np.linspace(*POWER_B_RANGE, 1601)
     grid = grid[np.abs(grid) > 1e-6]
     prof = np.array([_power_profile(u, y, b)[0] for b in grid])
+    if not np.isfinite(prof).any():
+        raise FitError(f"power fit: the areas span {x.min():.3g} to {x.max():.3g} px, too many orders of "
+                       "magnitude for a power curve (are they areas in px?)")
     j = int(np.argmin(prof))
     ssr_p, a_p, c_p = _power_profile(u, y, grid[j])
     starts.append(np.array([a_p, grid[j], c_p]))
