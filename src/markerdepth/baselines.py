@@ -122,6 +122,9 @@ def _check_pairs(area, distance, curve: str) -> tuple[np.ndarray, np.ndarray]:
         raise FitError(f"{curve} fit needs at least {k} rows (one per parameter), got {x.size}")
     if np.ptp(x) <= 1e-12 * np.max(x):
         raise FitError(f"{curve} fit: all areas are equal, the curve is undetermined")
+    if math.log10(float(x.max())) - math.log10(float(x.min())) > 30:
+        raise FitError(f"{curve} fit: the areas span {x.min():.3g} to {x.max():.3g} px, more than 30 orders of "
+                       "magnitude (are they areas in px?); no curve is fitted to that")
     return x, y
 
 
