@@ -158,3 +158,14 @@ def test_baseline_fit_with_extreme_areas_answers_or_says_why(tmp_path, capsys, a
     assert rc in (0, 2) and "Traceback" not in err
     if rc == 2:
         assert str(f) in err or "power fit" in err
+
+
+def test_evaluate_with_every_image_missing_fails(tiny_model, tmp_path, capsys):
+    from markerdepth.cli import main
+
+    lab = tmp_path / "labels.jsonl"
+    lab.write_text("".join(json.dumps({"image": f"gone{i}.jpg", "range_m": 1.0}) + "\n" for i in range(3)),
+                   encoding="utf-8")
+    assert main(["evaluate", "--model", str(tiny_model), "--hfov", "62", "--labels", str(lab),
+                 "--out", str(tmp_path / "rep")]) == 2
+    assert "none of its 3 images could be read" in capsys.readouterr().err

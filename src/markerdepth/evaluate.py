@@ -331,6 +331,9 @@ def evaluate_images(model, labels, out_dir, fit_baseline=None, hfov_deg=None, ca
             rows = detect_frames(ranger, records, bar, Path(labels).resolve().parent)
     else:
         rows = detect_frames(ranger, records, base=Path(labels).resolve().parent)
+    if rows and all(r.error for r in rows):
+        raise InputError(f"{labels}: none of its {len(rows)} images could be read (first: {rows[0].image}: "
+                         f"{rows[0].error})")
     dsum = detection_summary(rows)
     results = run_methods(ranger, rows, fits, area)
     det = [r for r in rows if r.found and not r.absent and not r.error]
