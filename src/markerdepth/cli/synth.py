@@ -120,14 +120,19 @@ def run(args) -> int:
     if args.n < 1:
         raise InputError(f"--n: {args.n} must be at least 1")
     path, marker = _marker_inputs(args)
+    from ..atomic import check_output_dir
     from ..imageio import read_image
 
+    try:  # the train extra; imported here so the CLI itself stays torch-free
+        import torch
+
+        from markerdepth.data_gen.dataset import write_synth_dataset
+        from markerdepth.data_gen.render import SceneRenderer
+    except ImportError as e:
+        raise InputError(f"synth needs the 'train' extra (pip install 'markerdepth[train]'): {e}") from None
+    check_output_dir(args.out)
     template = read_image(path, gray=False)
     cfg = build_config(args)
-    import torch  # the train extra; imported here so the CLI itself stays torch-free
-
-    from markerdepth.data_gen.dataset import write_synth_dataset
-    from markerdepth.data_gen.render import SceneRenderer
 
     from ._progress import Progress
 
