@@ -185,10 +185,12 @@ def host_info() -> dict:
 
 
 def write_json(path, obj: dict) -> None:
-    """Write ``obj`` as JSON atomically (no NaN)."""
+    """Write ``obj`` as JSON atomically (NaN, e.g. a median of no detections, as null)."""
     from markerdepth.atomic import atomic_write_text
 
-    atomic_write_text(Path(path), json.dumps(obj, indent=2, allow_nan=False) + "\n")
+    from markerdepth.atomic import json_safe
+
+    atomic_write_text(Path(path), json.dumps(json_safe(obj), indent=2, allow_nan=False) + "\n")
 
 
 def stderr_progress(desc: str, total: int):

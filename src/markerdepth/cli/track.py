@@ -61,19 +61,6 @@ def register(sub) -> None:
     p.set_defaults(func=run)
 
 
-def json_safe(obj):
-    """NaN and infinities to None (JSON has no NaN), recursively; NumPy scalars to Python."""
-    if isinstance(obj, dict):
-        return {str(k): json_safe(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [json_safe(v) for v in obj]
-    if hasattr(obj, "item") and not isinstance(obj, (str, bytes)):
-        obj = obj.item()
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
-    return obj
-
-
 def _fmt(v) -> str:
     return "" if v is None or not math.isfinite(v) else f"{v:.6f}"
 
@@ -128,7 +115,7 @@ def plot_top_view(path: Path, raw, inlier, rejected, smooth, mode: str) -> None:
 def run(args) -> int:
     import numpy as np
 
-    from ..atomic import atomic_write_text, results_writer
+    from ..atomic import atomic_write_text, json_safe, results_writer
     from ..errors import InputError, MarkerDepthError
     from ..runtime import Ranger, empty_result
     from ..geometry import choose_consistent_rotation, pose_ippe_candidates
