@@ -73,6 +73,11 @@ MARKERS = {
     "inner8x5": {"squares": (8, 5), "name": "opencv_chessboard_inner_8x5",
                  "note": "the 8 x 5 full squares between the outer inner corners of OpenCV's 9 x 6 sample "
                          "chessboard; outline TL, TR, BR, BL = the four outer inner corners; TL square black"},
+    "printed9x7": {"squares": (9, 7), "name": "opencv_chessboard_printed_9x7",
+                   "note": "what the sheet prints: the 9 x 6 inner corners' board with its top and bottom rows "
+                           "whole and its outer columns half a square wide (the paper's cut, measured 0.54 / 0.50), "
+                           "9 x 7 squares of extent; TL (a half square) black; the outline is the printed "
+                           "pattern's boundary against the white paper"},
     "full10x7": {"squares": (10, 7), "name": "opencv_chessboard_10x7",
                  "note": "the 10 x 7 squares region (one square beyond the outer inner corners); TL square black. "
                          "The sheet does NOT print it whole: the outer columns are cut to about half a square, so "
@@ -105,6 +110,9 @@ def render_template(marker: str = DEFAULT_MARKER, square_px: int = TEMPLATE_SQUA
     """The marker's squares, BGR uint8 ``(rows s, cols s, 3)``: the TL square black (square
     (row, col) black where row + col is even). Both markers' TL squares are black on the sheet
     (the 8 x 5 one starts at the board's square (1, 1), of the same parity as (0, 0))."""
+    if marker == "printed9x7":  # the 10 x 7 board with half a square cut off left and right
+        full = render_template("full10x7", square_px)
+        return np.ascontiguousarray(full[:, square_px // 2:full.shape[1] - square_px // 2])
     cols, rows = MARKERS[marker]["squares"]
     r, c = np.mgrid[0:rows * square_px, 0:cols * square_px] // square_px
     g = np.where((r + c) % 2 == 0, 0, 255).astype(np.uint8)
