@@ -368,7 +368,9 @@ class LearnedDetector:
             if any(np.linalg.norm(corners.mean(0) - a[1].corners.mean(0)) < 0.3 * _size(a[1].corners) for a in accepted):
                 continue  # a second peak on the marker already found
             first = first_pass and not reasons and not accepted
-            if not first and self.config.screen_min > 0:
+            # the quick screen needs corners within a fraction of the pattern's period: a repetitive
+            # marker's (a chessboard's) proposal half a square off screens near 0 though it refines well
+            if not first and self.config.screen_min > 0 and not self.moves:
                 sc = self._screen(gray, corners, lens)
                 if sc < self.config.screen_min:
                     reasons.append(f"screen {max(sc, 0.0):.2f} < {self.config.screen_min:.2f}")
