@@ -81,6 +81,8 @@ class ProposerConfig:
     check_slips: bool = True     # a fit must beat the template's slipped copies of itself (``self_similar_moves``)
     slip_min_corr: float = 0.8   # ... the copies that correlate with the template at least this much
     slip_margin: float = 0.02    # ... by at least this much unweighted correlation
+    slip_max_gap: float = 0.05   # ... and its unweighted correlation be within this of the robust one (real photos of a
+    # chessboard: right fits 0.013 at most, two lattice fits across the board turned by 90 deg 0.11)
 
     @classmethod
     def from_dict(cls, d: dict | None, source: str = "ProposerConfig") -> "ProposerConfig":
@@ -124,7 +126,9 @@ class LearnedDetector:
     screened (``QuadRefiner.screen``) before they are refined. A fit is finally checked against
     the template's own repeats (:func:`self_similar_moves`: a chessboard shifted by two squares,
     a tiled poster by a tile): it must explain the frame better than every such slipped copy of
-    itself, or the slip is followed (once) and checked again, or the candidate is refused.
+    itself, or the slip is followed (once) and checked again, or the candidate is refused; and it
+    must be explained whole (its unweighted correlation near the robust one), not by the part the
+    robust weights keep.
 
     With a ``lens`` (a :class:`~markerdepth.camera.Camera` with distortion) the networks run
     on the raw frame and the refiner in the ideal camera's pixels, sampling the frame through
@@ -235,13 +239,18 @@ class LearnedDetector:
             return fit
         for attempt in range(2):
             own, best, alt = self._slip_scores(gray, fit.ideal, lens)
-            if best < own - self.config.slip_margin:
-                return fit
             if attempt == 0 and best > own:  # the fit slipped: follow the better copy
                 moved = self._refine_direct(gray, _to_raw(alt, lens), min_ecc, lens)
                 if moved.corners is not None:
                     fit = moved
                     continue
+            if own < fit.ecc - self.config.slip_max_gap:
+                # the robust weights hide part of the outline: a lattice fitted across itself (turned,
+                # stretched) or a covered marker; a repetitive marker must be explained whole
+                return Fit(None, fit.ecc, f"repetitive pattern: part of the outline does not match (unweighted "
+                                          f"correlation {own:.3f} against {fit.ecc:.3f} weighted)")
+            if best < own - self.config.slip_margin:
+                return fit
             break
         return Fit(None, fit.ecc, f"repetitive pattern: a slipped copy fits as well (correlation "
                                   f"{best:.3f} against {own:.3f})")
@@ -288,6 +297,18 @@ class LearnedDetector:
             if fit.corners is not None:
                 return fit, "direct" if k == 0 else "turned"
             why_direct, ecc = why_direct or fit.why, fit.ecc
+        if cfg.any_roll:
+            # refused as labelled: a marker rolled beyond the networks' training may be proposed in
+            # place with its corners labelled from another corner (a chessboard's half turn then
+            # anti-correlates, ecc near -1); the best-screened other labelling is refined once
+            rest = [k for k in (1, 2, 3) if k not in turns]
+            sc = {k: self._screen(gray, np.roll(corners, -k, axis=0), lens, weighted=False) for k in rest}
+            k = max(sc, key=sc.get) if sc else None
+            if k is not None and sc[k] >= cfg.screen_min:
+                fit = self._verified(gray, self._refine_direct(gray, np.roll(corners, -k, axis=0), cfg.min_ecc_direct,
+                                                               lens), cfg.min_ecc_direct, lens)
+                if fit.corners is not None:
+                    return fit, "turned"
         if not (cfg.region_keypoints and keypoints):
             return Fit(None, ecc, f"direct: {why_direct}"), ""
         det = self.keypoints.detect_near(gray, corners, pad=cfg.region_pad, max_marker_px=cfg.region_marker_px,
@@ -333,9 +354,11 @@ class LearnedDetector:
         accepted, reasons = self._candidates(gray, small, scale, props, lens)
         for turn in ((1, 3, 2) if self.config.any_roll and not accepted else ()):
             # nothing at the networks' rolls: the frame turned (a portrait camera, a marker upside down);
-            # there the best peak only, screened first, without the keypoint search (time on absent frames)
+            # there the best peak only (a repetitive marker's every peak: copies on a screen outscore
+            # it), screened first, without the keypoint search (time on absent frames)
             _, _, props = self._peaks(bgr, turn, (small, scale))
-            accepted, more = self._candidates(gray, small, scale, props[:1], lens, first_pass=False)
+            accepted, more = self._candidates(gray, small, scale, props if self.moves else props[:1], lens,
+                                              first_pass=False)
             reasons += more
             if accepted:
                 break
