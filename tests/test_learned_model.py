@@ -74,10 +74,8 @@ def test_learned_detector_finds_near_markers_to_subpixel(tiny_learned_model):
 def test_range_sigma_holds_the_corners_share(tiny_learned_model):
     """The learned detector's corner covariance reaches the result: ``corner_sigma_px`` (4
     positive px) and ``range_sigma_m`` = the model's sigma and the corners' share in
-    quadrature, the share recomputed here independently (forward differences of 1 px through
-    ``regress``, the documented definition: central ones differ by up to 20 % on some poses, the
-    range graph's float32 closed form being rough below a pixel) to 5 %; the training report's
-    coverage counts it too."""
+    quadrature, the share recomputed here independently (central differences of 1 px through
+    ``regress``) to 5 %; the training report's coverage counts it too."""
     r = Ranger(tiny_learned_model, hfov_deg=62)
     img, _ = _scenes(1, seed=11)[0]
     det = r.detect(img)
@@ -89,7 +87,7 @@ def test_range_sigma_holds_the_corners_share(tiny_learned_model):
     for i in range(8):
         d = np.zeros(8)
         d[i] = 1.0
-        J[i] = r.regress((c + d).reshape(1, 4, 2), k)["range_m"][0] - r.regress(c.reshape(1, 4, 2), k)["range_m"][0]
+        J[i] = (r.regress((c + d).reshape(1, 4, 2), k)["range_m"][0] - r.regress((c - d).reshape(1, 4, 2), k)["range_m"][0]) / 2
     share = math.sqrt(J @ det.extra["corner_cov"] @ J)
     model_sigma = r.regress(det.corners[None], k)["range_sigma_m"][0]
     assert res["range_sigma_m"] == pytest.approx(math.hypot(model_sigma, share), rel=0.05)

@@ -13,7 +13,9 @@ import numpy as np
 
 from .errors import InputError
 
-STEP_PX = 0.25  # forward-difference step of the corners, px
+STEP_PX = 1.0  # forward-difference step of the corners, px: the corners' own scale (their sigmas are
+# 0.2-3 px), and above the range graph's float32 roughness (at 0.25 px, d range / d corner came out
+# up to 20 % off the 1 px central difference on a held-out scene)
 
 
 def perturbed_corners(corners, step: float = STEP_PX) -> np.ndarray:
