@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from markerdepth.errors import InputError
-from markerdepth.uncertainty import corner_sigmas, perturbed_corners, propagated_variance
+from markerdepth.uncertainty import N_PERTURBED, corner_sigmas, perturbed_corners, propagated_variance
 
 
 def _quads(n, seed):
@@ -22,10 +22,10 @@ def _covs(n, seed):
 def test_perturbed_corners_moves_one_coordinate_each():
     c = _quads(3, 0)
     p = perturbed_corners(c, step=0.5)
-    assert p.shape == (3, 9, 4, 2)
-    d = (p - c[:, None]).reshape(3, 9, 8)
+    assert p.shape == (3, N_PERTURBED, 4, 2)
+    d = (p - c[:, None]).reshape(3, N_PERTURBED, 8)
     assert np.all(d[:, 0] == 0)
-    assert np.allclose(d[:, 1:], 0.5 * np.eye(8)[None])
+    assert np.allclose(d[:, 1:9], 0.5 * np.eye(8)[None]) and np.allclose(d[:, 9:], -0.5 * np.eye(8)[None])
 
 
 def test_propagation_is_exact_for_a_linear_quantity():
@@ -34,7 +34,7 @@ def test_propagation_is_exact_for_a_linear_quantity():
     c, cov = _quads(n, 1), _covs(n, 2)
     a = np.random.default_rng(3).normal(0, 1, 8)
     for step in (0.25, 2.0):
-        v = perturbed_corners(c, step).reshape(n, 9, 8) @ a + 7.0
+        v = perturbed_corners(c, step).reshape(n, N_PERTURBED, 8) @ a + 7.0
         assert np.allclose(propagated_variance(v, cov, step), np.einsum("i,nij,j->n", a, cov, a), rtol=1e-9)
 
 
@@ -57,10 +57,10 @@ def test_corner_sigmas_and_bad_shapes():
     assert np.allclose(corner_sigmas(cov)[0], np.sqrt([3, 7, 11, 15]))
     with pytest.raises(InputError, match=r"\(N, 4, 2\)"):
         perturbed_corners(np.zeros((4, 2)))
-    with pytest.raises(InputError, match=r"\(N, 9\)"):
+    with pytest.raises(InputError, match=r"\(N, 17\)"):
         propagated_variance(np.zeros((2, 8)), np.zeros((2, 8, 8)))
     with pytest.raises(InputError, match="corner_cov"):
-        propagated_variance(np.zeros((2, 9)), np.zeros((3, 8, 8)))
+        propagated_variance(np.zeros((2, N_PERTURBED)), np.zeros((3, 8, 8)))
 
 
 def test_training_side_uses_the_same_propagation():
@@ -74,7 +74,7 @@ def test_training_side_uses_the_same_propagation():
     c, cov = _quads(4, 7), _covs(4, 8)
     k = np.tile([530.0, 530.0, 319.5, 239.5], (4, 1))
     g = corner_range_sigma(m, c, k, cov)
-    rng = predict(m, perturbed_corners(c).reshape(-1, 4, 2), np.repeat(k, 9, 0))["range_m"].reshape(4, 9)
+    rng = predict(m, perturbed_corners(c).reshape(-1, 4, 2), np.repeat(k, N_PERTURBED, 0))["range_m"].reshape(4, N_PERTURBED)
     assert np.allclose(g, np.sqrt(propagated_variance(rng, cov)), rtol=1e-6) and np.all(g > 0)
     base = predict(m, c, k)["range_sigma_m"]
     assert np.allclose(predict(m, c, k, np.zeros((4, 8, 8)))["range_sigma_m"], base)

@@ -10,7 +10,7 @@ import numpy as np
 import torch
 
 from markerdepth.models.regressor import RangeRegressor, gaussian_nll_log_range
-from markerdepth.uncertainty import perturbed_corners, propagated_variance
+from markerdepth.uncertainty import N_PERTURBED, perturbed_corners, propagated_variance
 from markerdepth.uncertainty import sigma_coverage as _coverage
 
 
@@ -62,11 +62,11 @@ def corner_range_sigma(model: RangeRegressor, corners, intr, corner_cov) -> np.n
     if n == 0:
         return np.zeros(0)
     model.eval()
-    pc = perturbed_corners(np.asarray(corners, np.float64)).reshape(n * 9, 4, 2)
-    pk = np.repeat(np.asarray(intr, np.float64), 9, axis=0)
+    pc = perturbed_corners(np.asarray(corners, np.float64)).reshape(n * N_PERTURBED, 4, 2)
+    pk = np.repeat(np.asarray(intr, np.float64), N_PERTURBED, axis=0)
     c, k, _ = _tensors(pc, pk, np.ones(n * 9))
     pose, _, corr, log_sigma = model.raw(c, k)
-    rng = model.outputs(pose, corr, log_sigma)[0].numpy().astype(np.float64).reshape(n, 9)
+    rng = model.outputs(pose, corr, log_sigma)[0].numpy().astype(np.float64).reshape(n, N_PERTURBED)
     return np.sqrt(propagated_variance(rng, corner_cov))
 
 

@@ -21,7 +21,7 @@ from .errors import InputError, MarkerDepthError, ModelFileError
 from .imageio import read_image, to_bgr_u8, to_gray_u8
 from .labels import MarkerSpec
 from .model_file import decode_template, load_session_and_metadata
-from .uncertainty import corner_sigmas, perturbed_corners, propagated_variance
+from .uncertainty import N_PERTURBED, corner_sigmas, perturbed_corners, propagated_variance
 
 NUMERIC_FIELDS = ("range_m", "depth_m", "view_angle_deg", "tilt_deg", "pan_deg", "range_sigma_m")
 
@@ -215,8 +215,8 @@ class Ranger:
         cov = det.extra.get("ideal_corner_cov", det.extra.get("corner_cov"))
         if cov is None:
             est = self.regress(ideal[None], intr[None])
-        else:  # the quad and its 8 one-coordinate nudges in one call: the corners' share of the sigma
-            est = self.regress(perturbed_corners(ideal[None])[0], np.repeat(intr[None], 9, axis=0))
+        else:  # the quad and its 16 one-coordinate nudges in one call: the corners' share of the sigma
+            est = self.regress(perturbed_corners(ideal[None])[0], np.repeat(intr[None], N_PERTURBED, axis=0))
         res = {"image": name, "found": True}
         for k in NUMERIC_FIELDS:
             res[k] = float(est[k][0])

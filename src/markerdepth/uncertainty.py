@@ -3,7 +3,7 @@
 The range model's sigma says how well range follows from corners of this shape and size; the
 refiner's corner covariance (``RefineResult.corner_cov``) says how well this frame fixes the
 corners (plain template, blur, an occluder over a corner). The range's variance from the
-corners is ``J C J^T``, with ``J = d range / d corners`` taken by forward differences through the
+corners is ``J C J^T``, with ``J = d range / d corners`` taken by central differences through the
 range estimator itself: the runtime's ONNX model, or the torch model while training, so both
 give the same figure. The two parts add in quadrature.
 """
@@ -13,33 +13,35 @@ import numpy as np
 
 from .errors import InputError
 
-STEP_PX = 1.0  # forward-difference step of the corners, px: the corners' own scale (their sigmas are
-# 0.2-3 px), and above the range graph's float32 roughness (at 0.25 px, d range / d corner came out
-# up to 20 % off the 1 px central difference on a held-out scene)
+STEP_PX = 0.5  # central-difference step of the corners, px
+N_PERTURBED = 17  # rows per quad: the quad, then each of its 8 coordinates moved by +step, then by -step
+# (central differences: the range of a steeply seen or near marker curves within a pixel; forward
+# differences of 0.25 px were up to 20 % off on a held-out scene, of 1 px as much on another)
 
 
 def perturbed_corners(corners, step: float = STEP_PX) -> np.ndarray:
-    """``corners (N, 4, 2)`` px -> ``(N, 9, 4, 2)``: each quad, then it with one of its 8
-    coordinates (x0, y0, x1, ..., y3) moved by ``step`` px."""
+    """``corners (N, 4, 2)`` px -> ``(N, 17, 4, 2)``: each quad, then it with one of its 8
+    coordinates (x0, y0, x1, ..., y3) moved by ``+step`` px (rows 1-8), then by ``-step`` (9-16)."""
     c = np.asarray(corners, np.float64)
     if c.ndim != 3 or c.shape[1:] != (4, 2):
         raise InputError(f"corners: expected shape (N, 4, 2), got {tuple(c.shape)}")
-    out = np.repeat(c[:, None], 9, axis=1)
-    flat = out.reshape(len(c), 9, 8)
+    out = np.repeat(c[:, None], N_PERTURBED, axis=1)
+    flat = out.reshape(len(c), N_PERTURBED, 8)
     flat[:, np.arange(1, 9), np.arange(8)] += step
+    flat[:, np.arange(9, 17), np.arange(8)] -= step
     return out
 
 
 def propagated_variance(values, corner_cov, step: float = STEP_PX) -> np.ndarray:
-    """Variance ``(N,)`` of a quantity from its ``values (N, 9)`` at :func:`perturbed_corners`
+    """Variance ``(N,)`` of a quantity from its ``values (N, 17)`` at :func:`perturbed_corners`
     and the corners' covariance ``corner_cov (N, 8, 8)`` (px^2; zeros where unknown)."""
     v = np.asarray(values, np.float64)
     cov = np.asarray(corner_cov, np.float64)
-    if v.ndim != 2 or v.shape[1] != 9:
-        raise InputError(f"values: expected shape (N, 9), got {tuple(v.shape)}")
+    if v.ndim != 2 or v.shape[1] != N_PERTURBED:
+        raise InputError(f"values: expected shape (N, {N_PERTURBED}), got {tuple(v.shape)}")
     if cov.shape != (len(v), 8, 8):
         raise InputError(f"corner_cov: expected shape ({len(v)}, 8, 8), got {tuple(cov.shape)}")
-    J = (v[:, 1:] - v[:, :1]) / step
+    J = (v[:, 1:9] - v[:, 9:17]) / (2.0 * step)
     return np.maximum(np.einsum("ni,nij,nj->n", J, cov, J), 0.0)
 
 
