@@ -17,8 +17,8 @@ landscape picture) with a 62 degree camera:
   4. evaluate every method on the same detections, the power fit fitted the thesis' way on the
      face-on captures -> OUT/report/ (report.md, metrics.json, plots), and print the table.
 
-Takes about 6 minutes on 2 otherwise idle cores with the defaults (the learned detector's
-networks are trained too; 12 minutes measured with other work beside it)."""
+Takes about 9 minutes on 2 otherwise idle cores with the defaults (the learned detector's
+networks are trained too; 14 minutes measured with the test suite beside it)."""
 
 
 def register(sub) -> None:
