@@ -8,9 +8,11 @@ VENV=${VENV:-.venv}
 tmp=$(mktemp -d)
 trap 'rm -rf "$tmp"' EXIT
 "$VENV/bin/markerdepth" synth --n 6 --out "$tmp/scenes" --seed 3 --range-m 0.8 2.0 --max-view-angle 30 --max-roll 15
+# a tiny model for a smoke check of the torch-free runtime (near markers, small rolls: the few
+# steps of a tiny proposer; --fixed-roll keeps the regressor's scenes at those rolls too)
 "$VENV/bin/markerdepth" train --template src/markerdepth/assets/default_marker.png --width-m 0.4 --height-m 0.3 \
-    --hfov 62 --out "$tmp/run" --n-train 150 --n-val 40 --epochs 10 --range-m 0.5 3 \
-    --proposer-scenes 900 --proposer-epochs 4 --patch-steps 200 --max-roll 20 > /dev/null
+    --hfov 62 --out "$tmp/run" --n-train 150 --n-val 40 --epochs 10 --range-m 0.5 2.5 --max-view-angle 40 \
+    --proposer-scenes 900 --proposer-epochs 6 --patch-steps 200 --max-roll 20 --fixed-roll > /dev/null
 python3 -m venv "$tmp/rt"
 "$tmp/rt/bin/pip" install -q -c constraints.txt .
 if "$tmp/rt/bin/python" -c "import torch" 2>/dev/null; then
