@@ -119,11 +119,12 @@ class LearnedDetector:
     passes on the working frame). Each proposal's corners are then refined photometrically at
     full resolution (``QuadRefiner``) and must reach ``min_ecc_direct``; a proposal that fails
     is tried once more with keypoints in its region (``keypoints.detect_near``), refined the
-    same way and held to ``min_ecc``. The corner labellings to try (``turns``) are screened
-    first (unweighted) and the best two refined: every quarter turn for a model trained at any
-    roll (``config.any_roll``: its networks find the outline, not which corner is which), else
-    those under which the template looks alike (:func:`self_similar_turns`). Later proposals are
-    screened (``QuadRefiner.screen``) before they are refined. A fit is finally checked against
+    same way and held to ``min_ecc``. The corner labellings under which the template looks alike
+    (``turns``, :func:`self_similar_turns`) are screened first (unweighted) and the best two
+    refined. With ``config.any_roll`` a proposal refused as labelled gets its best-screened other
+    labelling refined once, and a frame where nothing is confirmed is proposed again turned by
+    quarter turns (the networks know rolls up to their training's 45 deg). Later proposals are
+    screened (``QuadRefiner.screen``) before they are refined (not those of a repetitive marker). A fit is finally checked against
     the template's own repeats (:func:`self_similar_moves`: a chessboard shifted by two squares,
     a tiled poster by a tile): it must explain the frame better than every such slipped copy of
     itself, or the slip is followed (once) and checked again, or the candidate is refused; and it
