@@ -169,3 +169,29 @@ def test_evaluate_with_every_image_missing_fails(tiny_model, tmp_path, capsys):
     assert main(["evaluate", "--model", str(tiny_model), "--hfov", "62", "--labels", str(lab),
                  "--out", str(tmp_path / "rep")]) == 2
     assert "none of its 3 images could be read" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("ext", [".tiff", ".bmp", ".webp", ".pgm", ".png", ".jpg"])
+def test_image_size_is_read_from_the_header_for_every_common_format(tmp_path, ext):
+    """The 100 MP limit is checked before decoding: the header's size must be right."""
+    from markerdepth.imageio import header_size
+
+    img = np.random.default_rng(0).integers(0, 255, (37, 53), np.uint8)
+    f = tmp_path / f"x{ext}"
+    cv2.imwrite(str(f), img if ext == ".pgm" else cv2.cvtColor(img, cv2.COLOR_GRAY2BGR))
+    assert header_size(np.fromfile(str(f), np.uint8)) == (53, 37)
+
+
+def test_a_small_tiff_of_a_huge_image_is_refused_before_decoding(tmp_path):
+    """A TIFF header claiming 20000 x 20000 px (400 MP) in a file of a few bytes: refused by size,
+    not decoded."""
+    import struct
+
+    ifd = [(256, 4, 1, 20000), (257, 4, 1, 20000), (258, 3, 1, 8), (259, 3, 1, 1), (262, 3, 1, 1), (273, 4, 1, 8),
+           (277, 3, 1, 1), (278, 4, 1, 20000), (279, 4, 1, 400_000_000)]
+    body = struct.pack("<H", len(ifd)) + b"".join(struct.pack("<HHII", *e) for e in ifd) + struct.pack("<I", 0)
+    data = b"II*\x00" + struct.pack("<I", 8) + body
+    f = tmp_path / "huge.tif"
+    f.write_bytes(data)
+    with pytest.raises(ImageReadError, match="20000x20000 px, above the 100 MP limit"):
+        read_image(f)

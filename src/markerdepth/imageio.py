@@ -65,11 +65,49 @@ def to_bgr_u8(img: np.ndarray, name: str = "image") -> np.ndarray:
     return np.ascontiguousarray(img)
 
 
+def _tiff_size(data: np.ndarray) -> tuple[int, int] | None:
+    """(width, height) of a TIFF's first image from its first IFD (tags 256, 257)."""
+    b = data[:8].tobytes()
+    order = "little" if b[:2] == b"II" else "big"
+    off = int.from_bytes(b[4:8], order)
+    if off <= 0 or off + 2 > data.size or off > 1 << 26:
+        return None
+    n = int.from_bytes(data[off:off + 2].tobytes(), order)
+    ifd = data[off + 2:off + 2 + 12 * min(n, 512)].tobytes()
+    size = {}
+    for k in range(len(ifd) // 12):
+        e = ifd[12 * k:12 * k + 12]
+        tag, typ = int.from_bytes(e[:2], order), int.from_bytes(e[2:4], order)
+        if tag in (256, 257):
+            size[tag] = int.from_bytes(e[8:10], order) if typ == 3 else int.from_bytes(e[8:12], order)
+    return (size[256], size[257]) if len(size) == 2 else None
+
+
 def header_size(data: np.ndarray) -> tuple[int, int] | None:
-    """(width, height) from a PNG or JPEG header without decoding, or None if unknown."""
+    """(width, height) from a PNG, JPEG, TIFF, BMP, WebP or PNM header without decoding, or None
+    if unknown."""
     b = data[:65536].tobytes()
     if b[:8] == b"\x89PNG\r\n\x1a\n" and len(b) >= 24:
         return int.from_bytes(b[16:20], "big"), int.from_bytes(b[20:24], "big")
+    if b[:4] in (b"II*\x00", b"MM\x00*") and len(b) >= 8:
+        return _tiff_size(data)
+    if b[:2] == b"BM" and len(b) >= 26:
+        return abs(int.from_bytes(b[18:22], "little", signed=True)), abs(int.from_bytes(b[22:26], "little", signed=True))
+    if b[:4] == b"RIFF" and b[8:12] == b"WEBP" and len(b) >= 30:
+        kind = b[12:16]
+        if kind == b"VP8X":
+            return int.from_bytes(b[24:27], "little") + 1, int.from_bytes(b[27:30], "little") + 1
+        if kind == b"VP8L":
+            v = int.from_bytes(b[21:25], "little")
+            return (v & 0x3FFF) + 1, ((v >> 14) & 0x3FFF) + 1
+        if kind == b"VP8 ":
+            return int.from_bytes(b[26:28], "little") & 0x3FFF, int.from_bytes(b[28:30], "little") & 0x3FFF
+    if b[:1] == b"P" and b[1:2] in (b"1", b"2", b"3", b"4", b"5", b"6"):
+        import re
+
+        m = re.match(rb"P[1-6](?:\s+|#[^\n]*\n)+(\d+)(?:\s+|#[^\n]*\n)+(\d+)", b[:1024])
+        if m:
+            return int(m.group(1)), int(m.group(2))
     if b[:2] == b"\xff\xd8":
         i = 2
         while i + 9 < len(b):
