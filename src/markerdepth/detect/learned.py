@@ -16,6 +16,7 @@ Behaviour at the edges, each tested:
 """
 from __future__ import annotations
 
+import functools
 import time
 from dataclasses import asdict, dataclass
 from typing import NamedTuple
@@ -108,6 +109,11 @@ class Fit(NamedTuple):
     ideal: np.ndarray | None = None
     ideal_cov: np.ndarray | None = None
 
+    @classmethod
+    def unrefined(cls, corners: np.ndarray, ecc: float, lens) -> "Fit":
+        """A keypoint quad kept as it is (raw px; no covariance: the refiner did not fit it)."""
+        return cls(corners, ecc, "", None, _to_ideal(corners, lens), None)
+
 
 class LearnedDetector:
     """Detect one marker with a proposer network, keypoints near each proposal, and a
@@ -184,7 +190,7 @@ class LearnedDetector:
         out = self.run_proposer(view[None].astype(np.float32))
         props = decode_proposals(out, cfg.stride, cfg.size_norm, cfg.min_score, cfg.max_candidates)
         if turn:
-            A = _affine_from_grids(*(np.rot90(g, turn) for g in np.mgrid[0:small.shape[0], 0:small.shape[1]][::-1]))
+            A = _turn_affine(small.shape[0], small.shape[1], turn)
             props = [(sc, c @ A[:, :2].T + A[:, 2]) for sc, c in props]
         return small, scale, props
 
@@ -230,6 +236,11 @@ class LearnedDetector:
         if why:
             return Fit(None, res.ecc, why)
         return Fit(raw, res.ecc, "", cov, res.corners, res.corner_cov)
+
+    def _fit(self, gray: np.ndarray, corners: np.ndarray, min_ecc: float, lens=None) -> Fit:
+        """``corners`` (raw px) refined (:meth:`_refine_direct`), then checked against slips
+        (:meth:`_verified`): every candidate's way to a fit."""
+        return self._verified(gray, self._refine_direct(gray, corners, min_ecc, lens), min_ecc, lens)
 
     def _verified(self, gray: np.ndarray, fit: Fit, min_ecc: float, lens=None) -> Fit:
         """``fit`` checked against the template's slipped copies (``moves``): the unweighted
@@ -293,8 +304,7 @@ class LearnedDetector:
             turns = sorted(sc, key=lambda k: -sc[k])[:2]
         why_direct, ecc = "", None
         for k in turns:
-            fit = self._refine_direct(gray, np.roll(corners, -k, axis=0), cfg.min_ecc_direct, lens)
-            fit = self._verified(gray, fit, cfg.min_ecc_direct, lens)
+            fit = self._fit(gray, np.roll(corners, -k, axis=0), cfg.min_ecc_direct, lens)
             if fit.corners is not None:
                 return fit, "direct" if k == 0 else "turned"
             why_direct, ecc = why_direct or fit.why, fit.ecc
@@ -306,8 +316,7 @@ class LearnedDetector:
             sc = {k: self._screen(gray, np.roll(corners, -k, axis=0), lens, weighted=False) for k in rest}
             k = max(sc, key=sc.get) if sc else None
             if k is not None and sc[k] >= cfg.screen_min:
-                fit = self._verified(gray, self._refine_direct(gray, np.roll(corners, -k, axis=0), cfg.min_ecc_direct,
-                                                               lens), cfg.min_ecc_direct, lens)
+                fit = self._fit(gray, np.roll(corners, -k, axis=0), cfg.min_ecc_direct, lens)
                 if fit.corners is not None:
                     return fit, "turned"
         if not (cfg.region_keypoints and keypoints):
@@ -316,7 +325,7 @@ class LearnedDetector:
                                          refine=False, level_match=cfg.region_level_match)
         if not det.found:
             return Fit(None, ecc, f"direct: {why_direct}; keypoints: {det.reason or 'refinement refused'}"), ""
-        fit = self._verified(gray, self._refine_direct(gray, det.corners, cfg.min_ecc, lens), cfg.min_ecc, lens)
+        fit = self._fit(gray, det.corners, cfg.min_ecc, lens)
         if fit.corners is not None or not cfg.region_ecc_fallback:
             return (fit, "keypoints") if fit.corners is not None else \
                 (Fit(None, fit.ecc, f"direct: {why_direct}; keypoints: {fit.why}"), "")
@@ -327,11 +336,11 @@ class LearnedDetector:
         rc, recc = kd._refine(gray, H.astype(np.float64), det.corners)
         need = kd.config.min_ecc_fallback if det.extra.get("model") == "affine+ecc" else kd.config.min_ecc
         if rc is not None and recc is not None and recc >= need:
-            fit = self._verified(gray, self._refine_direct(gray, rc, cfg.min_ecc, lens), cfg.min_ecc, lens)
+            fit = self._fit(gray, rc, cfg.min_ecc, lens)
             if fit.corners is not None:
                 return fit, "keypoints"
             if not self.moves:
-                return Fit(rc, recc, "", None, _to_ideal(rc, lens), None), "keypoints+ecc"
+                return Fit.unrefined(rc, recc, lens), "keypoints+ecc"
         return Fit(None, ecc, f"direct: {why_direct}; keypoints: refinement refused"), ""
 
     def detect(self, image: np.ndarray, hint: np.ndarray | None = None, lens=None) -> Detection:
@@ -347,8 +356,7 @@ class LearnedDetector:
         gray = img if img.ndim == 2 else cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
         bgr = img if img.ndim == 3 and not self.config.grey_networks else cv2.cvtColor(gray, cv2.COLOR_GRAY2BGR)
         if hint is not None:
-            fit = self._refine_direct(gray, np.asarray(hint, np.float64).reshape(4, 2), self.config.track_min_ecc, lens)
-            fit = self._verified(gray, fit, self.config.track_min_ecc, lens)
+            fit = self._fit(gray, np.asarray(hint, np.float64).reshape(4, 2), self.config.track_min_ecc, lens)
             if fit.corners is not None:
                 return self._found(fit, 1.0, [], t0, "track")
         small, scale, props = self._peaks(bgr)
@@ -366,10 +374,9 @@ class LearnedDetector:
         if not accepted and self.config.fallback_classical:
             det = self.keypoints.detect(gray)
             if det.found:
-                fit = self._verified(gray, self._refine_direct(gray, det.corners, self.config.min_ecc, lens),
-                                     self.config.min_ecc, lens)
+                fit = self._fit(gray, det.corners, self.config.min_ecc, lens)
                 if fit.corners is None and not self.moves:
-                    fit = Fit(det.corners, det.ecc, "", None, _to_ideal(det.corners, lens), None)
+                    fit = Fit.unrefined(det.corners, det.ecc, lens)
                 if fit.corners is not None:
                     return self._found(fit, det.score, [], t0, "classical")
             reasons.append(f"classical: {det.reason or 'refused'}")
@@ -490,15 +497,12 @@ def self_similar_moves(template: np.ndarray, min_corr: float = 0.8, side: int = 
     a = cv2.resize(g, (w, h), interpolation=cv2.INTER_AREA).astype(np.float64)
     if a.std() < 1e-6:
         return []
-    ys, xs = np.mgrid[0:h, 0:w].astype(np.float64)
     outline_s = np.array([[-0.5, -0.5], [w - 0.5, -0.5], [w - 0.5, h - 0.5], [-0.5, h - 0.5]])
     to_full = np.array([W0 / w, H0 / h])
     found = []
     for k in ((0, 1, 2, 3) if square else (0, 2)):
         b = np.rot90(a, -k)
-        # r: rotated-image px -> template px (affine), read off the rotated coordinate grids
-        rx, ry = np.rot90(xs, -k), np.rot90(ys, -k)
-        A = _affine_from_grids(rx, ry)
+        A = _turn_affine(h, w, -k)  # r: rotated-image px -> template px
         ncc, overlap = _masked_ncc(a, b)
         ncc = ncc.astype(np.float32)
         peaks = (ncc >= cv2.dilate(ncc, np.ones((5, 5), np.uint8))) & (ncc >= min_corr) \
@@ -526,6 +530,13 @@ def _vertex(a: float, b: float, c: float) -> float:
     return float(np.clip(0.5 * (a - c) / den, -0.5, 0.5)) if den < 0 else 0.0
 
 
+@functools.lru_cache(maxsize=32)
+def _turn_affine(h: int, w: int, turn: int) -> np.ndarray:
+    """``(2, 3)``: px of an ``(h, w)`` image turned by ``np.rot90(img, turn)`` -> px of the image."""
+    xs, ys = np.mgrid[0:h, 0:w][::-1]
+    return _affine_from_grids(np.rot90(xs, turn), np.rot90(ys, turn))
+
+
 def _affine_from_grids(rx: np.ndarray, ry: np.ndarray) -> np.ndarray:
     """``(2, 3)`` affine map from a rotated image's px to the source's, given the source
     coordinates ``rx, ry`` at each rotated pixel (an exact quarter-turn map)."""
@@ -537,11 +548,13 @@ def _affine_from_grids(rx: np.ndarray, ry: np.ndarray) -> np.ndarray:
 
 
 def _masked_ncc(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Zero-mean normalised correlation of ``a (h, w)`` with ``b (h', w')`` shifted by ``s``,
+    """Zero-mean normalised correlation of ``a (h, w)`` with ``b (h, w)`` shifted by ``s``,
     over their overlap, for every shift: ``(ncc, overlap px)``, each ``(2h, 2w)`` with shift
     ``s`` at index ``s mod (2h, 2w)`` (``a(p)`` against ``b(p - s)``)."""
+    if a.shape != b.shape:
+        raise InputError(f"_masked_ncc: shapes {a.shape} and {b.shape} differ")
     h, w = a.shape
-    shape = (2 * max(h, b.shape[0]), 2 * max(w, b.shape[1]))
+    shape = (2 * h, 2 * w)
 
     def F(x):
         return np.fft.rfft2(x, shape)
@@ -559,7 +572,7 @@ def _masked_ncc(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     vb = np.maximum(sbb - sb * sb / safe, 0.0)
     den = np.sqrt(va * vb)
     ncc = np.where((den > 1e-6 * safe * (a.var() + 1e-12)) & (n > 8), (sab - sa * sb / safe) / np.maximum(den, 1e-12), 0.0)
-    return ncc[:shape[0] // 2 * 2, :shape[1] // 2 * 2][:2 * h, :2 * w] if shape == (2 * h, 2 * w) else ncc, n
+    return ncc, n
 
 
 def visible_fraction(corners: np.ndarray, size: tuple[int, int]) -> float:
