@@ -118,9 +118,15 @@ class Ranger:
     # -------------------------------------------------------------- camera
     def camera_for(self, width: int, height: int) -> Camera:
         """The :class:`Camera` of a ``width`` x ``height`` frame (see the class docstring)."""
-        key = (int(width), int(height))
-        cam = self._cameras.get(key)
+        cam = self._known_camera(width, height)
         if cam is None:
+            raise InputError(f"{self.model_path}: the model knows no camera; pass --camera FILE or --hfov DEG")
+        return cam
+
+    def _known_camera(self, width: int, height: int) -> Camera | None:
+        """:meth:`camera_for`, or None when no camera is known at all (cached per frame size)."""
+        key = (int(width), int(height))
+        if key not in self._cameras:
             meta = self.metadata["camera"]
             if self.camera is not None:
                 cam = self.camera.scaled(*key)
@@ -131,9 +137,9 @@ class Ranger:
             elif self._model_camera is not None:
                 cam = self._model_camera.scaled(*key)
             else:
-                raise InputError(f"{self.model_path}: the model knows no camera; pass --camera FILE or --hfov DEG")
+                return None
             self._cameras[key] = cam
-        return cam
+        return self._cameras[key]
 
     def intrinsics(self, width: int, height: int) -> np.ndarray:
         """``(fx, fy, cx, cy)`` for a ``width`` x ``height`` frame of this camera."""
@@ -145,13 +151,14 @@ class Ranger:
         self._hint = None if corners is None else np.asarray(corners, np.float64).reshape(4, 2)
 
     def _lens(self, width: int, height: int) -> Camera | None:
-        """The frame's camera when its lens distorts (None otherwise, or when no camera is known:
-        detection needs none)."""
+        """The frame's camera when its lens distorts (None otherwise, when no camera is known at
+        all, or when the frame's aspect is not the camera's: detection needs none; ranging then
+        refuses, in :meth:`camera_for`)."""
         try:
-            cam = self.camera_for(width, height)
-        except InputError:
+            cam = self._known_camera(width, height)
+        except InputError:  # another aspect than the camera file's
             return None
-        return cam if cam.has_distortion else None
+        return cam if cam is not None and cam.has_distortion else None
 
     def detect(self, image) -> Detection:
         """Detect the marker in a grey or BGR array (tracking hint first, if set).
@@ -209,9 +216,7 @@ class Ranger:
             return empty_result(name, ms=round((time.perf_counter() - t0) * 1000, 2), reason=det.reason)
         cam = self.camera_for(w, h)
         intr = cam.intrinsics
-        ideal = det.extra.get("ideal_corners")
-        if ideal is None:
-            ideal = cam.undistort_points(det.corners)
+        ideal = det.extra["ideal_corners"]  # both detectors' (Ranger.detect)
         cov = det.extra.get("ideal_corner_cov", det.extra.get("corner_cov"))
         if cov is None:
             est = self.regress(ideal[None], intr[None])
