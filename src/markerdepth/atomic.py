@@ -47,7 +47,7 @@ def check_output_dir(path, option: str = "--out") -> Path:
 
     p = Path(path)
     if p.exists() and not p.is_dir():
-        raise InputError(f"{option} {p}: exists and is not a folder")
+        raise InputError(f"{option} {p}: exists and is not a folder, cannot write there")
     try:
         p.mkdir(parents=True, exist_ok=True)
         fd, probe = tempfile.mkstemp(prefix=".markerdepth-probe-", dir=p)

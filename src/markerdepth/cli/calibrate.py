@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 from pathlib import Path
 
@@ -75,20 +74,13 @@ def register(sub) -> None:
 
 
 def check_writable(path) -> Path:
-    """Refuse an output path that cannot be written, before any work is done."""
+    """Refuse an output path that is no camera file or cannot be written, before any work."""
+    from ..atomic import check_output_file
+
     p = Path(path)
     if p.suffix.lower() not in (".yaml", ".yml", ".json", ".xml"):
         raise InputError(f"--out {p}: a camera file must end in .yaml, .yml, .json or .xml")
-    if p.is_dir():
-        raise InputError(f"--out {p}: is a folder")
-    if p.exists() and not os.access(p, os.W_OK):
-        raise InputError(f"--out {p}: the file is not writable")
-    parent = p.absolute().parent
-    while not parent.exists():
-        parent = parent.parent
-    if not parent.is_dir() or not os.access(parent, os.W_OK | os.X_OK):
-        raise InputError(f"--out {p}: cannot write into {parent}")
-    return p
+    return check_output_file(p)
 
 
 def board_from_args(args):
