@@ -26,6 +26,7 @@ from markerdepth.models.regressor import OUTPUT_NAMES, RangeRegressor
 from .onnx_compose import PART_INPUT, compose_parts
 
 OPSET = 17
+MIN_OPSET, MAX_OPSET = 14, 21
 # float32 graph vs float32 torch: relative tolerance on every output
 RTOL = 1e-3
 ATOL = 1e-4
@@ -34,6 +35,9 @@ ATOL = 1e-4
 PROPOSAL_OUTPUT = "proposal"
 PATCH_OUTPUT = "patch_delta"
 PARTS = {"range": 0, "proposal": 1, "patch": 2}  # values of the ``part`` input of a learned-detector file
+PART_INPUTS = {"range": ["corners", "intrinsics"], "proposal": ["image"], "patch": ["patch"]}
+# what a caller feeds to the inputs of the parts it does not run (float32; an idle part never runs)
+IDLE_INPUTS = {"corners": [0, 4, 2], "intrinsics": [0, 4], "image": [1, 8, 8, 3], "patch": [0, 64, 64, 3]}
 
 
 class _ExportWrapper(torch.nn.Module):
@@ -57,7 +61,8 @@ class _ProposerWrapper(torch.nn.Module):
         return torch.cat([torch.sigmoid(out[:, :1]), out[:, 1:]], dim=1)
 
 
-def _to_onnx(module: torch.nn.Module, args: tuple, names: list[str], outputs: list[str], dyn: dict):
+def _to_onnx(module: torch.nn.Module, args: tuple, names: list[str], outputs: list[str], dyn: dict,
+             opset: int = OPSET):
     """``module`` (in eval mode: a wrapper left in training mode exports batch norm wrongly)
     exported alone, as an ``onnx.ModelProto``."""
     import onnx
@@ -67,7 +72,7 @@ def _to_onnx(module: torch.nn.Module, args: tuple, names: list[str], outputs: li
         warnings.simplefilter("ignore")
         torch.onnx.export(module.eval(), args, buf, input_names=names, output_names=outputs,
                           dynamic_axes={k: v for k, v in dyn.items() if k in names + outputs},
-                          opset_version=OPSET, dynamo=False)
+                          opset_version=opset, dynamo=False)
     return onnx.load_from_string(buf.getvalue())
 
 
@@ -95,17 +100,29 @@ def random_valid_inputs(n: int, width_m: float, height_m: float, image_size=(640
 
 
 def export_onnx(model: RangeRegressor, metadata: dict, path, proposer: torch.nn.Module | None = None,
-                patch_net: torch.nn.Module | None = None) -> dict:
+                patch_net: torch.nn.Module | None = None, opset: int = OPSET, precision: str = "fp32") -> dict:
     """Export, embed metadata, verify, write atomically. Returns a verification report.
 
     With ``proposer`` and ``patch_net`` (``markerdepth.models.proposer``'s ``MarkerProposer``
     and ``PatchRefiner``) the graph also takes ``image`` ``(1, H, W, 3)`` and ``patch``
     ``(N, 64, 64, 3)`` float32 BGR 0-255 and returns ``proposal`` and ``patch_delta``; the
-    metadata's detector entry must then be of kind ``learned``."""
+    metadata's detector entry must then be of kind ``learned``. ``opset``: the ONNX opset
+    (17 by default). ``precision``: ``fp32``, or ``fp16`` / ``int8`` for the detector networks'
+    weights (``export/precision.py``; the comparison with torch then uses that precision's
+    tolerance), recorded as ``io.precision``."""
     import onnx
+
+    from markerdepth.model_file import SCHEMA_VERSION
+
+    from .precision import transform_for
+
+    if not MIN_OPSET <= int(opset) <= MAX_OPSET:
+        raise ValueError(f"opset {opset} is outside {MIN_OPSET}-{MAX_OPSET} (the opsets this export is tested with)")
+    transform = transform_for(precision)
 
     model = model.eval()
     metadata = dict(metadata)
+    metadata["schema_version"] = SCHEMA_VERSION  # the graph is this version's, whatever the checkpoint's age
     metadata.setdefault("io", {})
     inputs = {"corners": "(B, 4, 2) float32 px, TL TR BR BL", "intrinsics": "(B, 4) float32 fx, fy, cx, cy px"}
     outputs = list(OUTPUT_NAMES)
@@ -124,18 +141,21 @@ def export_onnx(model: RangeRegressor, metadata: dict, path, proposer: torch.nn.
         dyn[PATCH_OUTPUT] = {0: "patches"}
         args = (*args, torch.zeros(1, 240, 320, 3), torch.zeros(2, 64, 64, 3))
         inputs["part"] = "int64 scalar: which part runs (io.parts)"
-    metadata["io"] = {"inputs": inputs, "outputs": outputs, "opset": OPSET}
+    metadata["io"] = {"inputs": inputs, "outputs": outputs, "opset": int(opset), "precision": precision}
     if proposer is not None:
         metadata["io"].update(proposal_output=PROPOSAL_OUTPUT, patch_output=PATCH_OUTPUT, part_input=PART_INPUT,
-                              parts=dict(PARTS))
+                              parts=dict(PARTS), part_inputs={k: list(v) for k, v in PART_INPUTS.items()},
+                              idle_inputs={k: list(v) for k, v in IDLE_INPUTS.items()})
     validate_metadata(metadata, "export metadata")
     if (proposer is not None) != (metadata["detector"].get("kind") == "learned"):
         raise ValueError("export_onnx: a proposer needs a detector entry of kind 'learned', and only then")
-    proto = _to_onnx(_ExportWrapper(model), args[:2], ["corners", "intrinsics"], outputs, dyn)
+    tf = transform or (lambda name, proto: proto)
+    proto = tf("range", _to_onnx(_ExportWrapper(model), args[:2], ["corners", "intrinsics"], outputs, dyn, opset))
     if proposer is not None:
-        parts = [proto, _to_onnx(_ProposerWrapper(proposer), args[2:3], ["image"], [PROPOSAL_OUTPUT], dyn),
-                 _to_onnx(patch_net, args[3:], ["patch"], [PATCH_OUTPUT], dyn)]
-        proto = compose_parts(parts, part_defaults(), OPSET)
+        parts = [proto,
+                 tf("proposal", _to_onnx(_ProposerWrapper(proposer), args[2:3], ["image"], [PROPOSAL_OUTPUT], dyn, opset)),
+                 tf("patch", _to_onnx(patch_net, args[3:], ["patch"], [PATCH_OUTPUT], dyn, opset))]
+        proto = compose_parts(parts, opset)
     from markerdepth.model_file import graph_digest
 
     metadata["graph_sha256"] = graph_digest(proto.SerializeToString())
@@ -148,31 +168,38 @@ def export_onnx(model: RangeRegressor, metadata: dict, path, proposer: torch.nn.
     data = proto.SerializeToString()
     if graph_digest(data) != metadata["graph_sha256"]:
         raise RuntimeError("export_onnx: the graph's checksum changed when the metadata was added")
-    report = verify_against_torch(model, data, proposer, patch_net)
+    report = verify_against_torch(model, data, proposer, patch_net, rtol=getattr(transform, "rtol", RTOL),
+                                  atol=getattr(transform, "atol", ATOL))
     atomic_write_bytes(Path(path), data)
     report["bytes"] = len(data)
     return report
 
 
-def part_defaults() -> dict[str, np.ndarray]:
-    """The inputs a learned-detector graph uses when the caller does not feed them: empty
-    batches, and an 8 x 8 image (the proposer's batch is fixed at 1)."""
-    return {"corners": np.zeros((0, 4, 2), np.float32), "intrinsics": np.zeros((0, 4), np.float32),
-            "image": np.zeros((1, 8, 8, 3), np.float32), "patch": np.zeros((0, 64, 64, 3), np.float32)}
+def export_checkpoint(checkpoint, path, opset: int = OPSET, precision: str = "fp32") -> dict:
+    """Rebuild a model file from a training checkpoint (``export/checkpoint.py``; a run folder
+    or the file): the same metadata as training wrote, the graph at ``opset`` and
+    ``precision``, verified against torch and written atomically as ``export_onnx`` does."""
+    from .checkpoint import load_checkpoint
+
+    model, proposer, patch_net, metadata = load_checkpoint(checkpoint)
+    return export_onnx(model, metadata, path, proposer=proposer, patch_net=patch_net, opset=opset, precision=precision)
 
 
-def _part(name: str) -> dict:
-    return {PART_INPUT: np.array(PARTS[name], np.int64)}
+def part_feed(name: str, **feeds: np.ndarray) -> dict[str, np.ndarray]:
+    """The whole feed of one part of a learned-detector graph: ``part``, the given inputs,
+    and the idle tensors for the inputs of the other parts."""
+    idle = {k: np.zeros(v, np.float32) for k, v in IDLE_INPUTS.items() if k not in PART_INPUTS[name]}
+    return {PART_INPUT: np.array(PARTS[name], np.int64), **idle, **feeds}
 
 
 def verify_against_torch(model: RangeRegressor, onnx_bytes: bytes, proposer: torch.nn.Module | None = None,
-                         patch_net: torch.nn.Module | None = None) -> dict:
+                         patch_net: torch.nn.Module | None = None, rtol: float = RTOL, atol: float = ATOL) -> dict:
     """Compare ONNX Runtime with torch on random valid inputs at batch 1 and 64 (and, with the
     detector's networks, on random frames of two sizes and 5 random patches); raise on mismatch."""
     import onnxruntime as ort
 
     so = ort.SessionOptions()
-    so.log_severity_level = 3  # not ORT's notice that the defaulted inputs are not constants
+    so.log_severity_level = 3
     sess = ort.InferenceSession(onnx_bytes, sess_options=so, providers=["CPUExecutionProvider"])
     worst = 0.0
     pairs = []
@@ -180,9 +207,7 @@ def verify_against_torch(model: RangeRegressor, onnx_bytes: bytes, proposer: tor
         c, k = random_valid_inputs(n, model.width_m, model.height_m, seed=seed)
         with torch.no_grad():
             ref = [t.numpy() for t in model(torch.from_numpy(c), torch.from_numpy(k))]
-        feed = {"corners": c, "intrinsics": k}
-        if proposer is not None:
-            feed.update(_part("range"))
+        feed = part_feed("range", corners=c, intrinsics=k) if proposer is not None else {"corners": c, "intrinsics": k}
         got = sess.run(list(OUTPUT_NAMES), feed)
         pairs += [(name, a, b, n) for name, a, b in zip(OUTPUT_NAMES, ref, got)]
     if proposer is not None:
@@ -193,22 +218,22 @@ def verify_against_torch(model: RangeRegressor, onnx_bytes: bytes, proposer: tor
             with torch.no_grad():
                 out = proposer(torch.from_numpy(img))
                 ref = torch.cat([torch.sigmoid(out[:, :1]), out[:, 1:]], dim=1).numpy()
-            got = sess.run([PROPOSAL_OUTPUT], {**_part("proposal"), "image": img})[0]
+            got = sess.run([PROPOSAL_OUTPUT], part_feed("proposal", image=img))[0]
             pairs.append((PROPOSAL_OUTPUT, ref, got, 1))
         patch = rng.uniform(0, 255, (5, 64, 64, 3)).astype(np.float32)
         with torch.no_grad():
             ref = patch_net(torch.from_numpy(patch)).numpy()
-        got = sess.run([PATCH_OUTPUT], {**_part("patch"), "patch": patch})[0]
+        got = sess.run([PATCH_OUTPUT], part_feed("patch", patch=patch))[0]
         pairs.append((PATCH_OUTPUT, ref, got, 5))
     for name, a, b, n in pairs:
         if a.shape != b.shape:
             raise RuntimeError(f"ONNX output {name} has shape {b.shape}, torch {a.shape}")
-        err = np.abs(a - b) - RTOL * np.abs(a)
-        if np.any(err > ATOL):
+        err = np.abs(a - b) - rtol * np.abs(a)
+        if np.any(err > atol):
             raise RuntimeError(f"ONNX output {name} differs from torch by up to {np.abs(a - b).max():.3g} (batch {n})")
-        worst = max(worst, float((np.abs(a - b) / (np.abs(a) + ATOL)).max()))
+        worst = max(worst, float((np.abs(a - b) / (np.abs(a) + atol)).max()))
     return {"checked_batches": [1, 64], "checked_proposer": proposer is not None, "max_rel_diff": worst,
-            "rtol": RTOL, "atol": ATOL}
+            "rtol": rtol, "atol": atol}
 
 
 def build_metadata(template_gray: np.ndarray, marker: dict, camera: dict, detector_config: dict,

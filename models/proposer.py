@@ -149,6 +149,7 @@ class PatchRefiner(nn.Module):
     def __init__(self, widths: tuple[int, int, int, int] = (16, 32, 64, 64)):
         super().__init__()
         c0, c1, c2, c3 = (int(w) for w in widths)
+        self.widths = (c0, c1, c2, c3)
         self.features = nn.Sequential(_cbr(3, c0, 2), _cbr(c0, c1, 2), _cbr(c1, c1), _cbr(c1, c2, 2),
                                       _cbr(c2, c3, 2))
         self.fc = nn.Sequential(nn.Flatten(), nn.Linear(c3 * (PATCH // 16) ** 2, 128), nn.ReLU(inplace=True),

@@ -1,7 +1,11 @@
 #!/usr/bin/env bash
 # Proves the runtime needs no torch: train a tiny model (learned detector included) with the
 # full install (.venv), then range scenes from a fresh venv holding `pip install .` only
-# (numpy, opencv, onnxruntime).
+# (numpy, opencv, onnxruntime). Then the declared floors: a venv on the oldest Python that
+# requires-python allows (3.10) with the oldest numpy, OpenCV and onnxruntime pyproject.toml
+# declares (constraints-floors.txt) ranges the same frames within the tolerances below, and the
+# README's full install resolves on that Python (pip --dry-run: torch from PyPI is a CUDA build
+# of several GB there, too much to download in CI).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 VENV=${VENV:-.venv}
@@ -48,4 +52,51 @@ print(f"runtime-only install: {len(found)}/{len(res)} found, same as the full in
       f"{[round(e, 4) for e in errs]}, median {med:.4f}")
 sys.exit(0 if len(found) >= 4 and med < 0.02 and max(errs) < 0.15 else 1)
 PY
+
+# ---- floors, on Python 3.10 ----
+FLOORS_PYTHON=${FLOORS_PYTHON:-$(command -v python3.10 2>/dev/null || ls /root/.pyenv/versions/3.10*/bin/python 2>/dev/null | head -1 || true)}
+if [ -z "$FLOORS_PYTHON" ] || ! "$FLOORS_PYTHON" -c "import sys; sys.exit(sys.version_info[:2] != (3, 10))" 2>/dev/null; then
+    echo "check_runtime_install: no Python 3.10 found (set FLOORS_PYTHON): the floors were not checked" >&2; exit 1
+fi
+"$FLOORS_PYTHON" -m venv "$tmp/floors"
+"$tmp/floors/bin/pip" install -q -c constraints-floors.txt . 2>&1 | grep -v "^WARNING: Location" || true
+"$tmp/floors/bin/python" - <<'PY'
+import sys
+from importlib.metadata import version
+want = dict(l.split("==") for l in open("constraints-floors.txt").read().split("\n") if l and not l.startswith("#"))
+got = {k: version(k) for k in want}
+print(f"floors: Python {sys.version.split()[0]}, {got}")
+sys.exit(0 if got == want else 1)
+PY
+"$tmp/floors/bin/markerdepth" infer --model "$tmp/run/marker.onnx" --hfov 62 --out "$tmp/results_floors.jsonl" \
+    "$tmp"/scenes/scene_*.jpg > "$tmp/floors.log" 2>&1 || { cat "$tmp/floors.log" >&2; exit 1; }
+# Tolerances against the newest versions (the full install): OpenCV 4.8's and 5.x's
+# warpPerspective / resize round their fixed-point bilinear weights differently (up to 3 grey
+# levels on a pixel), so the photometric refiner lands a few hundredths of a pixel apart; the
+# range follows the corners (about 1e-4 relative), and range_sigma_m, from corner
+# perturbations and the fitted residual, moves by about 1 %.
+"$tmp/floors/bin/python" - "$tmp/results_floors.jsonl" "$tmp/results_full.jsonl" <<'PY'
+import json, sys
+TOL = {"corners_px": 0.15, "range_m": 5e-4, "range_sigma_m": 0.03}
+old = {r["image"]: r for r in map(json.loads, open(sys.argv[1]))}
+new = {r["image"]: r for r in map(json.loads, open(sys.argv[2]))}
+worst = {k: 0.0 for k in TOL}
+for name, f in new.items():
+    o = old[name]
+    if o["found"] != f["found"]:
+        print(f"floors: {name} found {o['found']} at the floors, {f['found']} with the newest"); sys.exit(1)
+    if not f["found"]:
+        continue
+    worst["corners_px"] = max(worst["corners_px"], max(abs(a - b) for p, q in zip(o["corners_px"], f["corners_px"]) for a, b in zip(p, q)))
+    for k in ("range_m", "range_sigma_m"):
+        worst[k] = max(worst[k], abs(o[k] - f[k]) / f[k])
+print(f"floors: {sum(r['found'] for r in new.values())}/{len(new)} found as with the newest; largest differences "
+      + ", ".join(f"{k} {v:.2g} (tolerance {TOL[k]})" for k, v in worst.items()))
+sys.exit(0 if all(worst[k] <= TOL[k] for k in TOL) else 1)
+PY
+# the README's install command resolves on Python 3.10 too (metadata only)
+dry=$("$tmp/floors/bin/pip" install --dry-run --ignore-installed -c constraints.txt ".[train,test]" 2>&1) || true
+grep -q "^Would install" <<<"$dry" || { grep -v "^WARNING: Location" <<<"$dry" | tail -5 >&2
+    echo "check_runtime_install: the README install does not resolve on Python 3.10" >&2; exit 1; }
+echo "floors: the README install (.[train,test] with constraints.txt) resolves on Python 3.10"
 echo "check_runtime_install: ok"

@@ -26,7 +26,7 @@ def test_the_file_carries_the_learned_detector(tiny_learned_model):
 
     r = Ranger(tiny_learned_model, hfov_deg=62)
     assert r.detector_kind == "learned"
-    assert r.metadata["schema_version"] == 3 and r.metadata["detector"]["kind"] == "learned"
+    assert r.metadata["schema_version"] == 4 and r.metadata["detector"]["kind"] == "learned"
     assert {"image", "patch", "part"} <= set(r.metadata["io"]["inputs"])
     report = json.loads((tiny_learned_model.parent / "report.json").read_text())
     assert report["export"]["checked_proposer"] is True
@@ -35,23 +35,35 @@ def test_the_file_carries_the_learned_detector(tiny_learned_model):
 
 
 def test_one_call_runs_only_the_part_asked_for(tiny_learned_model):
-    """Version 3: the `part` input picks one branch; the outputs of the others come back empty,
-    and the inputs not fed take their (empty) defaults."""
+    """The `part` input picks one branch; the outputs of the others come back empty. Every input
+    must be fed (no defaults: onnxruntime-node would take them for constants), the idle ones as
+    the metadata's ``idle_inputs``; a `part` out of range fails."""
     r = Ranger(tiny_learned_model, hfov_deg=62)
     io, sess = r.metadata["io"], r.session
     names = [o.name for o in sess.get_outputs()]
+    idle = {k: np.zeros(v, np.float32) for k, v in io["idle_inputs"].items()}
+
+    def feed(part, **own):
+        return {io["part_input"]: np.array(io["parts"][part], np.int64), **{**idle, **own}}
+
     rng = np.random.default_rng(0)
     img = rng.uniform(0, 255, (1, 48, 64, 3)).astype(np.float32)
-    out = dict(zip(names, sess.run(names, {io["part_input"]: np.array(io["parts"]["proposal"], np.int64), "image": img})))
+    out = dict(zip(names, sess.run(names, feed("proposal", image=img))))
     assert out[io["proposal_output"]].shape == (1, 12, 6, 8)
-    assert out[io["patch_output"]].shape[0] == 0 and out["range_m"].shape[0] == 0
+    assert out[io["patch_output"]].shape == (0, 8) and out["range_m"].shape[0] == 0
+    with pytest.raises(Exception):
+        sess.run(names, {io["part_input"]: np.array(io["parts"]["proposal"], np.int64), "image": img})
+    with pytest.raises(Exception, match="part_check|out of|bounds"):
+        sess.run(names, {**feed("proposal", image=img), io["part_input"]: np.array(3, np.int64)})
     patches = rng.uniform(0, 255, (2, 64, 64, 3)).astype(np.float32)
-    out = dict(zip(names, sess.run(names, {io["part_input"]: np.array(io["parts"]["patch"], np.int64), "patch": patches})))
+    out = dict(zip(names, sess.run(names, feed("patch", patch=patches))))
     assert out[io["patch_output"]].shape == (2, 8) and np.all(np.isfinite(out[io["patch_output"]]))
-    assert out[io["proposal_output"]].shape[0] == 0
+    assert out[io["proposal_output"]].shape == (1, 12, 0, 0)
     c = np.array([[[200, 150], [440, 150], [440, 330], [200, 330]]], np.float32)
     res = r.regress(c, r.intrinsics(640, 480)[None])
     assert res["range_m"].shape == (1,) and 0.3 < res["range_m"][0] < 3.0
+    empty = r.regress(np.zeros((0, 4, 2)), np.zeros((0, 4)))  # answered without running the graph
+    assert empty["range_m"].shape == (0,) and empty["rotation"].shape == (0, 3, 3)
 
 
 def test_learned_detector_finds_near_markers_to_subpixel(tiny_learned_model):

@@ -126,3 +126,40 @@ def test_a_model_whose_weights_changed_is_refused(tmp_path):
     with pytest.raises(ModelFileError, match="checksum"):
         load_session_and_metadata(bad)
     assert graph_digest(b"\x00\x01garbage") is None
+
+
+def _learned_io(**over):
+    io = {"inputs": {"corners": "", "intrinsics": "", "image": "", "patch": "", "part": ""},
+          "outputs": ["range_m"], "proposal_output": "proposal", "patch_output": "patch_delta",
+          "part_input": "part", "parts": {"range": 0, "proposal": 1, "patch": 2},
+          "part_inputs": {"range": ["corners", "intrinsics"], "proposal": ["image"], "patch": ["patch"]},
+          "idle_inputs": {"corners": [0, 4, 2], "intrinsics": [0, 4], "image": [1, 8, 8, 3], "patch": [0, 64, 64, 3]}}
+    io.update(over)
+    return _meta(io=io, detector={"kind": "learned", "config": {}, "proposer": {}, "refine": {}})
+
+
+@pytest.mark.parametrize("over, msg", [
+    ({"idle_inputs": {"corners": [0, 4, 2]}}, "idle_inputs"),
+    ({"idle_inputs": {"corners": [0, 4, -2], "intrinsics": [0, 4], "image": [1, 8, 8, 3], "patch": [0, 64, 64, 3]}},
+     "idle_inputs"),
+    ({"part_inputs": {"range": ["corners"]}}, "part_inputs"),
+    ({"part_inputs": None}, "part_inputs"),
+    ({"precision": "fp8"}, "precision"),
+])
+def test_version_4_learned_io_is_checked(over, msg):
+    validate_metadata(_learned_io())
+    with pytest.raises(ModelFileError, match=msg):
+        validate_metadata(_learned_io(**over))
+
+
+def test_part_feeds_give_every_other_input_its_idle_tensor():
+    from markerdepth.model_file import part_feeds
+
+    io = validate_metadata(_learned_io())["io"]
+    feeds = part_feeds(io)
+    assert set(feeds["proposal"]) == {"part", "corners", "intrinsics", "patch"}
+    assert feeds["proposal"]["patch"].shape == (0, 64, 64, 3) and int(feeds["proposal"]["part"]) == 1
+    assert set(feeds["range"]) == {"part", "image", "patch"} and feeds["range"]["image"].shape == (1, 8, 8, 3)
+    # a version-3 file (inputs with defaults, no idle_inputs listed): the same feeds
+    v3 = {k: v for k, v in io.items() if k not in ("idle_inputs", "part_inputs")}
+    assert {k: set(v) for k, v in part_feeds(v3).items()} == {k: set(v) for k, v in feeds.items()}

@@ -53,23 +53,44 @@ def _session(model):
     return ort.InferenceSession(model.SerializeToString(), so, providers=["CPUExecutionProvider"])
 
 
+IDLE = {"x": np.zeros((0, 3), np.float32), "img": np.zeros((1, 1, 3, 3), np.float32)}
+
+
 def test_each_part_runs_alone_and_matches_torch(parts):
     a, b, conv = parts
-    defaults = {"x": np.zeros((0, 3), np.float32), "img": np.zeros((1, 1, 3, 3), np.float32)}
-    sess = _session(compose_parts([a, b], defaults, 17))
+    model = compose_parts([a, b], 17)
+    sess = _session(model)
     assert sess.get_inputs()[0].name == PART_INPUT
     assert [o.name for o in sess.get_outputs()] == ["y", "feat"]
     x = np.random.default_rng(0).normal(size=(4, 3)).astype(np.float32)
-    y, feat = sess.run(None, {PART_INPUT: np.array(0, np.int64), "x": x})
-    assert np.allclose(y, x * 2 + 1) and feat.shape == (0, 0, 0, 0)
+    y, feat = sess.run(None, {PART_INPUT: np.array(0, np.int64), "x": x, "img": IDLE["img"]})
+    # the idle part's output keeps its fixed dimensions (batch 1, 2 channels), the named ones 0
+    assert np.allclose(y, x * 2 + 1) and feat.shape == (1, 2, 0, 0)
     img = np.random.default_rng(1).normal(size=(1, 1, 7, 9)).astype(np.float32)
-    y, feat = sess.run(None, {PART_INPUT: np.array(1, np.int64), "img": img})
+    y, feat = sess.run(None, {PART_INPUT: np.array(1, np.int64), "img": img, "x": IDLE["x"]})
     with torch.no_grad():
         ref = conv(torch.from_numpy(img)).numpy()
-    assert y.shape == (0, 0) and np.allclose(feat, ref, atol=1e-5)
-    # an input not fed takes its default
-    y, _ = sess.run(None, {PART_INPUT: np.array(0, np.int64)})
-    assert y.shape == (0, 3)
+    assert y.shape == (0, 3) and np.allclose(feat, ref, atol=1e-5)
+
+
+def test_no_input_has_a_default_and_axes_are_named(parts):
+    """Initializers named like inputs are what onnxruntime-node takes for constants: none."""
+    a, b, _ = parts
+    model = compose_parts([a, b], 17)
+    assert not {i.name for i in model.graph.initializer} & {i.name for i in model.graph.input}
+    sess = _session(model)
+    with pytest.raises(Exception, match="[Mm]issing|x"):
+        sess.run(None, {PART_INPUT: np.array(1, np.int64), "img": IDLE["img"]})
+    shapes = {o.name: o.shape for o in sess.get_outputs()}
+    assert shapes == {"y": ["b", 3], "feat": [1, 2, "h", "w"]}
+
+
+@pytest.mark.parametrize("bad", [2, 3, -1, -2, 1 << 40])
+def test_part_out_of_range_fails(parts, bad):
+    a, b, _ = parts
+    sess = _session(compose_parts([a, b], 17))
+    with pytest.raises(Exception, match="part_check|out of|bounds"):
+        sess.run(None, {PART_INPUT: np.array(bad, np.int64), **IDLE})
 
 
 def test_three_parts_nest(parts):
@@ -82,17 +103,13 @@ def test_three_parts_nest(parts):
     for n in c.graph.node:
         n.input[:] = [i + "2" if i in ("x",) else i for i in n.input]
         n.output[:] = [o + "2" if o in ("y",) else o for o in n.output]
-    defaults = {"x": np.zeros((0, 3), np.float32), "img": np.zeros((1, 1, 3, 3), np.float32),
-                "x2": np.zeros((0, 3), np.float32)}
-    sess = _session(compose_parts([a, b, c], defaults, 17))
+    sess = _session(compose_parts([a, b, c], 17))
     x = np.ones((2, 3), np.float32)
-    out = dict(zip(["y", "feat", "y2"], sess.run(None, {PART_INPUT: np.array(2, np.int64), "x2": x})))
-    assert np.allclose(out["y2"], 3.0) and out["y"].shape[0] == 0 and out["feat"].shape[0] == 0
+    out = dict(zip(["y", "feat", "y2"], sess.run(None, {PART_INPUT: np.array(2, np.int64), "x2": x, **IDLE})))
+    assert np.allclose(out["y2"], 3.0) and out["y"].shape[0] == 0 and out["feat"].shape[2] == 0
 
 
 def test_bad_compositions_are_refused(parts):
-    a, b, _ = parts
-    with pytest.raises(ValueError, match="default"):
-        compose_parts([a, b], {"x": np.zeros((0, 3), np.float32)}, 17)
+    a, _, _ = parts
     with pytest.raises(ValueError, match="overlap"):
-        compose_parts([a, a], {"x": np.zeros((0, 3), np.float32)}, 17)
+        compose_parts([a, a], 17)

@@ -97,6 +97,8 @@ def _run(opt: TrainOptions, progress_factory, det_cfg, detector, captured_files,
 
     from markerdepth.baselines import FitError, fit_power, marker_area
     from markerdepth.data_gen.render import SceneConfig
+    from markerdepth.export.checkpoint import FILE_NAME as CHECKPOINT_NAME
+    from markerdepth.export.checkpoint import save_checkpoint
     from markerdepth.export.onnx_export import build_metadata, export_onnx
     from markerdepth.models.regressor import RangeRegressor
 
@@ -225,6 +227,8 @@ def _run(opt: TrainOptions, progress_factory, det_cfg, detector, captured_files,
                               refine_config=default_refine_config().to_dict())
     out = Path(opt.out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    # the weights first (markerdepth export rebuilds the model file from them), then the file
+    save_checkpoint(out / CHECKPOINT_NAME, model, metadata, proposer=proposer, patch_net=patch_net)
     verify = export_onnx(model, metadata, out / "marker.onnx", proposer=proposer, patch_net=patch_net)
     report["export"] = verify
     report["seconds"] = round(time.perf_counter() - t_start, 1)

@@ -1,11 +1,11 @@
 """The model file contract: one ONNX file whose metadata (key ``markerdepth``, JSON) carries
 everything the runtime needs. Torch-free; validated on load, schema version first.
 
-Metadata schema, version 3 (version 1 files, which have no proposer, and version 2 files still
-load)::
+Metadata schema, version 4 (version 1 files, which have no proposer, and versions 2 and 3
+still load)::
 
     {
-      "schema_version": 3,
+      "schema_version": 4,
       "format": "markerdepth-range-model",
       "package_version": "0.1.0",
       "created_utc": "...",
@@ -22,7 +22,10 @@ load)::
                         # these two: learned detector only},
              "outputs": [names...],
              "proposal_output": "proposal", "patch_output": "patch_delta",
-             "part_input": "part", "parts": {"range": 0, "proposal": 1, "patch": 2}  # learned detector only},
+             "part_input": "part", "parts": {"range": 0, "proposal": 1, "patch": 2},
+             "part_inputs": {"range": ["corners", "intrinsics"], "proposal": ["image"], "patch": ["patch"]},
+             "idle_inputs": {"corners": [0, 4, 2], "intrinsics": [0, 4], "image": [1, 8, 8, 3],
+                             "patch": [0, 64, 64, 3]}   # these five: learned detector only},
       "power_fit": {"a", "b", "c", "area": "box", "unit": "m", "n": int} | null,
       "training": {...summary: sizes, seconds, validation errors},
       "graph_sha256": "hex"   # SHA-256 of the serialized graph (nodes and weights), checked at load
@@ -31,10 +34,14 @@ load)::
 With a learned detector the graph holds three parts: the range model (``corners``,
 ``intrinsics`` -> the range outputs), the proposer network (``image`` -> ``proposal``) and the
 patch network (``patch`` -> ``patch_delta``). Since version 3 they are branches of ``If`` nodes
-chosen by the int64 scalar input ``part`` (``io.parts``), every other input has a default, and
-a call runs only the chosen part; the other outputs come back empty. In version 2 (which added
-the learned detector) they sat side by side, and the runtime feeds a small dummy to the parts it
-does not need.
+chosen by the int64 scalar input ``part`` (``io.parts``, range-checked in the graph), and a
+call runs only the chosen part; the other outputs come back empty. Every input is fed on every
+call: those of the chosen part (``io.part_inputs``) with data, the others as zero-filled float32
+tensors of the shapes ``io.idle_inputs`` gives (they are never read). Version 4 has no input
+defaults (version 3 gave every input a default value, which onnxruntime-node and -web take for a
+constant); ``docs/model_file.md`` shows the calls from other languages. In version 2 (which added
+the learned detector) the parts sat side by side and the runtime feeds a small dummy to the parts
+it does not need.
 """
 from __future__ import annotations
 
@@ -49,7 +56,7 @@ import numpy as np
 from .errors import ModelFileError
 
 METADATA_KEY = "markerdepth"
-SCHEMA_VERSION = 3
+SCHEMA_VERSION = 4
 DETECTOR_KINDS = ("sift-magsac-ecc", "learned")
 FORMAT = "markerdepth-range-model"
 REQUIRED = ("marker", "template", "detector", "camera", "io")
@@ -116,6 +123,8 @@ def _check_io(io, learned: bool, version: int, source: str) -> None:
         raise ModelFileError(f"{source}: io.outputs {outs!r} is not a list of output names")
     if not isinstance(io.get("inputs"), dict):
         raise ModelFileError(f"{source}: io.inputs is not an object")
+    if io.get("precision", "fp32") not in ("fp32", "fp16", "int8"):
+        raise ModelFileError(f"{source}: io.precision {io.get('precision')!r} is not fp32, fp16 or int8")
     if not learned:
         return
     if not {"image", "patch"} <= set(io["inputs"]) or not isinstance(io.get("proposal_output"), str) \
@@ -128,6 +137,34 @@ def _check_io(io, learned: bool, version: int, source: str) -> None:
                          or not all(isinstance(v, int) and not isinstance(v, bool) for v in parts.values())):
         raise ModelFileError(f"{source}: a version-3 learned detector needs io.part_input and io.parts "
                              "(range, proposal, patch: integers)")
+    if version >= 4:
+        pin, idle = io.get("part_inputs"), io.get("idle_inputs")
+        if not (isinstance(pin, dict) and set(pin) == set(parts)
+                and all(isinstance(v, list) and all(isinstance(n, str) for n in v) for v in pin.values())):
+            raise ModelFileError(f"{source}: io.part_inputs must list each part's input names")
+        names = {n for v in pin.values() for n in v}
+        if not (isinstance(idle, dict) and set(idle) == names
+                and all(isinstance(v, list) and all(isinstance(d, int) and not isinstance(d, bool) and 0 <= d <= 4096
+                                                    for d in v) for v in idle.values())):
+            raise ModelFileError(f"{source}: io.idle_inputs must give a shape (small non-negative integers) for "
+                                 f"each of the inputs {sorted(names)}")
+
+
+def part_feeds(io: dict) -> dict[str, dict[str, np.ndarray]]:
+    """Per part of a learned-detector model (``io`` validated): the feed entries besides the
+    part's own inputs, i.e. ``part`` and the idle tensors of the other parts' inputs."""
+    if io.get("part_input"):
+        pin = io.get("part_inputs") or {"range": ["corners", "intrinsics"], "proposal": ["image"], "patch": ["patch"]}
+        idle = io.get("idle_inputs") or {"corners": [0, 4, 2], "intrinsics": [0, 4], "image": [1, 8, 8, 3],
+                                         "patch": [0, 64, 64, 3]}  # version 3: what its defaults were
+        return {k: {io["part_input"]: np.array(v, np.int64),
+                    **{n: np.zeros(idle[n], np.float32) for n in idle if n not in pin[k]}}
+                for k, v in io["parts"].items()}
+    # version 2: the parts side by side; zero-sized batches where the graph allows it
+    dummy = {"image": np.zeros((1, 16, 16, 3), np.float32), "patch": np.zeros((0, 64, 64, 3), np.float32),
+             "corners": np.zeros((0, 4, 2), np.float32), "intrinsics": np.zeros((0, 4), np.float32)}
+    own = {"range": ("corners", "intrinsics"), "proposal": ("image",), "patch": ("patch",)}
+    return {k: {n: a for n, a in dummy.items() if n not in v} for k, v in own.items()}
 
 
 def validate_metadata(meta, source: str = "model") -> dict:
@@ -270,4 +307,8 @@ def load_session_and_metadata(path, threads: int = 1):
     missing = [n for n in wanted if n not in names]
     if missing:
         raise ModelFileError(f"{p}: outputs {missing} named in metadata are missing from the graph")
+    listed = set(meta["io"]["inputs"]) | ({meta["io"]["part_input"]} if meta["io"].get("part_input") else set())
+    unlisted = sorted({i.name for i in sess.get_inputs()} - listed)
+    if unlisted:
+        raise ModelFileError(f"{p}: the graph takes inputs {unlisted} that its metadata does not list")
     return sess, meta

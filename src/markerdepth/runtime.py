@@ -20,7 +20,8 @@ from .detect.refine import QuadRefiner, RefineConfig
 from .errors import InputError, MarkerDepthError, ModelFileError
 from .imageio import read_image, to_bgr_u8, to_gray_u8
 from .labels import MarkerSpec
-from .model_file import decode_template, load_session_and_metadata
+from .model_file import decode_template, load_session_and_metadata, part_feeds
+from .threads import limit_threads
 from .uncertainty import N_PERTURBED, corner_sigmas, perturbed_corners, propagated_variance
 
 NUMERIC_FIELDS = ("range_m", "depth_m", "view_angle_deg", "tilt_deg", "pan_deg", "range_sigma_m")
@@ -44,7 +45,10 @@ class Ranger:
     model's own camera. With lens distortion the detector refines the marker in the ideal
     camera's pixels and the range uses them; ``corners_px`` stay raw (where the image shows
     them). Frames of another size than the camera's are handled by scaling its intrinsics (the
-    same aspect only). ``threads`` is the ONNX Runtime / OpenCV thread budget (1 suits small CPUs).
+    same aspect only). ``threads`` bounds every thread pool a frame touches: ONNX Runtime's (per
+    session), OpenCV's and the BLAS library NumPy uses (both process-wide; see
+    :mod:`markerdepth.threads`). 1 suits small CPUs. The keypoint fallback's template index is
+    built on first use.
     ``detector``: ``"auto"`` (the model's: the learned proposer when the file has one),
     ``"learned"`` or ``"classical"`` (keypoints over the whole frame).
     """
@@ -53,7 +57,7 @@ class Ranger:
                  detector_config: DetectorConfig | None = None, detector: str = "auto", camera=None):
         import cv2
 
-        cv2.setNumThreads(max(1, int(threads)))
+        self.thread_pools = limit_threads(threads)  # OpenCV and NumPy's BLAS; ONNX Runtime's per session
         if camera is not None and hfov_deg is not None:
             raise InputError("give a camera (file) or an angle of view (--hfov), not both")
         self.camera = camera if camera is None or isinstance(camera, Camera) else load_camera_file(camera)
@@ -66,10 +70,12 @@ class Ranger:
         self._cameras: dict[tuple[int, int], Camera] = {}
         template = decode_template(self.metadata["template"], str(self.model_path))
         cfg = detector_config or self._config(DetectorConfig, "config")
-        self.detector = TemplateDetector(template, cfg, name=f"{self.model_path} template")
+        kind = self.metadata["detector"]["kind"]
+        # with a learned detector the keypoint index is a fallback: built on first use
+        self.detector = TemplateDetector(template, cfg, name=f"{self.model_path} template",
+                                         lazy=kind == "learned" and detector != "classical")
         self.output_names = list(self.metadata["io"]["outputs"])
         self._hint: np.ndarray | None = None
-        kind = self.metadata["detector"]["kind"]
         if detector not in ("auto", "learned", "classical"):
             raise InputError(f"detector {detector!r} is not 'auto', 'learned' or 'classical'")
         if detector == "learned" and kind != "learned":
@@ -78,16 +84,7 @@ class Ranger:
         self.learned: LearnedDetector | None = None
         self._part: dict[str, dict] = {}
         if kind == "learned":
-            io = self.metadata["io"]
-            if io.get("part_input"):  # version 3: the graph runs only the part named by the `part` input
-                self._part = {k: {io["part_input"]: np.array(v, np.int64)} for k, v in io["parts"].items()}
-            else:  # version 2: the parts sit side by side; dummies for those not wanted (zero-sized batches
-                # where the graph allows it: ORT then skips most of that part's work)
-                dummy = {"image": np.zeros((1, 16, 16, 3), np.float32), "patch": np.zeros((0, 64, 64, 3), np.float32),
-                         "corners": np.zeros((0, 4, 2), np.float32), "intrinsics": np.zeros((0, 4), np.float32)}
-                self._part = {"range": {k: dummy[k] for k in ("image", "patch")},
-                              "proposal": {k: dummy[k] for k in ("patch", "corners", "intrinsics")},
-                              "patch": {k: dummy[k] for k in ("image", "corners", "intrinsics")}}
+            self._part = part_feeds(self.metadata["io"])
             if detector != "classical":
                 pcfg = self._config(ProposerConfig, "proposer")
                 tpl = template if template.shape[:2] == self.detector.template.shape else cv2.resize(
@@ -192,6 +189,9 @@ class Ranger:
         k = np.asarray(intrinsics, np.float32).reshape(-1, 4)
         if len(c) != len(k):
             raise InputError(f"regress: {len(c)} corner sets but {len(k)} intrinsics rows")
+        if len(c) == 0:  # never fed to the graph: a batch of 0 fails on some runtimes (ORT 1.17, Node)
+            shapes = {o.name: o.shape for o in self.session.get_outputs()}
+            return {n: np.zeros([0] + [d if isinstance(d, int) else 0 for d in shapes[n][1:]]) for n in self.output_names}
         feed = {"corners": c, "intrinsics": k, **self._part.get("range", {})}
         outs = self.session.run(self.output_names, feed)
         return {n: np.asarray(v, np.float64) for n, v in zip(self.output_names, outs)}

@@ -1,7 +1,7 @@
 """``markerdepth`` command line: one sub-command per module in this package.
 
 Each module defines ``register(subparsers)`` which adds its parser and sets ``func``.
-Torch is imported lazily inside the commands that need it (train, synth, export), so the
+Torch is imported lazily inside the commands that need it (train, synth, export, demo), so the
 runtime commands work from an install without the ``train`` extra.
 """
 from __future__ import annotations
@@ -18,6 +18,7 @@ COMMANDS = (
     "demo",
     "synth",
     "train",
+    "export",
     "calibrate",
     "infer",
     "baseline",

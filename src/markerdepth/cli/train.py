@@ -22,7 +22,8 @@ The camera must be known one way or the other:
   --captured LABELS.jsonl    3+ real photos at known ranges (labels.jsonl); their ranges fix
                              the camera's scale (the thesis' situation, no angle of view).
 
-Writes RUN/marker.onnx, RUN/report.md and RUN/report.json.
+Writes RUN/marker.onnx, RUN/checkpoint.pt (the weights, for `markerdepth export`), RUN/report.md
+and RUN/report.json.
 """
 
 

@@ -98,7 +98,7 @@ class TemplateDetector:
     Raises ``TrainingError`` when the template has too little texture for keypoints.
     """
 
-    def __init__(self, template, config: DetectorConfig | None = None, name: str = "template"):
+    def __init__(self, template, config: DetectorConfig | None = None, name: str = "template", lazy: bool = False):
         self.config = config or DetectorConfig()
         gray = to_gray_u8(np.asarray(template), name)
         h0, w0 = gray.shape
@@ -108,30 +108,57 @@ class TemplateDetector:
         self.template = gray
         self.th, self.tw = gray.shape
         self.original_size = (w0, h0)
+        self._name = name
         self._sift = cv2.SIFT_create(nfeatures=self.config.max_features, contrastThreshold=self.config.contrast_threshold)
-        pts, descs, levels = self._template_features(gray)
-        if len(pts) < 20:
-            raise TrainingError(
-                f"{name}: the template has too little texture ({len(pts)} keypoints, need 20); "
-                "use a photo of a textured object or a printed tag")
-        self.t_pts = pts
-        self.t_desc = descs
-        self.t_level = levels  # (N,) template pyramid level (scale 0.5 ** level) of each feature
-        self._level_matchers: dict[tuple[int, ...], tuple] = {}
         self._sift_region = cv2.SIFT_create(nfeatures=400, contrastThreshold=self.config.contrast_threshold)
+        if self.config.matcher not in ("flann", "bf"):
+            raise InputError(f"detector matcher {self.config.matcher!r} is not 'flann' or 'bf'")
         # matches closer than this in the template are "the same point" for the ratio test
         self._same_point_px = 0.03 * max(self.tw, self.th)
-        if self.config.matcher == "flann":
-            self._matcher = cv2.FlannBasedMatcher(dict(algorithm=1, trees=4), dict(checks=self.config.flann_checks))
-        elif self.config.matcher == "bf":
-            self._matcher = cv2.BFMatcher(cv2.NORM_L2)
-        else:
-            raise InputError(f"detector matcher {self.config.matcher!r} is not 'flann' or 'bf'")
-        self._matcher.add([descs])
-        cv2.setRNGSeed(12345)  # FLANN's randomised kd-trees: the same index in every process and instance
-        self._matcher.train()
+        self._level_matchers: dict[tuple[int, ...], tuple] = {}
+        self._features = None  # (points, descriptors, levels, matcher): built by _index, now or on first use
+        if not lazy:
+            self._index()
         self.outline = _outline(self.tw, self.th)
         self._ecc_cache: dict[int, tuple[np.ndarray, float, float]] = {}
+
+    def _index(self) -> tuple:
+        """The template's keypoint index ``(points, descriptors, levels, matcher)``, built on
+        first use (``lazy=True``: a runtime whose learned detector seldom falls back to
+        keypoints does not pay the ~0.7 s at construction)."""
+        if self._features is None:
+            pts, descs, levels = self._template_features(self.template)
+            if len(pts) < 20:
+                raise TrainingError(
+                    f"{self._name}: the template has too little texture ({len(pts)} keypoints, need 20); "
+                    "use a photo of a textured object or a printed tag")
+            if self.config.matcher == "flann":
+                matcher = cv2.FlannBasedMatcher(dict(algorithm=1, trees=4), dict(checks=self.config.flann_checks))
+            else:
+                matcher = cv2.BFMatcher(cv2.NORM_L2)
+            matcher.add([descs])
+            cv2.setRNGSeed(12345)  # FLANN's randomised kd-trees: the same index in every process and instance
+            matcher.train()
+            self._features = (pts, descs, levels, matcher)
+        return self._features
+
+    @property
+    def t_pts(self) -> np.ndarray:
+        """(N, 2) template pixel positions of the keypoint index's features."""
+        return self._index()[0]
+
+    @property
+    def t_desc(self) -> np.ndarray:
+        return self._index()[1]
+
+    @property
+    def t_level(self) -> np.ndarray:
+        """(N,) template pyramid level (scale 0.5 ** level) of each feature."""
+        return self._index()[2]
+
+    @property
+    def _matcher(self):
+        return self._index()[3]
 
     def _template_features(self, gray: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """SIFT features of the template at several scales (1, 1/2, 1/4, 1/8) and, at each,

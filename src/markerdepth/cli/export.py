@@ -1,0 +1,62 @@
+"""``markerdepth export``: rebuild a model file from a training run's checkpoint."""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from ..errors import InputError
+
+HELP = """\
+Rebuild a model file from the weights `markerdepth train` saved (RUN/checkpoint.pt), without
+training again: another ONNX opset, or smaller weights for a small CPU. The metadata (marker,
+template, camera, detector settings, training summary) is the run's own; the file is checked
+(onnx.checker) and compared with torch on random inputs, and written atomically.
+
+Precisions (the detector networks' weights; the range model always stays float32):
+  fp32  as trained (default; with the default opset the file ranges exactly as the original)
+  fp16  weights stored in half precision, computed in float32: about half the file
+  int8  ONNX Runtime dynamic quantization: int8 weights, activations quantized per call
+Measured sizes, speeds and errors of each: benchmarks/README.md (bench_precision.py).
+
+examples:
+  markerdepth export run/ --out run/marker_opset19.onnx --opset 19
+  markerdepth export run/checkpoint.pt --precision fp16 --out marker_fp16.onnx
+"""
+
+
+def register(sub) -> None:
+    p = sub.add_parser("export", help="rebuild a model file from a run's checkpoint (opset, precision)",
+                       description=HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("run", metavar="RUN", help="training run folder (holding checkpoint.pt) or the checkpoint file")
+    p.add_argument("--out", required=True, help="model file to write (.onnx)")
+    p.add_argument("--opset", type=int, default=17, help="ONNX opset, 14-21 (default 17)")
+    p.add_argument("--precision", choices=("fp32", "fp16", "int8"), default="fp32",
+                   help="the detector networks' weights (default fp32)")
+    p.add_argument("--json", action="store_true", help="print the verification report as JSON")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from ..atomic import check_output_file
+
+    out = check_output_file(args.out)
+    if out.suffix.lower() != ".onnx":
+        raise InputError(f"--out {args.out}: a model file ends in .onnx")
+    if not 14 <= args.opset <= 21:
+        raise InputError(f"--opset {args.opset}: this export is tested with opsets 14-21")
+    src = Path(args.run)
+    if not src.exists():
+        raise InputError(f"{src}: no such run folder or checkpoint")
+    try:
+        from markerdepth.export.onnx_export import export_checkpoint
+    except ImportError as e:
+        raise InputError(f"export needs the 'train' extra (pip install 'markerdepth[train]'): {e}") from None
+    report = export_checkpoint(src, out, opset=args.opset, precision=args.precision)
+    if args.json:
+        print(json.dumps(report, indent=2))
+    else:
+        print(f"wrote {out} ({report['bytes'] / 1024:.0f} KiB, opset {args.opset}, {args.precision}); "
+              f"ONNX Runtime matches torch within {report['max_rel_diff']:.2g} (relative)", file=sys.stdout)
+    return 0

@@ -1,0 +1,84 @@
+"""Bound the thread pools the runtime touches: OpenCV's, and the BLAS library NumPy uses.
+
+ONNX Runtime's pools are set per session (``model_file.load_session_and_metadata``). NumPy has
+no call for its BLAS pool: a multithreaded OpenBLAS (NumPy 1.x wheels, many system builds)
+runs the refiner's small solves and products on every core, with more time spent waking
+threads than computing (measured in issue 13: 112-167 ms a frame instead of 14-21 ms). The
+environment variable ``OPENBLAS_NUM_THREADS`` works only before NumPy is imported; here the
+library NumPy loaded is found and told directly, the way ``threadpoolctl`` does, without it:
+OpenBLAS (``openblas_set_num_threads``, also the 64-bit-integer and ``scipy_openblas``
+builds NumPy 2 ships) and MKL (``MKL_Set_Num_Threads``). Process-wide, like OpenCV's.
+"""
+from __future__ import annotations
+
+import ctypes
+import os
+from pathlib import Path
+
+_OPENBLAS = ("openblas_set_num_threads", "openblas_set_num_threads64_", "scipy_openblas_set_num_threads",
+             "scipy_openblas_set_num_threads64_")
+_OPENBLAS_GET = ("openblas_get_num_threads", "openblas_get_num_threads64_", "scipy_openblas_get_num_threads",
+                 "scipy_openblas_get_num_threads64_")
+
+
+def _blas_libraries() -> list[Path]:
+    """Paths of the OpenBLAS / MKL libraries this process has loaded (Linux: from
+    ``/proc/self/maps``), else those shipped beside NumPy (its wheels' ``numpy.libs`` or
+    ``.dylibs``)."""
+    import numpy
+
+    found: list[Path] = []
+    maps = Path("/proc/self/maps")
+    if maps.is_file():
+        try:
+            for line in maps.read_text().splitlines():
+                parts = line.split(maxsplit=5)
+                if len(parts) == 6 and ("openblas" in parts[5].lower() or "mkl_rt" in parts[5].lower()):
+                    p = Path(parts[5].strip())
+                    if p not in found:
+                        found.append(p)
+        except OSError:
+            pass
+    if not found:
+        root = Path(numpy.__file__).resolve().parent
+        for d in (root.parent / "numpy.libs", root / ".dylibs", root / ".libs"):
+            if d.is_dir():
+                found += sorted(p for p in d.iterdir() if "openblas" in p.name.lower())
+    return found
+
+
+def limit_blas_threads(n: int) -> dict[str, int]:
+    """Set the thread count of every OpenBLAS / MKL library NumPy may use to ``n``. Returns
+    ``{library file name: threads now}`` for those found and set (empty when NumPy's BLAS
+    is single-threaded or unknown, e.g. Apple's Accelerate)."""
+    n = max(1, int(n))
+    done: dict[str, int] = {}
+    for path in _blas_libraries():
+        try:
+            lib = ctypes.CDLL(str(path), mode=getattr(os, "RTLD_NOLOAD", 0) | ctypes.RTLD_GLOBAL)
+        except OSError:
+            continue
+        if "mkl" in path.name.lower():
+            fn = getattr(lib, "MKL_Set_Num_Threads", None)
+            if fn is not None:
+                fn(ctypes.c_int(n))
+                done[path.name] = n
+            continue
+        for name, get in zip(_OPENBLAS, _OPENBLAS_GET):
+            fn = getattr(lib, name, None)
+            if fn is None:
+                continue
+            fn(ctypes.c_int(n))
+            g = getattr(lib, get, None)
+            done[path.name] = int(g()) if g is not None else n
+            break
+    return done
+
+
+def limit_threads(n: int) -> dict[str, int]:
+    """Bound OpenCV's pool and NumPy's BLAS to ``n`` threads (see the module docstring)."""
+    import cv2
+
+    n = max(1, int(n))
+    cv2.setNumThreads(n)
+    return {"opencv": n, **limit_blas_threads(n)}
