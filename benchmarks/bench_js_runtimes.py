@@ -65,21 +65,26 @@ def main() -> None:
         by_part: dict[str, dict] = {}
         for (name, i, diff, scale) in node_ort.compare(calls, py, js["runs"]):
             p = part(calls[i][1])
-            e = by_part.setdefault(p, {"worst_rel": 0.0, "ms": [], "py_ms": []})
-            e["worst_rel"] = max(e["worst_rel"], diff / scale)
+            e = by_part.setdefault(p, {"worst_rel": 0.0, "worst_output": "", "worst_abs": 0.0, "ms": [], "py_ms": []})
+            if diff / scale > e["worst_rel"]:
+                e.update(worst_rel=diff / scale, worst_output=name, worst_abs=diff)
         for i, (_, feed) in enumerate(calls):
             e = by_part[part(feed)]
             e["ms"].append(js["ms"][i])
             e["py_ms"].append(py_ms[i])
         for p, e in sorted(by_part.items()):
-            rows.append([backend, p, len(e["ms"]), f"{e['worst_rel']:.2g}", f"{statistics.median(e['ms']):.2f}",
+            rows.append([backend, p, len(e["ms"]), f"{e['worst_rel']:.2g}",
+                         f"{e['worst_output']} ({e['worst_abs']:.2g})" if e["worst_output"] else "-",
+                         f"{statistics.median(e['ms']):.2f}",
                          f"{statistics.median(e['py_ms']):.2f}"])
         out["runtimes"][backend] = {p: {"calls": len(e["ms"]), "max_abs_diff_over_scale": e["worst_rel"],
+                                        "worst_output": e["worst_output"], "worst_abs_diff": e["worst_abs"],
                                         "median_ms": statistics.median(e["ms"]),
                                         "python_median_ms": statistics.median(e["py_ms"])} for p, e in by_part.items()}
     print(f"{args.model}: {args.n} frames, marker found in {found}, {len(calls)} recorded calls\n")
-    print("| runtime | part | calls | max abs diff / output scale | median ms (JS) | median ms (Python ORT) |")
-    print("|---|---|---|---|---|---|")
+    print("| runtime | part | calls | max abs diff / output scale | worst output (abs diff) | median ms (JS) | "
+          "median ms (Python ORT) |")
+    print("|---|---|---|---|---|---|---|")
     for row in rows:
         print("| " + " | ".join(str(v) for v in row) + " |")
     if args.json:

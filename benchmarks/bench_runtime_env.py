@@ -6,7 +6,8 @@
 * Per-frame time with ``threads=1``, with NumPy's BLAS pool bounded (now) and not (as before:
   only OpenCV's and ONNX Runtime's pools were), each in a fresh process (the BLAS setting is
   process-wide), alternately. Run it once with NumPy 1.26 (multithreaded OpenBLAS) and once with
-  NumPy 2 to compare the two.
+  NumPy 2 to compare the two; ``--blas-threads 16`` starts OpenBLAS with a 16-core machine's pool
+  (on a 2-core machine the default pool is only 2 threads and hides most of the cost).
 
 Frames: ``frames`` writes held-out scenes (needs the train extra) to a folder as PNG, so that a
 runtime-only venv can time them:
@@ -63,16 +64,22 @@ def child(args) -> None:
 def run(args) -> None:
     modes = ("lazy", "eager") if args.what == "construct" else ("blas-bounded", "blas-unbounded")
     res = {m: [] for m in modes}
+    import os
+
+    env = dict(os.environ)
+    if args.blas_threads:  # a pool as large as a many-core machine's (NumPy 1.x starts one thread per core)
+        env["OPENBLAS_NUM_THREADS"] = str(args.blas_threads)
     for i in range(args.repeat):
         for m in (modes if i % 2 == 0 else modes[::-1]):
             out = subprocess.run([sys.executable, __file__, "child", "--mode", m, "--model", args.model, "--frames",
                                   args.frames, "--n", str(args.n), "--hfov", str(args.hfov)],
-                                 capture_output=True, text=True, check=True)
+                                 capture_output=True, text=True, check=True, env=env)
             res[m].append(json.loads(out.stdout.strip().splitlines()[-1]))
     import numpy as np
 
     print(f"Python {sys.version.split()[0]}, numpy {np.__version__}, {args.repeat} processes per mode, "
-          f"{args.n} frames each\n")
+          f"{args.n} frames each" + (f", OPENBLAS_NUM_THREADS={args.blas_threads} at start" if args.blas_threads else "")
+          + "\n")
     rows = []
     for m in modes:
         runs = res[m]
@@ -124,6 +131,8 @@ def main() -> None:
         if name == "run":
             p.add_argument("--what", choices=("construct", "threads"), default="construct")
             p.add_argument("--repeat", type=int, default=5)
+            p.add_argument("--blas-threads", type=int, default=0,
+                           help="start the children with OPENBLAS_NUM_THREADS=N (a many-core machine's pool on this one)")
             p.add_argument("--json")
         else:
             p.add_argument("--mode", required=True)

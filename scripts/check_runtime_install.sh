@@ -54,8 +54,12 @@ sys.exit(0 if len(found) >= 4 and med < 0.02 and max(errs) < 0.15 else 1)
 PY
 
 # ---- floors, on Python 3.10 ----
-FLOORS_PYTHON=${FLOORS_PYTHON:-$(command -v python3.10 2>/dev/null || ls /root/.pyenv/versions/3.10*/bin/python 2>/dev/null | head -1 || true)}
-if [ -z "$FLOORS_PYTHON" ] || ! "$FLOORS_PYTHON" -c "import sys; sys.exit(sys.version_info[:2] != (3, 10))" 2>/dev/null; then
+if [ -z "${FLOORS_PYTHON:-}" ]; then  # the first Python 3.10 that runs (a pyenv shim may not)
+    for c in python3.10 /root/.pyenv/versions/3.10*/bin/python /usr/local/bin/python3.10 /usr/bin/python3.10; do
+        if "$c" -c "import sys; sys.exit(sys.version_info[:2] != (3, 10))" 2>/dev/null; then FLOORS_PYTHON=$c; break; fi
+    done
+fi
+if [ -z "${FLOORS_PYTHON:-}" ] || ! "$FLOORS_PYTHON" -c "import sys; sys.exit(sys.version_info[:2] != (3, 10))" 2>/dev/null; then
     echo "check_runtime_install: no Python 3.10 found (set FLOORS_PYTHON): the floors were not checked" >&2; exit 1
 fi
 "$FLOORS_PYTHON" -m venv "$tmp/floors"

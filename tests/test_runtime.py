@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from helpers import camera, default_template, random_pose, warp_scene
+from markerdepth.runtime import Ranger
 
 BLOCK_TORCH = textwrap.dedent("""
     import sys
@@ -143,3 +144,32 @@ def test_torch_agrees_with_onnx_on_the_trained_model(tiny_model):
     ref = np.array([np.linalg.norm(pose_ippe(ci, ki, 0.40, 0.30)[1]) for ci, ki in zip(c, k)])
     # the learned correction is bounded and small on clean corners
     assert np.median(np.abs(out["range_m"] / ref - 1)) < 0.01
+
+
+def test_threads_bound_opencv_and_blas(tiny_model):
+    """``threads=1`` bounds OpenCV's pool and the OpenBLAS NumPy loaded (read back from the
+    library itself), not only ONNX Runtime's."""
+    import ctypes
+
+    import cv2
+    from markerdepth.threads import _blas_libraries
+
+    r = Ranger(tiny_model, hfov_deg=62, threads=1)
+    assert r.thread_pools["opencv"] == 1 and cv2.getNumThreads() == 1
+    blas = [p for p in _blas_libraries() if "openblas" in p.name.lower()]
+    assert blas, "NumPy's wheels ship OpenBLAS: it should have been found"
+    assert all(r.thread_pools[p.name] == 1 for p in blas if p.name in r.thread_pools)
+    assert any(p.name in r.thread_pools for p in blas)
+    for p in blas:
+        lib = ctypes.CDLL(str(p))
+        get = next((getattr(lib, n) for n in ("openblas_get_num_threads", "openblas_get_num_threads64_",
+                                              "scipy_openblas_get_num_threads64_", "scipy_openblas_get_num_threads")
+                    if hasattr(lib, n)), None)
+        if get is not None:
+            assert get() == 1
+
+
+def test_ranger_builds_the_keypoint_index_only_when_needed(tiny_learned_model):
+    r = Ranger(tiny_learned_model, hfov_deg=62)
+    assert r.detector._features is None  # not built at construction: the learned detector seldom needs it
+    assert len(r.detector.t_pts) >= 20 and r.detector._features is not None

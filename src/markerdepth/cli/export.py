@@ -18,7 +18,9 @@ Precisions (the detector networks' weights; the range model always stays float32
   fp32  as trained (default; with the default opset the file ranges exactly as the original)
   fp16  weights stored in half precision, computed in float32: about half the file
   int8  ONNX Runtime dynamic quantization: int8 weights, activations quantized per call
-Measured sizes, speeds and errors of each: benchmarks/README.md (bench_precision.py).
+        (the smallest file; measured 2.2x slower per frame on an x86 CPU without VNNI)
+Measured on the default marker (benchmarks/README.md, bench_precision.py): fp16 and int8 detect,
+reject and range within 10 % of fp32's errors.
 
 examples:
   markerdepth export run/ --out run/marker_opset19.onnx --opset 19
