@@ -4,8 +4,8 @@
 # (numpy, opencv, onnxruntime). Then the declared floors: a venv on the oldest Python that
 # requires-python allows (3.10) with the oldest numpy, OpenCV and onnxruntime pyproject.toml
 # declares (constraints-floors.txt) ranges the same frames within the tolerances below, and the
-# README's full install resolves on that Python (pip --dry-run: torch from PyPI is a CUDA build
-# of several GB there, too much to download in CI).
+# README's full install resolves on that Python and the newer ones this machine has (pip
+# --dry-run: torch from PyPI is a CUDA build of several GB there, too much to download in CI).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 VENV=${VENV:-.venv}
@@ -103,4 +103,13 @@ dry=$("$tmp/floors/bin/pip" install --dry-run --ignore-installed -c constraints.
 grep -q "^Would install" <<<"$dry" || { grep -v "^WARNING: Location" <<<"$dry" | tail -5 >&2
     echo "check_runtime_install: the README install does not resolve on Python 3.10" >&2; exit 1; }
 echo "floors: the README install (.[train,test] with constraints.txt) resolves on Python 3.10"
+# ... and on the newer Pythons requires-python allows, where this machine has them
+for c in /root/.pyenv/versions/3.1[2-9]*/bin/python python3.12 python3.13; do
+    "$c" -c "import sys" 2>/dev/null || continue
+    v=$("$c" -c "import sys; print('%d.%d' % sys.version_info[:2])")
+    "$c" -m venv "$tmp/dry$v" || continue
+    dry=$("$tmp/dry$v/bin/pip" install --dry-run --ignore-installed -c constraints.txt ".[train,test]" 2>&1) || true
+    grep -q "^Would install" <<<"$dry" || { echo "check_runtime_install: the README install does not resolve on Python $v" >&2; exit 1; }
+    echo "floors: the README install resolves on Python $v"
+done
 echo "check_runtime_install: ok"
