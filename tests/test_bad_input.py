@@ -171,15 +171,56 @@ def test_evaluate_with_every_image_missing_fails(tiny_model, tmp_path, capsys):
     assert "none of its 3 images could be read" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("ext", [".tiff", ".bmp", ".webp", ".pgm", ".png", ".jpg"])
+@pytest.mark.parametrize("ext", [".tiff", ".bmp", ".webp", ".pgm", ".png", ".jpg", ".jp2", ".gif", ".ras", ".hdr",
+                                 ".pfm"])
 def test_image_size_is_read_from_the_header_for_every_common_format(tmp_path, ext):
     """The 100 MP limit is checked before decoding: the header's size must be right."""
     from markerdepth.imageio import header_size
 
     img = np.random.default_rng(0).integers(0, 255, (37, 53), np.uint8)
     f = tmp_path / f"x{ext}"
-    cv2.imwrite(str(f), img if ext == ".pgm" else cv2.cvtColor(img, cv2.COLOR_GRAY2BGR))
+    bgr = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
+    cv2.imwrite(str(f), img if ext == ".pgm" else bgr.astype(np.float32) / 255 if ext in (".hdr", ".pfm") else bgr)
     assert header_size(np.fromfile(str(f), np.uint8)) == (53, 37)
+
+
+def _huge(ext: str) -> bytes:
+    """A small file of ``ext`` whose header claims 20000 x 20000 px (400 MP)."""
+    import struct
+
+    img = np.zeros((37, 53, 3), np.uint8)
+    if ext == ".jpg":  # a frame header pushed beyond 64 KB by an APP segment (EXIF with a thumbnail, say)
+        data = cv2.imencode(".jpg", img)[1].tobytes()
+        app = b"\xff\xe1" + struct.pack(">H", 65000) + bytes(64998)
+        i = data.find(b"\xff\xc0")
+        data = data[:2] + app + app + data[2:i + 5] + struct.pack(">HH", 20000, 20000) + data[i + 9:]
+        return data
+    if ext == ".gif":
+        return b"GIF89a" + struct.pack("<HH", 20000, 20000) + bytes(20)
+    if ext == ".ras":
+        return b"\x59\xa6\x6a\x95" + struct.pack(">IIIIIII", 20000, 20000, 24, 0, 1, 0, 0)
+    if ext == ".pfm":
+        return b"PF\n20000 20000\n-1\n" + bytes(64)
+    if ext == ".hdr":
+        return b"#?RADIANCE\nFORMAT=32-bit_rle_rgbe\n\n-Y 20000 +X 20000\n" + bytes(64)
+    if ext == ".jp2":
+        data = cv2.imencode(".jp2", img)[1].tobytes()
+        i = data.find(b"ihdr")
+        return data[:i + 4] + struct.pack(">II", 20000, 20000) + data[i + 12:]
+    if ext == ".exr":  # magic, version, one attribute: dataWindow box2i (0, 0)-(19999, 19999)
+        return (b"\x76\x2f\x31\x01" + struct.pack("<I", 2) + b"dataWindow\x00box2i\x00" + struct.pack("<I", 16)
+                + struct.pack("<iiii", 0, 0, 19999, 19999) + b"\x00")
+    raise ValueError(ext)
+
+
+@pytest.mark.parametrize("ext", [".jpg", ".gif", ".ras", ".pfm", ".hdr", ".jp2", ".exr"])
+def test_a_small_file_of_a_huge_image_is_refused_before_decoding(tmp_path, ext):
+    """Every format OpenCV reads: a header claiming 400 MP is refused by size, not decoded (a JPEG
+    whose frame header lies beyond the first 64 KB included)."""
+    f = tmp_path / f"huge{ext}"
+    f.write_bytes(_huge(ext))
+    with pytest.raises(ImageReadError, match="20000x20000 px, above the 100 MP limit"):
+        read_image(f)
 
 
 def test_a_small_tiff_of_a_huge_image_is_refused_before_decoding(tmp_path):

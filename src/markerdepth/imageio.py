@@ -84,8 +84,9 @@ def _tiff_size(data: np.ndarray) -> tuple[int, int] | None:
 
 
 def header_size(data: np.ndarray) -> tuple[int, int] | None:
-    """(width, height) from a PNG, JPEG, TIFF, BMP, WebP or PNM header without decoding, or None
-    if unknown."""
+    """(width, height) from the header of any format OpenCV reads (PNG, JPEG, TIFF, BMP, WebP,
+    PNM / PFM, JPEG 2000, GIF, Sun raster, Radiance HDR, OpenEXR) without decoding, or None if
+    unknown."""
     b = data[:65536].tobytes()
     if b[:8] == b"\x89PNG\r\n\x1a\n" and len(b) >= 24:
         return int.from_bytes(b[16:20], "big"), int.from_bytes(b[20:24], "big")
@@ -109,18 +110,57 @@ def header_size(data: np.ndarray) -> tuple[int, int] | None:
         if m:
             return int(m.group(1)), int(m.group(2))
     if b[:2] == b"\xff\xd8":
-        i = 2
-        while i + 9 < len(b):
-            if b[i] != 0xFF:
-                i += 1
-                continue
-            marker = b[i + 1]
-            if marker in (0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF):
-                return int.from_bytes(b[i + 7:i + 9], "big"), int.from_bytes(b[i + 5:i + 7], "big")
-            if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:
-                i += 2
-                continue
-            i += 2 + int.from_bytes(b[i + 2:i + 4], "big")
+        return _jpeg_size(data)
+    if b[:12] == b"\x00\x00\x00\x0cjP  \r\n\x87\n" or b[:4] == b"\xffO\xffQ":  # JPEG 2000: JP2 box file, raw codestream
+        i = b.find(b"ihdr")
+        if i >= 0 and len(b) >= i + 12:
+            return int.from_bytes(b[i + 8:i + 12], "big"), int.from_bytes(b[i + 4:i + 8], "big")
+        if b[:4] == b"\xffO\xffQ" and len(b) >= 16:  # SIZ: Xsiz, Ysiz
+            return int.from_bytes(b[8:12], "big"), int.from_bytes(b[12:16], "big")
+        return None
+    if b[:6] in (b"GIF87a", b"GIF89a") and len(b) >= 10:
+        return int.from_bytes(b[6:8], "little"), int.from_bytes(b[8:10], "little")
+    if b[:4] == b"\x59\xa6\x6a\x95" and len(b) >= 12:  # Sun raster
+        return int.from_bytes(b[4:8], "big"), int.from_bytes(b[8:12], "big")
+    if b[:2] in (b"PF", b"Pf"):
+        import re
+
+        m = re.match(rb"P[Ff]\s+(\d+)\s+(\d+)", b[:256])
+        return (int(m.group(1)), int(m.group(2))) if m else None
+    if b[:2] == b"#?":  # Radiance HDR: header lines, a blank line, then "-Y h +X w"
+        import re
+
+        m = re.search(rb"\n\n([-+][XY])\s+(\d+)\s+([-+][XY])\s+(\d+)", b[:65536])
+        if m:
+            dims = {m.group(1)[1:2]: int(m.group(2)), m.group(3)[1:2]: int(m.group(4))}
+            return dims.get(b"X", 0), dims.get(b"Y", 0)
+        return None
+    if b[:4] == b"\x76\x2f\x31\x01":  # OpenEXR: the dataWindow attribute (box2i)
+        i = b.find(b"dataWindow\x00box2i\x00")
+        if i >= 0 and len(b) >= i + 21 + 16:
+            x0, y0, x1, y1 = (int.from_bytes(b[i + 21 + 4 * k:i + 25 + 4 * k], "little", signed=True) for k in range(4))
+            return x1 - x0 + 1, y1 - y0 + 1
+        return None
+    return None
+
+
+def _jpeg_size(data: np.ndarray) -> tuple[int, int] | None:
+    """(width, height) from a JPEG's frame header, walking the segments over the whole file
+    (an APP segment, e.g. EXIF with a thumbnail, may push it past any fixed window)."""
+    n = int(data.size)
+    i = 2
+    while i + 9 < n:
+        if data[i] != 0xFF:
+            i += 1
+            continue
+        marker = int(data[i + 1])
+        if marker in (0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF):
+            seg = data[i + 5:i + 9].tobytes()
+            return int.from_bytes(seg[2:4], "big"), int.from_bytes(seg[0:2], "big")
+        if marker in (0xD8, 0x01, 0xFF) or 0xD0 <= marker <= 0xD7:
+            i += 2 if marker != 0xFF else 1
+            continue
+        i += 2 + int.from_bytes(data[i + 2:i + 4].tobytes(), "big")
     return None
 
 
