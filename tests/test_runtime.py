@@ -173,3 +173,39 @@ def test_ranger_builds_the_keypoint_index_only_when_needed(tiny_learned_model):
     r = Ranger(tiny_learned_model, hfov_deg=62)
     assert r.detector._features is None  # not built at construction: the learned detector seldom needs it
     assert len(r.detector.t_pts) >= 20 and r.detector._features is not None
+
+
+def test_rigid_shape_residual_tells_views_from_squashed_fits():
+    from markerdepth.geometry import marker_object_points, project_points, rigid_shape_residual, rotation_from_angles
+
+    K = camera()
+    rng = np.random.default_rng(3)
+    for _ in range(20):  # true views: the residual is the corner noise
+        R, t = random_pose(rng, 0.6, 4.0, 50)
+        c = project_points(marker_object_points(0.4, 0.3), R, t, K) + rng.normal(0, 0.2, (4, 2))
+        assert rigid_shape_residual(c, K, 0.4, 0.3) < 0.5
+    # the 4:3 marker squashed to 4:1.3 without the perspective a 64-degree tilt would give at 0.9 m
+    squashed = np.array([[220, 200], [420, 200], [420, 265], [220, 265]], np.float64)
+    assert rigid_shape_residual(squashed, K, 0.4, 0.3) > 0.03 * 65
+    R = rotation_from_angles(64, 0, 0)
+    tilted = project_points(marker_object_points(0.4, 0.3), R, np.array([0.0, 0.0, 0.9]), K)
+    assert rigid_shape_residual(tilted, K, 0.4, 0.3) < 1e-3
+
+
+def test_a_found_quad_that_is_no_view_of_the_marker_is_refused(tiny_model):
+    """The runtime's last gate: a detection whose quad no pose of the marker explains (here a
+    squashed rectangle) is reported not found, with the reason; a true view passes."""
+    from markerdepth.detect import Detection
+    from markerdepth.geometry import marker_object_points, project_points, rotation_from_angles
+
+    r = Ranger(tiny_model, hfov_deg=62)
+    img = np.full((480, 640, 3), 128, np.uint8)
+    squashed = np.array([[220, 200], [420, 200], [420, 265], [220, 265]], np.float64)
+    r.detect = lambda image: Detection(True, squashed, score=0.9, extra={"ideal_corners": squashed})
+    res = r.range(img)
+    assert res["found"] is False and "not a view of the marker" in res["reason"]
+    true = project_points(marker_object_points(0.4, 0.3), rotation_from_angles(30, 10, 5), np.array([0.1, 0.0, 1.5]),
+                          r.intrinsics(640, 480))
+    r.detect = lambda image: Detection(True, true, score=0.9, extra={"ideal_corners": true})
+    res = r.range(img)
+    assert res["found"] is True and abs(res["range_m"] - float(np.linalg.norm([0.1, 0.0, 1.5]))) < 0.02

@@ -170,6 +170,19 @@ def pose_ippe_candidates(corners, intr, width_m: float, height_m: float) -> list
     return sorted(out, key=lambda x: x[2])
 
 
+def rigid_shape_residual(corners, intr, width_m: float, height_m: float) -> float:
+    """RMS px by which the best rigid pose of a ``width_m`` x ``height_m`` rectangle seen by
+    the camera ``intr`` misses the four ``corners`` (ideal px): how far the quad is from being a
+    view of the marker at all. A true view misses by its corner noise; a fit squashed or sheared
+    across something else (a piece of the marker, a shuffled copy) by pixels. ``inf`` when no
+    pose has the marker in front of the camera."""
+    try:
+        cands = pose_ippe_candidates(corners, intr, width_m, height_m)
+    except (InputError, cv2.error):
+        return math.inf
+    return float(cands[0][2]) if cands and math.isfinite(cands[0][2]) else math.inf
+
+
 def choose_consistent_rotation(candidates, previous_R: np.ndarray | None, max_err_ratio: float = 2.0,
                                slack_px: float = 0.2):
     """Of ``pose_ippe_candidates``, the rotation closest to ``previous_R`` among those whose

@@ -18,12 +18,20 @@ from .detect import Detection, DetectorConfig, TemplateDetector
 from .detect.learned import LearnedDetector, ProposerConfig, default_refine_config
 from .detect.refine import QuadRefiner, RefineConfig
 from .errors import InputError, MarkerDepthError, ModelFileError
+from .geometry import rigid_shape_residual
 from .imageio import read_image, to_bgr_u8, to_gray_u8
 from .labels import MarkerSpec
 from .model_file import decode_template, load_session_and_metadata, part_feeds
 from .threads import limit_threads
 from .uncertainty import N_PERTURBED, corner_sigmas, perturbed_corners, propagated_variance
 
+# A found quad must be a view of the marker for this camera: the best rigid pose of the marker's
+# rectangle may miss its corners by at most this share of its shortest side (or SHAPE_MIN_PX,
+# whichever is larger). Measured (issue 12, default marker): true detections miss by 0.2 % of
+# their side (median), 3 % at the 99th percentile, the few above 1.5 % with corners 6-36 % off;
+# fits of the template squashed across pieces or shuffled copies of itself miss by 1.4-12 %.
+SHAPE_MAX_FRAC = 0.015
+SHAPE_MIN_PX = 1.0
 NUMERIC_FIELDS = ("range_m", "depth_m", "view_angle_deg", "tilt_deg", "pan_deg", "range_sigma_m")
 
 
@@ -222,6 +230,12 @@ class Ranger:
             est = self.regress(ideal[None], intr[None])
         else:  # the quad and its 16 one-coordinate nudges in one call: the corners' share of the sigma
             est = self.regress(perturbed_corners(ideal[None])[0], np.repeat(intr[None], N_PERTURBED, axis=0))
+        side = float(np.linalg.norm(np.roll(ideal, -1, axis=0) - ideal, axis=1).min())
+        miss = rigid_shape_residual(ideal, intr, self.marker.width_m, self.marker.height_m)
+        if not miss <= max(SHAPE_MAX_FRAC * side, SHAPE_MIN_PX):
+            return empty_result(name, ms=round((time.perf_counter() - t0) * 1000, 2),
+                                reason=f"not a view of the marker for this camera: its best pose misses the corners "
+                                       f"by {miss:.1f} px RMS (limit {max(SHAPE_MAX_FRAC * side, SHAPE_MIN_PX):.1f})")
         res = {"image": name, "found": True}
         for k in NUMERIC_FIELDS:
             res[k] = float(est[k][0])
