@@ -16,7 +16,8 @@ trap 'rm -rf "$tmp"' EXIT
 # steps of a tiny proposer; --fixed-roll keeps the regressor's scenes at those rolls too)
 "$VENV/bin/markerdepth" train --template src/markerdepth/assets/default_marker.png --width-m 0.4 --height-m 0.3 \
     --hfov 62 --out "$tmp/run" --n-train 150 --n-val 40 --epochs 10 --range-m 0.5 2.5 --max-view-angle 40 \
-    --proposer-scenes 900 --proposer-epochs 6 --patch-steps 200 --max-roll 20 --fixed-roll > /dev/null
+    --proposer-scenes 900 --proposer-epochs 6 --patch-steps 200 --max-roll 20 --fixed-roll > "$tmp/train.log" 2>&1 \
+    || { tail -20 "$tmp/train.log" >&2; exit 1; }
 python3 -m venv "$tmp/rt"
 "$tmp/rt/bin/pip" install -q -c constraints.txt .
 if "$tmp/rt/bin/python" -c "import torch" 2>/dev/null; then

@@ -56,6 +56,9 @@ def run(args) -> int:
     except ImportError as e:
         raise InputError(f"export needs the 'train' extra (pip install 'markerdepth[train]'): {e}") from None
     report = export_checkpoint(src, out, opset=args.opset, precision=args.precision)
+    if args.precision != "fp32" and not report.get("checked_proposer"):
+        print(f"note: {src} has no detector networks (a keypoint-detector model): --precision {args.precision} "
+              "changes nothing (the range model always stays float32)", file=sys.stderr)
     if args.json:
         print(json.dumps(report, indent=2))
     else:
