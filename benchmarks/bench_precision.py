@@ -87,8 +87,12 @@ def main() -> None:
         if base is None:
             base = e
         miss = 1 - e["detected"]
-        keep = (miss <= 1.1 * (1 - base["detected"]) + 1e-9 and e["wrong"] <= base["wrong"] and e["false_alarms"] <= base["false_alarms"]
-                and rr["median"] <= 1.1 * base["range_rel"]["median"] and corner <= 1.1 * base["corner_rms_px"])
+        def within(v, ref):  # within 10 % of fp32's (nothing measured on either side: no verdict against it)
+            return v is None or ref is None or v <= 1.1 * ref + 1e-12
+
+        keep = (miss <= 1.1 * (1 - base["detected"]) + 1e-9 and e["wrong"] <= base["wrong"]
+                and e["false_alarms"] <= base["false_alarms"] and within(rr["median"], base["range_rel"]["median"])
+                and within(corner, base["corner_rms_px"]))
         e["within_10pct_of_fp32"] = bool(keep)
         out["precisions"][p] = e
         rows.append([p, f"{sizes[p] / 1024:.0f}", num(ms["median"], 1), num(ms["p99"], 1),

@@ -42,3 +42,29 @@ def test_bench_detector_smoke(tiny_learned_model, tmp_path):
         assert v["n"] == 4 and v["n_absent"] == 2
         assert v["ms"]["median"] <= v["ms_first_pass"]["median"] + 1e-9
         assert {"by_side", "by_view_angle", "corner_rms_px", "range_error", "false_alarms"} <= set(v)
+
+
+def test_bench_false_alarms_smoke(tiny_learned_model, tmp_path):
+    """Hard absent scenes (the marker's own pieces, shuffled tiles, mirrored copies, colour-matched
+    photos) and present ones through the runtime; the JSON counts every scene once."""
+    out = tmp_path / "fa.json"
+    r = subprocess.run([sys.executable, str(REPO / "benchmarks" / "bench_false_alarms.py"), "--model",
+                        str(tiny_learned_model), "--absent", "12", "--chunk", "5", "--present", "3", "--json", str(out)],
+                       capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    data = json.loads(out.read_text())
+    assert sum(n for n, _ in data["by_kind"].values()) == 12
+    assert len(data["false_alarms"]) == sum(a for _, a in data["by_kind"].values())
+    assert "| all | 12 |" in r.stdout
+
+
+def test_bench_precision_smoke(tiny_learned_model, tmp_path):
+    """fp32 / fp16 / int8 rebuilt from the run's checkpoint, on the same frames; the re-exported
+    fp32 file ranges exactly as the original."""
+    out = tmp_path / "p.json"
+    r = subprocess.run([sys.executable, str(REPO / "benchmarks" / "bench_precision.py"), "--run",
+                        str(tiny_learned_model.parent), "--frames", "3", "--absent", "2", "--json", str(out)],
+                       capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    data = json.loads(out.read_text())
+    assert set(data["precisions"]) == {"fp32", "fp16", "int8"} and data["fp32_identical_to_original"] == 3
