@@ -1,6 +1,5 @@
 """``markerdepth export``: a model file rebuilt from the run's checkpoint ranges exactly as the
 original (fp32), at another opset, and in fp16 / int8; bad checkpoints are refused by name."""
-import json
 
 import numpy as np
 import pytest

@@ -85,10 +85,18 @@ def edge_lengths(corners) -> np.ndarray:
     return np.linalg.norm(np.roll(c, -1, axis=-2) - c, axis=-1)
 
 
+def turn_crosses(corners: np.ndarray) -> np.ndarray:
+    """``(4,)`` z-components of the cross products of consecutive edges of a ``(4, 2)`` quad:
+    all positive for a convex quad in TL, TR, BR, BL order (clockwise on screen, y down), all
+    negative for a mirrored one; mixed signs or zeros for a non-convex or degenerate one. The
+    one convexity test of the package (``is_convex``, the detectors' quad checks)."""
+    d = np.roll(corners, -1, axis=0) - corners
+    return d[:, 0] * np.roll(d[:, 1], -1) - d[:, 1] * np.roll(d[:, 0], -1)
+
+
 def is_convex(corners) -> bool:
-    c = check_corners(corners).reshape(4, 2)
-    d = np.roll(c, -1, axis=0) - c
-    cross = d[:, 0] * np.roll(d[:, 1], -1) - d[:, 1] * np.roll(d[:, 0], -1)
+    """Convex in either orientation (mirrored included)."""
+    cross = turn_crosses(check_corners(corners).reshape(4, 2))
     return bool(np.all(cross > 0) or np.all(cross < 0))
 
 

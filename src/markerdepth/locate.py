@@ -236,15 +236,9 @@ class LocateResult:
 
 def chi2_ppf(p: float, k: int) -> float:
     """Wilson-Hilferty approximation of the chi-square quantile (k >= 1 degrees of freedom)."""
-    # Normal quantile by bisection on erfc (p in (0, 1)).
-    lo, hi = -10.0, 10.0
-    for _ in range(80):
-        mid = 0.5 * (lo + hi)
-        if 0.5 * math.erfc(-mid / math.sqrt(2)) < p:
-            lo = mid
-        else:
-            hi = mid
-    z = 0.5 * (lo + hi)
+    from statistics import NormalDist
+
+    z = NormalDist().inv_cdf(p)
     a = 2.0 / (9.0 * k)
     return k * (1.0 - a + z * math.sqrt(a)) ** 3
 
