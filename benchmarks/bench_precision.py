@@ -23,7 +23,6 @@ sys.path.insert(0, str(Path(__file__).parent))
 from _common import (default_marker, heldout_config, md_table, num, pct, rel_err_summary, render_set,  # noqa: E402
                      summary_ms)
 
-PRECISIONS = ("fp32", "fp16", "int8")
 
 
 def main() -> None:
@@ -36,6 +35,7 @@ def main() -> None:
 
     from markerdepth.evaluate import is_wrong_region
     from markerdepth.export.onnx_export import export_checkpoint
+    from markerdepth.model_file import PRECISIONS
     from markerdepth.runtime import Ranger
 
     tpl, marker = default_marker()

@@ -20,13 +20,12 @@ import numpy as np
 import torch
 
 from markerdepth.atomic import atomic_write_bytes
-from markerdepth.model_file import METADATA_KEY, validate_metadata
+from markerdepth.model_file import IDLE_INPUTS, METADATA_KEY, OPSETS, PART_INPUTS, part_feeds, validate_metadata
 from markerdepth.models.regressor import OUTPUT_NAMES, RangeRegressor
 
 from .onnx_compose import PART_INPUT, compose_parts
 
 OPSET = 17
-MIN_OPSET, MAX_OPSET = 14, 21
 # float32 graph vs float32 torch: relative tolerance on every output
 RTOL = 1e-3
 ATOL = 1e-4
@@ -35,9 +34,6 @@ ATOL = 1e-4
 PROPOSAL_OUTPUT = "proposal"
 PATCH_OUTPUT = "patch_delta"
 PARTS = {"range": 0, "proposal": 1, "patch": 2}  # values of the ``part`` input of a learned-detector file
-PART_INPUTS = {"range": ["corners", "intrinsics"], "proposal": ["image"], "patch": ["patch"]}
-# what a caller feeds to the inputs of the parts it does not run (float32; an idle part never runs)
-IDLE_INPUTS = {"corners": [0, 4, 2], "intrinsics": [0, 4], "image": [1, 8, 8, 3], "patch": [0, 64, 64, 3]}
 
 
 class _ExportWrapper(torch.nn.Module):
@@ -116,8 +112,8 @@ def export_onnx(model: RangeRegressor, metadata: dict, path, proposer: torch.nn.
 
     from .precision import transform_for
 
-    if not MIN_OPSET <= int(opset) <= MAX_OPSET:
-        raise ValueError(f"opset {opset} is outside {MIN_OPSET}-{MAX_OPSET} (the opsets this export is tested with)")
+    if not OPSETS[0] <= int(opset) <= OPSETS[1]:
+        raise ValueError(f"opset {opset} is outside {OPSETS[0]}-{OPSETS[1]} (the opsets this export is tested with)")
     transform = transform_for(precision)
 
     model = model.eval()
@@ -186,10 +182,10 @@ def export_checkpoint(checkpoint, path, opset: int = OPSET, precision: str = "fp
 
 
 def part_feed(name: str, **feeds: np.ndarray) -> dict[str, np.ndarray]:
-    """The whole feed of one part of a learned-detector graph: ``part``, the given inputs,
-    and the idle tensors for the inputs of the other parts."""
-    idle = {k: np.zeros(v, np.float32) for k, v in IDLE_INPUTS.items() if k not in PART_INPUTS[name]}
-    return {PART_INPUT: np.array(PARTS[name], np.int64), **idle, **feeds}
+    """The whole feed of one part of a learned-detector graph this module exports: the given
+    inputs, plus ``part`` and the idle tensors of the other parts' inputs (``part_feeds``)."""
+    io = {"part_input": PART_INPUT, "parts": PARTS, "part_inputs": PART_INPUTS, "idle_inputs": IDLE_INPUTS}
+    return {**part_feeds(io)[name], **feeds}
 
 
 def verify_against_torch(model: RangeRegressor, onnx_bytes: bytes, proposer: torch.nn.Module | None = None,

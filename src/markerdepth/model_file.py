@@ -60,6 +60,13 @@ SCHEMA_VERSION = 4
 DETECTOR_KINDS = ("sift-magsac-ecc", "learned")
 FORMAT = "markerdepth-range-model"
 REQUIRED = ("marker", "template", "detector", "camera", "io")
+# A learned-detector file's parts: the inputs each reads, and what a caller feeds to the inputs of
+# the parts it does not run (zero-filled float32 of these shapes; an idle part never runs). Written
+# into io.part_inputs / io.idle_inputs by the export; version 3 files' defaults were the same.
+PART_INPUTS = {"range": ["corners", "intrinsics"], "proposal": ["image"], "patch": ["patch"]}
+IDLE_INPUTS = {"corners": [0, 4, 2], "intrinsics": [0, 4], "image": [1, 8, 8, 3], "patch": [0, 64, 64, 3]}
+PRECISIONS = ("fp32", "fp16", "int8")  # io.precision: the detector networks' weights
+OPSETS = (14, 21)  # the ONNX opsets (io.opset) the export is tested with, inclusive
 
 
 def encode_template(gray: np.ndarray) -> dict:
@@ -123,8 +130,8 @@ def _check_io(io, learned: bool, version: int, source: str) -> None:
         raise ModelFileError(f"{source}: io.outputs {outs!r} is not a list of output names")
     if not isinstance(io.get("inputs"), dict):
         raise ModelFileError(f"{source}: io.inputs is not an object")
-    if io.get("precision", "fp32") not in ("fp32", "fp16", "int8"):
-        raise ModelFileError(f"{source}: io.precision {io.get('precision')!r} is not fp32, fp16 or int8")
+    if io.get("precision", "fp32") not in PRECISIONS:
+        raise ModelFileError(f"{source}: io.precision {io.get('precision')!r} is not one of {', '.join(PRECISIONS)}")
     if not learned:
         return
     if not {"image", "patch"} <= set(io["inputs"]) or not isinstance(io.get("proposal_output"), str) \
@@ -154,9 +161,8 @@ def part_feeds(io: dict) -> dict[str, dict[str, np.ndarray]]:
     """Per part of a learned-detector model (``io`` validated): the feed entries besides the
     part's own inputs, i.e. ``part`` and the idle tensors of the other parts' inputs."""
     if io.get("part_input"):
-        pin = io.get("part_inputs") or {"range": ["corners", "intrinsics"], "proposal": ["image"], "patch": ["patch"]}
-        idle = io.get("idle_inputs") or {"corners": [0, 4, 2], "intrinsics": [0, 4], "image": [1, 8, 8, 3],
-                                         "patch": [0, 64, 64, 3]}  # version 3: what its defaults were
+        pin = io.get("part_inputs") or PART_INPUTS  # version 3: not listed, the same as its defaults
+        idle = io.get("idle_inputs") or IDLE_INPUTS
         return {k: {io["part_input"]: np.array(v, np.int64),
                     **{n: np.zeros(idle[n], np.float32) for n in idle if n not in pin[k]}}
                 for k, v in io["parts"].items()}

@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 from ..errors import InputError
+from ..model_file import OPSETS, PRECISIONS
 
 HELP = """\
 Rebuild a model file from the weights `markerdepth train` saved (RUN/checkpoint.pt), without
@@ -33,8 +34,8 @@ def register(sub) -> None:
                        description=HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("run", metavar="RUN", help="training run folder (holding checkpoint.pt) or the checkpoint file")
     p.add_argument("--out", required=True, help="model file to write (.onnx)")
-    p.add_argument("--opset", type=int, default=17, help="ONNX opset, 14-21 (default 17)")
-    p.add_argument("--precision", choices=("fp32", "fp16", "int8"), default="fp32",
+    p.add_argument("--opset", type=int, default=17, help=f"ONNX opset, {OPSETS[0]}-{OPSETS[1]} (default 17)")
+    p.add_argument("--precision", choices=PRECISIONS, default="fp32",
                    help="the detector networks' weights (default fp32)")
     p.add_argument("--json", action="store_true", help="print the verification report as JSON")
     p.set_defaults(func=run)
@@ -46,8 +47,8 @@ def run(args) -> int:
     out = check_output_file(args.out)
     if out.suffix.lower() != ".onnx":
         raise InputError(f"--out {args.out}: a model file ends in .onnx")
-    if not 14 <= args.opset <= 21:
-        raise InputError(f"--opset {args.opset}: this export is tested with opsets 14-21")
+    if not OPSETS[0] <= args.opset <= OPSETS[1]:
+        raise InputError(f"--opset {args.opset}: this export is tested with opsets {OPSETS[0]}-{OPSETS[1]}")
     src = Path(args.run)
     if not src.exists():
         raise InputError(f"{src}: no such run folder or checkpoint")
