@@ -18,7 +18,7 @@ from .detect import Detection, DetectorConfig, TemplateDetector
 from .detect.learned import LearnedDetector, ProposerConfig, default_refine_config
 from .detect.refine import QuadRefiner, RefineConfig
 from .errors import InputError, MarkerDepthError, ModelFileError
-from .geometry import rigid_shape_residual
+from .geometry import edge_lengths, rigid_shape_residual
 from .imageio import read_image, to_bgr_u8, to_gray_u8
 from .labels import MarkerSpec
 from .model_file import decode_template, load_session_and_metadata, part_feeds
@@ -230,12 +230,12 @@ class Ranger:
             est = self.regress(ideal[None], intr[None])
         else:  # the quad and its 16 one-coordinate nudges in one call: the corners' share of the sigma
             est = self.regress(perturbed_corners(ideal[None])[0], np.repeat(intr[None], N_PERTURBED, axis=0))
-        side = float(np.linalg.norm(np.roll(ideal, -1, axis=0) - ideal, axis=1).min())
-        miss = rigid_shape_residual(ideal, intr, self.marker.width_m, self.marker.height_m)
-        if not miss <= max(SHAPE_MAX_FRAC * side, SHAPE_MIN_PX):
+        miss = rigid_shape_residual(ideal, intr, self.marker.width_m, self.marker.height_m)  # inf: no pose
+        limit = max(SHAPE_MAX_FRAC * float(edge_lengths(ideal).min()), SHAPE_MIN_PX) if np.isfinite(miss) else 0.0
+        if not miss <= limit:
             return empty_result(name, ms=round((time.perf_counter() - t0) * 1000, 2),
                                 reason=f"not a view of the marker for this camera: its best pose misses the corners "
-                                       f"by {miss:.1f} px RMS (limit {max(SHAPE_MAX_FRAC * side, SHAPE_MIN_PX):.1f})")
+                                       f"by {miss:.1f} px RMS (limit {limit:.1f})")
         res = {"image": name, "found": True}
         for k in NUMERIC_FIELDS:
             res[k] = float(est[k][0])

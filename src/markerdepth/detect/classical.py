@@ -17,7 +17,7 @@ import numpy as np
 from ..errors import InputError, TrainingError
 from ..geometry import apply_homography as _apply_h
 from ..geometry import picture_outline as _outline
-from ..geometry import turn_crosses
+from ..geometry import edge_lengths, turn_crosses
 from ..imageio import to_gray_u8
 from .proposals import to_frame_px
 
@@ -80,7 +80,7 @@ def quad_ok(corners: np.ndarray, image_size: tuple[int, int], min_side: float) -
         return "non-finite corners"
     if not np.all(turn_crosses(corners) > 0):  # TL,TR,BR,BL is clockwise on screen (y down)
         return "quad not convex or mirrored"
-    sides = np.linalg.norm(np.roll(corners, -1, axis=0) - corners, axis=1)
+    sides = edge_lengths(corners)
     if sides.min() < min_side:
         return f"quad too small (shortest side {sides.min():.1f} px)"
     if sides[0] / sides[2] > 4 or sides[2] / sides[0] > 4 or sides[1] / sides[3] > 4 or sides[3] / sides[1] > 4:

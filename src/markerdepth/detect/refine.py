@@ -47,7 +47,7 @@ from ..errors import InputError
 from ..geometry import apply_homography as apply_h
 from ..geometry import homography_4pt
 from ..geometry import picture_outline as outline
-from ..geometry import turn_crosses
+from ..geometry import edge_lengths, turn_crosses
 from ._refine_core import Level, blur_bank, edge_distance, lsq, lsq_normal, scale_px
 
 
@@ -136,7 +136,7 @@ def quad_problem(corners: np.ndarray, min_side: float) -> str:
     """'' when ``corners (4, 2)`` is a convex TL TR BR BL quad with sides >= ``min_side``, else why not."""
     if not np.all(turn_crosses(corners) > 0):
         return "quad not convex or not in TL, TR, BR, BL order"
-    side = float(np.linalg.norm(np.roll(corners, -1, axis=0) - corners, axis=1).min())
+    side = float(edge_lengths(corners).min())
     if side < min_side:
         return f"quad too small (shortest side {side:.1f} px)"
     return ""
