@@ -1,6 +1,7 @@
 """Robust image reading: every failure names the file and the problem."""
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import cv2
@@ -104,8 +105,6 @@ def header_size(data: np.ndarray) -> tuple[int, int] | None:
         if kind == b"VP8 ":
             return int.from_bytes(b[26:28], "little") & 0x3FFF, int.from_bytes(b[28:30], "little") & 0x3FFF
     if b[:1] == b"P" and b[1:2] in (b"1", b"2", b"3", b"4", b"5", b"6"):
-        import re
-
         m = re.match(rb"P[1-6](?:\s+|#[^\n]*\n)+(\d+)(?:\s+|#[^\n]*\n)+(\d+)", b[:1024])
         if m:
             return int(m.group(1)), int(m.group(2))
@@ -123,13 +122,9 @@ def header_size(data: np.ndarray) -> tuple[int, int] | None:
     if b[:4] == b"\x59\xa6\x6a\x95" and len(b) >= 12:  # Sun raster
         return int.from_bytes(b[4:8], "big"), int.from_bytes(b[8:12], "big")
     if b[:2] in (b"PF", b"Pf"):
-        import re
-
         m = re.match(rb"P[Ff]\s+(\d+)\s+(\d+)", b[:256])
         return (int(m.group(1)), int(m.group(2))) if m else None
     if b[:2] == b"#?":  # Radiance HDR: header lines, a blank line, then "-Y h +X w"
-        import re
-
         m = re.search(rb"\n\n([-+][XY])\s+(\d+)\s+([-+][XY])\s+(\d+)", b[:65536])
         if m:
             dims = {m.group(1)[1:2]: int(m.group(2)), m.group(3)[1:2]: int(m.group(4))}
