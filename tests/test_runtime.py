@@ -149,10 +149,8 @@ def test_torch_agrees_with_onnx_on_the_trained_model(tiny_model):
 def test_threads_bound_opencv_and_blas(tiny_model):
     """``threads=1`` bounds OpenCV's pool and the OpenBLAS NumPy loaded (read back from the
     library itself), not only ONNX Runtime's."""
-    import ctypes
-
     import cv2
-    from markerdepth.threads import _blas_libraries
+    from markerdepth.threads import _blas_libraries, blas_thread_counts
 
     r = Ranger(tiny_model, hfov_deg=62, threads=1)
     assert r.thread_pools["opencv"] == 1 and cv2.getNumThreads() == 1
@@ -160,13 +158,8 @@ def test_threads_bound_opencv_and_blas(tiny_model):
     assert blas, "NumPy's wheels ship OpenBLAS: it should have been found"
     assert all(r.thread_pools[p.name] == 1 for p in blas if p.name in r.thread_pools)
     assert any(p.name in r.thread_pools for p in blas)
-    for p in blas:
-        lib = ctypes.CDLL(str(p))
-        get = next((getattr(lib, n) for n in ("openblas_get_num_threads", "openblas_get_num_threads64_",
-                                              "scipy_openblas_get_num_threads64_", "scipy_openblas_get_num_threads")
-                    if hasattr(lib, n)), None)
-        if get is not None:
-            assert get() == 1
+    counts = blas_thread_counts()  # read back from each library
+    assert counts and all(v == 1 for v in counts.values() if v is not None)
 
 
 def test_ranger_builds_the_keypoint_index_only_when_needed(tiny_learned_model):

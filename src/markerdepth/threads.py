@@ -47,6 +47,33 @@ def _blas_libraries() -> list[Path]:
     return found
 
 
+def _blas_calls(path: Path):
+    """``(set(n), get() or None)`` of the BLAS library at ``path`` (already loaded), or None."""
+    try:
+        lib = ctypes.CDLL(str(path), mode=getattr(os, "RTLD_NOLOAD", 0) | ctypes.RTLD_GLOBAL)
+    except OSError:
+        return None
+    if "mkl" in path.name.lower():
+        fn, get = getattr(lib, "MKL_Set_Num_Threads", None), getattr(lib, "MKL_Get_Max_Threads", None)
+        return None if fn is None else (lambda n: fn(ctypes.c_int(n)), get)
+    for name, get_name in zip(_OPENBLAS, _OPENBLAS_GET):
+        fn = getattr(lib, name, None)
+        if fn is not None:
+            return (lambda n: fn(ctypes.c_int(n))), getattr(lib, get_name, None)
+    return None
+
+
+def blas_thread_counts() -> dict[str, int | None]:
+    """``{library file name: its thread count now}`` (read from the library; None where it has
+    no getter) for every OpenBLAS / MKL library NumPy may use."""
+    out = {}
+    for path in _blas_libraries():
+        calls = _blas_calls(path)
+        if calls is not None:
+            out[path.name] = int(calls[1]()) if calls[1] is not None else None
+    return out
+
+
 def limit_blas_threads(n: int) -> dict[str, int]:
     """Set the thread count of every OpenBLAS / MKL library NumPy may use to ``n``. Returns
     ``{library file name: threads now}`` for those found and set (empty when NumPy's BLAS
@@ -54,24 +81,11 @@ def limit_blas_threads(n: int) -> dict[str, int]:
     n = max(1, int(n))
     done: dict[str, int] = {}
     for path in _blas_libraries():
-        try:
-            lib = ctypes.CDLL(str(path), mode=getattr(os, "RTLD_NOLOAD", 0) | ctypes.RTLD_GLOBAL)
-        except OSError:
+        calls = _blas_calls(path)
+        if calls is None:
             continue
-        if "mkl" in path.name.lower():
-            fn = getattr(lib, "MKL_Set_Num_Threads", None)
-            if fn is not None:
-                fn(ctypes.c_int(n))
-                done[path.name] = n
-            continue
-        for name, get in zip(_OPENBLAS, _OPENBLAS_GET):
-            fn = getattr(lib, name, None)
-            if fn is None:
-                continue
-            fn(ctypes.c_int(n))
-            g = getattr(lib, get, None)
-            done[path.name] = int(g()) if g is not None else n
-            break
+        calls[0](n)
+        done[path.name] = int(calls[1]()) if calls[1] is not None else n
     return done
 
 
