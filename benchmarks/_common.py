@@ -169,6 +169,17 @@ def md_table(header: list[str], rows: list[list]) -> str:
     return "\n".join(lines)
 
 
+def rss_mb(pid: int) -> float | None:
+    """Resident memory of process ``pid`` in MB (Linux ``/proc``), None when it cannot be read."""
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024.0
+    except OSError:
+        return None
+    return None
+
+
 def host_info() -> dict:
     """Facts about the machine the numbers come from (the CPUs here are shared)."""
     load = os.getloadavg() if hasattr(os, "getloadavg") else (None, None, None)

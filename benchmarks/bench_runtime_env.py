@@ -19,19 +19,15 @@ from __future__ import annotations
 
 import argparse
 import json
-import resource
+import os
 import statistics
 import subprocess
 import sys
 import time
 from pathlib import Path
 
-
-def _rss_mb() -> float:
-    for line in Path("/proc/self/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1]) / 1024
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+sys.path.insert(0, str(Path(__file__).parent))
+from _common import rss_mb  # noqa: E402
 
 
 def child(args) -> None:
@@ -44,28 +40,26 @@ def child(args) -> None:
     if args.mode == "blas-unbounded":  # as before issue 13: OpenCV's pool only
         rt.limit_threads = lambda n: (cv2.setNumThreads(max(1, int(n))), {"opencv": n})[1]
     frames = [cv2.imread(str(p), cv2.IMREAD_COLOR) for p in sorted(Path(args.frames).glob("*.png"))[: args.n]]
-    rss0 = _rss_mb()
+    rss0 = rss_mb(os.getpid())
     t0 = time.perf_counter()
     r = rt.Ranger(args.model, hfov_deg=args.hfov, threads=1)
     if args.mode == "eager":
         r.detector._index()
     t_build = time.perf_counter() - t0
-    rss_built = _rss_mb()
+    rss_built = rss_mb(os.getpid())
     ms, found = [], 0
     for img in frames:
         t = time.perf_counter()
         found += bool(r.range(img)["found"])
         ms.append((time.perf_counter() - t) * 1000)
     print(json.dumps({"mode": args.mode, "construct_s": t_build, "rss_before_mb": rss0, "rss_built_mb": rss_built,
-                      "rss_after_mb": _rss_mb(), "frame_ms": ms, "found": found, "numpy": np.__version__,
+                      "rss_after_mb": rss_mb(os.getpid()), "frame_ms": ms, "found": found, "numpy": np.__version__,
                       "pools": r.thread_pools}))
 
 
 def run(args) -> None:
     modes = ("lazy", "eager") if args.what == "construct" else ("blas-bounded", "blas-unbounded")
     res = {m: [] for m in modes}
-    import os
-
     env = dict(os.environ)
     if args.blas_threads:  # a pool as large as a many-core machine's (NumPy 1.x starts one thread per core)
         env["OPENBLAS_NUM_THREADS"] = str(args.blas_threads)
@@ -105,7 +99,6 @@ def run(args) -> None:
 def frames(args) -> None:
     import cv2
 
-    sys.path.insert(0, str(Path(__file__).parent))
     from _common import default_marker, heldout_config, render_set
 
     tpl, marker = default_marker()

@@ -20,16 +20,8 @@ import cv2
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
-
-
-def rss_mb(pid: int) -> float | None:
-    try:
-        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) / 1024.0
-    except OSError:
-        return None
-    return None
+sys.path.insert(0, str(Path(__file__).parent))
+from _common import rss_mb  # noqa: E402
 
 
 def main() -> int:
