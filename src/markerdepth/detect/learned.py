@@ -27,7 +27,7 @@ import numpy as np
 from ..errors import InputError
 from .classical import Detection, TemplateDetector, quad_ok
 from .proposals import apply_patch_correction, decode_proposals, extract_patches, to_frame_px, working_size
-from ..geometry import apply_homography, homography_4pt
+from ..geometry import apply_homography, edge_lengths, homography_4pt
 from .refine import QuadRefiner, RefineConfig
 
 
@@ -229,7 +229,7 @@ class LearnedDetector:
         cov = _cov_to_raw(res.corner_cov, res.corners, lens)
         if not why and cov is not None:
             sig = float(np.sqrt(np.max(np.diag(cov))))
-            side = float(np.linalg.norm(np.roll(raw, -1, axis=0) - raw, axis=1).min())
+            side = float(edge_lengths(raw).min())
             limit = max(self.config.max_corner_sigma_px, self.config.max_corner_sigma_frac * side)
             if sig > limit:
                 why = f"corners not pinned down (sigma {sig:.1f} px > {limit:.1f})"
@@ -285,7 +285,7 @@ class LearnedDetector:
         falling linearly to 0 (no extra demand) at ``small_side_px``; fewer pixels match a
         wrong region by chance more easily (measured: a 17 px quad on flat paint at 0.77)."""
         cfg = self.config
-        side = float(np.linalg.norm(np.roll(corners, -1, axis=0) - corners, axis=1).min())
+        side = float(edge_lengths(corners).min())
         if side >= cfg.small_side_px:
             return 0.0
         t = (cfg.small_side_px - side) / max(cfg.small_side_px - cfg.min_side_px, 1e-9)
