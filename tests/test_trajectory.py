@@ -267,18 +267,24 @@ def test_track_cli_end_to_end_on_rendered_frames(tmp_path, capsys):
                "--window", "7"])
     assert rc == 0
     rows = list(csv.DictReader((out / "trajectory.csv").open()))
-    assert list(rows[0].keys()) == ["frame", "found", "inlier", "x_m", "y_m", "z_m", "xs_m", "ys_m", "zs_m"]
+    assert list(rows[0].keys()) == ["frame", "found", "inlier", "x_m", "y_m", "z_m", "xs_m", "ys_m", "zs_m",
+                                    "sx_m", "sy_m", "sz_m", "reason"]
     assert len(rows) == n
     assert rows[10]["found"] == "0" and rows[10]["x_m"] == "" and rows[10]["xs_m"] != ""
+    assert rows[10]["reason"].startswith("unreadable")
+    kept = [r for r in rows if r["inlier"] == "1"]
+    assert all(r["reason"] == "" and 0 < float(r["sx_m"]) < 0.2 for r in kept)  # fused: every kept frame has a sigma
     lines = [json.loads(x) for x in (out / "frames.jsonl").read_text().splitlines()]
     assert "error" in lines[10] and lines[10]["found"] is False and lines[10]["frame"] == 10
     good = [i for i in range(n) if not bad[i] and i != 10 and rows[i]["found"] == "1"]
     assert len(good) >= n - 4
     raw = np.array([[float(rows[i][k]) for k in ("x_m", "y_m", "z_m")] for i in good])
     assert np.median(np.linalg.norm(raw - path[good], axis=1)) < 0.1  # camera in the marker frame
-    for i in np.flatnonzero(bad):  # the decoys, where detected, are rejected
+    for i in np.flatnonzero(bad):  # the decoys, where detected, are rejected, and say why
         assert rows[i]["inlier"] == "0"
+        assert rows[i]["found"] == "0" or rows[i]["reason"].startswith("corners off the fused motion")
     summ = json.loads((out / "summary.json").read_text())
+    assert summ["fusion"]["method"] == "window" and summ["fusion"]["window_frames"] == 31
     assert summ["n_frames"] == n and summ["n_errors"] == 1 and summ["frames_read"] == n
     assert summ["gate"]["chosen_gate_sigma"] in (3, 4, 5, 6)
     assert (out / "trajectory.png").stat().st_size > 5000 and (out / "trajectory_gfv.csv").exists()
@@ -288,6 +294,13 @@ def test_track_cli_end_to_end_on_rendered_frames(tmp_path, capsys):
     assert rc == 0
     rows = list(csv.DictReader((tmp_path / "obj" / "trajectory.csv").open()))
     assert len(rows) == 4 and float(rows[0]["z_m"]) > 1.0 and rows[0]["xs_m"] == ""
+    # The per-frame method (GFV gate on positions) stays an option: no sigma, the same frames.
+    rc = main(["track", "--model", str(model), str(folder), "--out", str(tmp_path / "pf"), "--fusion", "none",
+               "--no-plot", "--window", "7"])
+    assert rc == 0
+    rows_pf = list(csv.DictReader((tmp_path / "pf" / "trajectory.csv").open()))
+    assert len(rows_pf) == n and all(r["sx_m"] == "" for r in rows_pf)
+    assert json.loads((tmp_path / "pf" / "summary.json").read_text())["fusion"]["method"] == "none"
     # Bad input: a file that is no video, bad options.
     junk = tmp_path / "junk.avi"
     junk.write_bytes(b"\x00" * 100)
@@ -296,6 +309,9 @@ def test_track_cli_end_to_end_on_rendered_frames(tmp_path, capsys):
     assert "cannot open as a video" in capsys.readouterr().err
     assert main(["track", "--model", str(model), str(folder), "--out", str(tmp_path / "j"), "--smooth", "spline"]) == 2
     assert "--smooth" in capsys.readouterr().err
+    for opt, val in (("--fusion-window", "2"), ("--fusion-degree", "5"), ("--rotation-window", "-1")):
+        assert main(["track", "--model", str(model), str(folder), "--out", str(tmp_path / "j"), opt, val]) == 2
+        assert opt in capsys.readouterr().err
 
 
 def test_smooth_rotations_removes_noise_and_a_flipped_frame():

@@ -330,6 +330,20 @@ def parse_gates(text) -> tuple[float, ...]:
     return gates
 
 
+def choose_gate(score, n_valid: int, gates=DEFAULT_GATES, max_reject: float = DEFAULT_MAX_REJECT):
+    """The GFV paper's choice: the tightest of ``gates`` whose rejection rate (frames with
+    ``score`` above it over ``n_valid`` found frames; NaN scores never count) is at most
+    ``max_reject``; the loosest one when none is. Returns ``(gate, gate_ok, {gate: rate})``."""
+    s = np.asarray(score, dtype=np.float64)
+    gates = tuple(sorted(float(g) for g in gates))
+    if not gates or any(not math.isfinite(g) or g <= 0 for g in gates):
+        raise InputError(f"gates: must be positive numbers, got {gates}")
+    with np.errstate(invalid="ignore"):
+        rates = {g: float(np.sum(s > g)) / max(int(n_valid), 1) for g in gates}
+    chosen = next((g for g in gates if rates[g] <= max_reject), None)
+    return (gates[-1] if chosen is None else chosen), chosen is not None, rates
+
+
 def adaptive_gate(frames, positions, gates=DEFAULT_GATES, max_reject: float = DEFAULT_MAX_REJECT,
                   window: int = 15, sigma_window: int | None = 31, sigma_floor: float = 0.0) -> GateResult:
     """The GFV paper's adaptive sigma gate on a path ``positions: (N, D)`` (NaN = missing).
@@ -365,10 +379,7 @@ def adaptive_gate(frames, positions, gates=DEFAULT_GATES, max_reject: float = DE
     res = p - fit
     ok = valid & np.all(np.isfinite(res), axis=1) & np.all(np.isfinite(sig), axis=1)
     score[ok] = np.max(np.abs(res[ok]) / sig[ok], axis=1)
-    rates = {g: float(np.sum(score[ok] > g)) / n_valid for g in gates}
-    chosen = next((g for g in gates if rates[g] <= max_reject), None)
-    gate_ok = chosen is not None
-    chosen = gates[-1] if chosen is None else chosen
+    chosen, gate_ok, rates = choose_gate(score, n_valid, gates, max_reject)
     inlier = ok & (score <= chosen)
     return GateResult(chosen, gate_ok, rates, np.nanmedian(sig[ok], axis=0), inlier, score, fit,
                       n_valid, float(max_reject), sig)

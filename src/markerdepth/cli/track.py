@@ -11,23 +11,33 @@ from pathlib import Path
 
 from ._camera import add_camera_args, camera_from_args
 
+SMOOTH_DEFAULT = "poly"
+
 HELP = """Range the marker in every frame of a video (OpenCV) or a folder of frames, then
-clean the path with the GFV paper's adaptive sigma gate and smooth it.
+turn the frames into a path: by default each frame's pose is fused with its neighbours'
+(temporal pose fusion: a smooth-motion fit to the corners of the frames about it, which
+resolves the planar pose ambiguity and cuts the lateral error of near face-on views), the
+GFV paper's adaptive sigma gate rejects frames whose corners disagree with that motion, and
+the kept frames are smoothed.
 
 Writes into DIR:
-  frames.jsonl     one result per frame (infer's fields plus "frame"; unreadable frames
-                   get "error"), written as the frames come into frames.jsonl.partial and
-                   moved into place when all are ranged: Ctrl-C keeps the partial file
-  trajectory.csv   frame, found, inlier, x_m, y_m, z_m, xs_m, ys_m, zs_m
+  frames.jsonl     one result per frame, each frame's own measurement (infer's fields plus
+                   "frame"; unreadable frames get "error"), written as the frames come into
+                   frames.jsonl.partial and moved into place when all are ranged: Ctrl-C
+                   keeps the partial file
+  trajectory.csv   frame, found, inlier, x_m, y_m, z_m, xs_m, ys_m, zs_m, sx_m, sy_m, sz_m, reason
                    --mode camera: the camera in the marker's frame (origin at its centre,
                    x right along its width, y down its height, z out of its face towards
                    the camera); --mode object: the marker's centre in the camera's frame.
-                   xs/ys/zs are the smoothed path (empty where undefined)
+                   x/y/z: the frame's (fused) position; xs/ys/zs: the smoothed path (empty
+                   where undefined); sx/sy/sz: the position's 1-sigma per axis (fusion only);
+                   reason: why a frame is not kept (empty when kept)
   trajectory_gfv.csv  the GFV paper's pan-only formulas on the same frames (baseline;
                    camera mode only)
-  trajectory.png   top view (x against z): raw, rejected and smoothed points (with
+  trajectory.png   top view (x against z): kept, rejected and smoothed points (with
                    matplotlib, the train or plots extra; skipped with a note without it)
-  summary.json     chosen gate, rejection rate per gate, smoothing (orders, R^2), counts
+  summary.json     fusion (window, degree, residual scale, pose flips resolved), chosen gate,
+                   rejection rate per gate, why frames were not kept, smoothing, counts
 Memory stays constant over long videos (frames are read one at a time)."""
 
 
@@ -40,16 +50,25 @@ def register(sub) -> None:
     p.add_argument("--out", required=True, metavar="DIR", help="output folder")
     p.add_argument("--mode", choices=("camera", "object"), default="camera",
                    help="camera: camera moving, marker fixed (default); object: camera fixed, marker moving")
-    p.add_argument("--smooth", default="ma:3", help="ma:N (moving average of N frames), poly, or none (default ma:3)")
+    p.add_argument("--fusion", choices=("window", "none"), default="window",
+                   help="window: each frame's pose fitted to the corners of the frames about it under a smooth "
+                        "motion (temporal pose fusion; the gate judges each frame's corners against that motion); "
+                        "none: each frame's own pose and the GFV paper's gate on positions (default window)")
+    p.add_argument("--fusion-window", type=int, default=31, help="frames per fusion window (default 31)")
+    p.add_argument("--fusion-degree", type=int, default=3,
+                   help="degree of the motion polynomial over a fusion window, 0-3 (default 3)")
+    p.add_argument("--smooth", default=SMOOTH_DEFAULT,
+                   help=f"ma:N (moving average of N frames), poly, or none (default {SMOOTH_DEFAULT})")
     p.add_argument("--gates", default="3,4,5,6", help="sigma gates to try, tightest first (default 3,4,5,6)")
     p.add_argument("--sigma-floor", type=float, default=0.003,
-                   help="the gate's sigma is at least this fraction of the distance (the ranging precision; "
+                   help="--fusion none: the gate's sigma is at least this fraction of the distance (the ranging precision; "
                         "default 0.003; 0 = the paper's plain robust sigma)")
     p.add_argument("--max-reject", type=float, default=0.07,
                    help="largest acceptable rejection rate of a gate (default 0.07)")
-    p.add_argument("--window", type=int, default=15, help="frames in the running fit of the gate (default 15)")
+    p.add_argument("--window", type=int, default=15,
+                   help="--fusion none: frames in the running fit of the gate (default 15)")
     p.add_argument("--rotation-window", type=int, default=3,
-                   help="camera mode: smooth the marker's rotation over +-N frames before computing the camera's "
+                   help="--fusion none, camera mode: smooth the marker's rotation over +-N frames before computing the camera's "
                         "position (near face-on, the rotation from four corners is ill-conditioned): fewer frames "
                         "lost to the gate; 0 = per-frame rotations (default 3)")
     p.add_argument("--max-frames", type=int, help="stop after this many frames")
@@ -65,15 +84,22 @@ def _fmt(v) -> str:
     return "" if v is None or not math.isfinite(v) else f"{v:.6f}"
 
 
-def write_csv(path: Path, frames, found, inlier, raw, smooth) -> None:
+def write_csv(path: Path, frames, found, inlier, raw, smooth, sigma=None, reasons=None) -> None:
+    """``trajectory.csv``'s columns (see HELP); ``sigma: (N, 3)`` and ``reasons`` optional."""
+    import numpy as np
+
     from ..atomic import atomic_write_text
 
+    sigma = np.full_like(np.asarray(raw, float), np.nan) if sigma is None else sigma
+    reasons = [""] * len(frames) if reasons is None else reasons
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
-    w.writerow(["frame", "found", "inlier", "x_m", "y_m", "z_m", "xs_m", "ys_m", "zs_m"])
+    w.writerow(["frame", "found", "inlier", "x_m", "y_m", "z_m", "xs_m", "ys_m", "zs_m", "sx_m", "sy_m", "sz_m",
+                "reason"])
     for i in range(len(frames)):
         w.writerow([int(frames[i]), int(bool(found[i])), int(bool(inlier[i]))]
-                   + [_fmt(float(v)) for v in raw[i]] + [_fmt(float(v)) for v in smooth[i]])
+                   + [_fmt(float(v)) for v in raw[i]] + [_fmt(float(v)) for v in smooth[i]]
+                   + [_fmt(float(v)) for v in sigma[i]] + [reasons[i]])
     atomic_write_text(path, buf.getvalue())
 
 
@@ -115,13 +141,11 @@ def plot_top_view(path: Path, raw, inlier, rejected, smooth, mode: str) -> None:
 def run(args) -> int:
     import numpy as np
 
-    from ..atomic import atomic_write_text, json_safe, results_writer
+    from ..atomic import atomic_write_text, check_output_dir, json_safe, results_writer
     from ..errors import InputError, MarkerDepthError
     from ..runtime import Ranger, empty_result
-    from ..geometry import choose_consistent_rotation, pose_ippe_candidates
-    from ..trajectory import smooth_rotations
-    from ..trajectory import (camera_in_marker, clean_trajectory, gfv_camera_path, gfv_object_points,
-                              gfv_pan_angle, parse_gates, parse_smooth)
+    from ..tracking import FrameLog, track_path
+    from ..trajectory import gfv_camera_path, gfv_object_points, gfv_pan_angle, parse_gates, parse_smooth
     from ..video import open_frames
     from ._progress import Progress
 
@@ -133,8 +157,12 @@ def run(args) -> int:
         raise InputError(f"--max-reject: {args.max_reject} must be between 0 and 1")
     if args.window < 3:
         raise InputError(f"--window: {args.window} must be at least 3 frames")
-    from ..atomic import check_output_dir
-
+    if args.fusion_window < 3:
+        raise InputError(f"--fusion-window: {args.fusion_window} must be at least 3 frames")
+    if not 0 <= args.fusion_degree <= 3:
+        raise InputError(f"--fusion-degree: {args.fusion_degree} must be 0-3")
+    if args.rotation_window < 0:
+        raise InputError(f"--rotation-window: {args.rotation_window} must be 0 or more frames")
     out = check_output_dir(args.out)
     if out.exists() and not out.is_dir():
         raise InputError(f"--out: {out} exists and is not a folder")
@@ -142,72 +170,57 @@ def run(args) -> int:
     ranger = Ranger(args.model, hfov_deg=args.hfov, camera=camera_from_args(args), threads=args.threads,
                     detector=args.detector)
     out.mkdir(parents=True, exist_ok=True)
-    frames, pos, corners, ranges, n_err = [], [], [], [], 0
-    cxcy = None
+    log = FrameLog()
+    raw_corners, ranges, n_err = [], [], 0
+    size = cam = None
     with results_writer(out / "frames.jsonl") as fh, Progress(len(src), "track") as bar:
-        prev_R = None
-        rots, trans = {}, {}
         for fr in src:
+            status = ""
             if fr.image is None:
                 res = empty_result(fr.name, error=fr.error)
+                status = f"unreadable: {fr.error}"
                 n_err += 1
                 print(f"markerdepth track: {fr.error}", file=sys.stderr)
             else:
+                h, w = fr.image.shape[:2]
+                if size is None:
+                    size, cam = (w, h), ranger.camera_for(w, h)
                 try:
+                    if (w, h) != size:
+                        raise InputError(f"{fr.name}: {w}x{h} px, the sequence's first frame is "
+                                         f"{size[0]}x{size[1]}: one camera per sequence")
                     res = ranger.range(fr.image, name=fr.name)
                 except MarkerDepthError as e:
                     res = empty_result(fr.name, error=str(e))
+                    status = f"unreadable: {e}"
                     n_err += 1
-                if cxcy is None:
-                    h, w = fr.image.shape[:2]
-                    cxcy = ranger.intrinsics(w, h)[2:]
             res["frame"] = fr.index
             found = bool(res.get("found")) and res.get("rotation") is not None
             ranger.set_track_hint(res["corners_px"] if found else None)
-            p = [math.nan] * 3
             if found:
-                R = np.asarray(res["rotation"], float)
-                t = np.asarray(res["position_m"], float)
-                if cxcy is not None:
-                    # planar pose ambiguity: keep the IPPE solution consistent with the last frame
-                    h, w = fr.image.shape[:2]
-                    cam = ranger.camera_for(w, h)  # the pose from the ideal camera's corners (a lens bends raw ones)
-                    cands = pose_ippe_candidates(cam.undistort_points(np.asarray(res["corners_px"], float)),
-                                                 cam.intrinsics, ranger.marker.width_m, ranger.marker.height_m)
-                    pick = choose_consistent_rotation(cands, prev_R)
-                    if pick is not None and not np.allclose(pick[0], R, atol=1e-3):
-                        R = pick[0]
-                        res["rotation"] = np.round(R, 6).tolist()
-                        res["pose_branch"] = "temporal"
-                    prev_R = R
-                rots[len(frames)] = R
-                trans[len(frames)] = t
-                p = (camera_in_marker(R, t)[0] if args.mode == "camera" else t).tolist()
-            frames.append(fr.index)
-            pos.append(p)
-            corners.append(res["corners_px"] if found else [[math.nan] * 2] * 4)
+                # the pose from the ideal camera's corners (a lens bends the raw ones)
+                log.add(fr.index, cam.undistort_points(np.asarray(res["corners_px"], float)),
+                        res.get("corner_sigma_px"), res["rotation"], res["position_m"])
+            else:
+                log.add(fr.index, status=status or "marker not found")
+            raw_corners.append(res["corners_px"] if found else [[math.nan] * 2] * 4)
             ranges.append(res["range_m"] if found else math.nan)
             fh.write(json.dumps(res, allow_nan=False) + "\n")
             bar.update()
-    if not frames:
+    if not len(log):
         raise InputError(f"{args.input}: no frames could be read")
-    f = np.asarray(frames, float)
-    raw = np.asarray(pos, float)
-    if args.mode == "camera" and args.rotation_window > 0 and rots:
-        R_all = np.full((len(frames), 3, 3), np.nan)
-        for i, R in rots.items():
-            R_all[i] = R
-        has = np.zeros(len(frames), bool)
-        has[list(rots)] = True
-        R_s = smooth_rotations(f, R_all, has, window=args.rotation_window)
-        for i, t in trans.items():
-            raw[i] = camera_in_marker(R_s[i], t)[0]
-    traj = clean_trajectory(f, raw, gates=gates, max_reject=args.max_reject, smooth=args.smooth, window=args.window,
-                            sigma_floor=args.sigma_floor)
+    intr = cam.intrinsics if cam is not None else np.array([1.0, 1.0, 0.0, 0.0])
+    tr = track_path(log, intr, ranger.marker.width_m, ranger.marker.height_m, mode=args.mode, fusion=args.fusion,
+                    fusion_window=args.fusion_window, fusion_degree=args.fusion_degree, gates=gates,
+                    max_reject=args.max_reject, smooth=args.smooth, window=args.window,
+                    sigma_floor=args.sigma_floor, rotation_window=args.rotation_window)
+    traj = tr.trajectory
+    f, raw = traj.frames, traj.raw
     found = np.all(np.isfinite(raw), axis=1)
-    write_csv(out / "trajectory.csv", f, found, traj.gate.inlier, raw, traj.smoothed)
+    write_csv(out / "trajectory.csv", f, found, traj.gate.inlier, raw, traj.smoothed, tr.sigma_m, tr.reasons)
+    cxcy = None if cam is None else cam.intrinsics[2:]
     if args.mode == "camera" and found.any() and cxcy is not None:
-        c = np.asarray(corners, float)[found]
+        c = np.asarray(raw_corners, float)[found]
         pts = gfv_object_points(c, np.asarray(ranges, float)[found], ranger.marker.width_m,
                                 ranger.marker.height_m, float(cxcy[0]), float(cxcy[1]))
         gfv = np.full_like(raw, np.nan)
@@ -222,11 +235,10 @@ def run(args) -> int:
         else:
             plot_top_view(out / "trajectory.png", raw, traj.gate.inlier, traj.gate.rejected, traj.smoothed,
                           args.mode)
-    summary = traj.summary()
+    summary = tr.summary()
     summary.update(mode=args.mode, model=str(args.model), input=str(args.input), source=src.kind,
                    frames_expected=src.expected, frames_read=src.n_read, ended_early=src.ended_early,
-                   n_errors=n_err, sigma_floor=args.sigma_floor, rotation_window=args.rotation_window,
-                   detector=ranger.detector_kind)
+                   n_errors=n_err, detector=ranger.detector_kind)
     atomic_write_text(out / "summary.json", json.dumps(json_safe(summary), indent=2, allow_nan=False) + "\n")
     g = traj.gate
     msg = (f"markerdepth track: {src.n_read} frames, marker found in {int(found.sum())}, gate {g.chosen_gate:g} sigma "
