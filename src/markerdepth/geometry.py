@@ -109,6 +109,18 @@ def rotation_from_angles(tilt_deg: float, pan_deg: float, roll_deg: float) -> np
     return rx @ ry @ rz
 
 
+def project_so3(M) -> np.ndarray:
+    """The rotation nearest to ``M: (3, 3)`` (the chordal mean of a sum of rotations)."""
+    U, _, Vt = np.linalg.svd(M)
+    return U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt
+
+
+def rotation_angle(Ra, Rb) -> np.ndarray:
+    """Angles (rad) between rotations ``Ra`` and ``Rb``, ``(..., 3, 3)`` each (broadcast)."""
+    tr = np.einsum("...ij,...ij->...", Ra, Rb)
+    return np.arccos(np.clip((tr - 1.0) / 2.0, -1.0, 1.0))
+
+
 def angles_from_pose(R: np.ndarray, t: np.ndarray) -> dict:
     """Range, depth and angles (degrees) of a marker at pose ``(R, t)`` (marker to camera)."""
     R = np.asarray(R, dtype=np.float64)
@@ -207,5 +219,4 @@ def choose_consistent_rotation(candidates, previous_R: np.ndarray | None, max_er
         return candidates[0][:2]
     best = candidates[0][2]
     ok = [c for c in candidates if c[2] <= max_err_ratio * best + slack_px]
-    angle = lambda R: math.acos(max(-1.0, min(1.0, (np.trace(previous_R.T @ R) - 1) / 2)))
-    return min(ok, key=lambda c: angle(c[0]))[:2]
+    return min(ok, key=lambda c: float(rotation_angle(previous_R, c[0])))[:2]

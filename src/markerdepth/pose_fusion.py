@@ -38,7 +38,7 @@ import cv2
 import numpy as np
 
 from .errors import InputError
-from .geometry import marker_object_points
+from .geometry import marker_object_points, project_so3, rotation_angle
 
 FLIP_Z = np.array([1.0, 1.0, -1.0])
 DEFAULT_WINDOW = 31
@@ -51,13 +51,19 @@ MAD_TO_SIGMA = 1.4826
 
 
 # ------------------------------------------------------------------------ rotations
+def _skew(x) -> np.ndarray:
+    """Cross-product matrices ``(..., 3, 3)`` of ``x: (..., 3)``."""
+    K = np.zeros(x.shape[:-1] + (3, 3))
+    K[..., 0, 1], K[..., 0, 2], K[..., 1, 2] = -x[..., 2], x[..., 1], -x[..., 0]
+    K[..., 1, 0], K[..., 2, 0], K[..., 2, 1] = x[..., 2], -x[..., 1], x[..., 0]
+    return K
+
+
 def exp_so3(w) -> np.ndarray:
     """Rotation matrices ``(..., 3, 3)`` of axis-angle vectors ``w: (..., 3)`` (Rodrigues)."""
     w = np.asarray(w, np.float64)
     th = np.linalg.norm(w, axis=-1)[..., None, None]
-    K = np.zeros(w.shape[:-1] + (3, 3))
-    K[..., 0, 1], K[..., 0, 2], K[..., 1, 2] = -w[..., 2], w[..., 1], -w[..., 0]
-    K[..., 1, 0], K[..., 2, 0], K[..., 2, 1] = w[..., 2], -w[..., 1], w[..., 0]
+    K = _skew(w)
     small = th < 1e-8
     ths = np.where(small, 1.0, th)
     A = np.where(small, 1.0 - th ** 2 / 6.0, np.sin(ths) / ths)
@@ -74,18 +80,6 @@ def log_so3(R) -> np.ndarray:
     s = np.sin(th)
     f = np.where(th < 1e-8, 0.5, th / (2.0 * np.where(np.abs(s) < 1e-12, 1.0, s)))
     return v * f[..., None]
-
-
-def project_so3(M) -> np.ndarray:
-    """The rotation nearest to ``M: (3, 3)`` (chordal mean of a sum of rotations)."""
-    U, _, Vt = np.linalg.svd(M)
-    return U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt
-
-
-def rotation_angle(Ra, Rb) -> np.ndarray:
-    """Angles (rad) between rotations ``Ra: (..., 3, 3)`` and ``Rb: (..., 3, 3)``."""
-    tr = np.einsum("...ij,...ij->...", Ra, Rb)
-    return np.arccos(np.clip((tr - 1.0) / 2.0, -1.0, 1.0))
 
 
 def chi2_to_z(x: float, dof: int) -> float:
@@ -114,14 +108,6 @@ def _poses(theta, V, R0):
     Vandermonde rows ``V: (W, d + 1)``."""
     p = V @ theta
     return exp_so3(p[:, :3]) @ R0, p[:, 3:]
-
-
-def _skew(x) -> np.ndarray:
-    """Cross-product matrices ``(..., 3, 3)`` of ``x: (..., 3)``."""
-    K = np.zeros(x.shape[:-1] + (3, 3))
-    K[..., 0, 1], K[..., 0, 2], K[..., 1, 2] = -x[..., 2], x[..., 1], -x[..., 0]
-    K[..., 1, 0], K[..., 2, 0], K[..., 2, 1] = x[..., 2], -x[..., 1], x[..., 0]
-    return K
 
 
 def left_jacobian_so3(w) -> np.ndarray:

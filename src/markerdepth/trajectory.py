@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .errors import InputError
+from .geometry import project_so3, rotation_angle
 
 DEFAULT_GATES = (3.0, 4.0, 5.0, 6.0)
 DEFAULT_MAX_REJECT = 0.07
@@ -74,18 +75,6 @@ def positions_from_poses(R, t, found=None, mode: str = "camera") -> np.ndarray:
 
 
 # --------------------------------------------------------------- GFV pan-only baseline
-def _project_so3(M: np.ndarray) -> np.ndarray:
-    U, _, Vt = np.linalg.svd(M)
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
-    return U @ D @ Vt
-
-
-def _angle(Ra: np.ndarray, Rb: np.ndarray) -> np.ndarray:
-    """Angles (rad) between rotations Ra (3, 3) and Rb (N, 3, 3)."""
-    tr = np.einsum("ij,nij->n", Ra, Rb)
-    return np.arccos(np.clip((tr - 1.0) / 2.0, -1.0, 1.0))
-
-
 def smooth_rotations(frames, R, found, window: int = 7, outlier_deg: float = 8.0) -> np.ndarray:
     """Robust windowed mean of per-frame rotations, ``(N, 3, 3)``.
 
@@ -109,10 +98,10 @@ def smooth_rotations(frames, R, found, window: int = 7, outlier_deg: float = 8.0
         near = idx[np.abs(f[idx] - f[i]) <= window]
         W = Rs[near]
         # the rotation with the smallest median angle to the others anchors the window
-        ang = np.array([np.median(_angle(W[k], W)) for k in range(len(W))])
+        ang = np.array([np.median(rotation_angle(W[k], W)) for k in range(len(W))])
         anchor = W[int(np.argmin(ang))]
-        keep = _angle(anchor, W) <= lim
-        out[i] = _project_so3(W[keep].sum(axis=0)) if keep.any() else Rs[i]
+        keep = rotation_angle(anchor, W) <= lim
+        out[i] = project_so3(W[keep].sum(axis=0)) if keep.any() else Rs[i]
     return out
 
 
