@@ -6,7 +6,7 @@ changes the difference of opposite sides by about 0.25 px), IPPE's two mirror so
 and the camera's position ``-R^T t`` carries the rotation's error times the range. A camera
 (or a marker) moves smoothly, so the poses of a window of frames are not independent.
 
-Model (``fuse_window``): over a window of frames around frame ``k``, with ``tau = (f - f_k) / h``
+Model (``fit_window``, ``fuse_poses``): over a window of frames around frame ``k``, with ``tau = (f - f_k) / h``
 (``h`` = half the window), the pose is a polynomial of degree ``d`` in ``tau``:
 
 * rotation ``R(tau) = Exp(sum_j a_j tau^j) R0`` (``a_j`` in so(3), ``R0`` a reference),
@@ -82,34 +82,6 @@ def log_so3(R) -> np.ndarray:
     return v * f[..., None]
 
 
-def chi2_to_z(x: float, dof: int) -> float:
-    """The one-sided Gaussian z with the same upper-tail probability as ``x`` for a chi-square
-    of ``dof`` degrees of freedom (Wilson-Hilferty; within 0.05 of exact for dof 8 and z 0-6)."""
-    k = float(dof)
-    return ((max(x, 0.0) / k) ** (1.0 / 3.0) - (1.0 - 2.0 / (9.0 * k))) / math.sqrt(2.0 / (9.0 * k))
-
-
-# ------------------------------------------------------------------------- the model
-def _project(R, v, obj, intr, mode: str) -> np.ndarray:
-    """Corners ``(..., 4, 2)`` of ``obj: (4, 3)`` for rotations ``R: (..., 3, 3)`` and positions
-    ``v: (..., 3)`` (see the module docstring for ``mode``); ``inf`` behind the camera."""
-    if mode == "camera":
-        X = np.einsum("...ij,...kj->...ki", R, obj[None] - v[..., None, :]) if R.ndim > 2 else (obj - v) @ R.T
-    else:
-        X = np.einsum("...ij,kj->...ki", R, obj) + v[..., None, :]
-    z = X[..., 2]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        uv = np.stack([intr[0] * X[..., 0] / z + intr[2], intr[1] * X[..., 1] / z + intr[3]], axis=-1)
-    return np.where((z > 1e-6)[..., None], uv, np.inf)
-
-
-def _poses(theta, V, R0):
-    """Per-frame ``(R: (W, 3, 3), v: (W, 3))`` of coefficients ``theta: (d + 1, 6)`` at the
-    Vandermonde rows ``V: (W, d + 1)``."""
-    p = V @ theta
-    return exp_so3(p[:, :3]) @ R0, p[:, 3:]
-
-
 def left_jacobian_so3(w) -> np.ndarray:
     """SO(3)'s left Jacobian ``(..., 3, 3)``: ``Exp(w + d) = Exp(J_l(w) d) Exp(w)`` to first order."""
     w = np.asarray(w, np.float64)
@@ -122,17 +94,48 @@ def left_jacobian_so3(w) -> np.ndarray:
     return np.eye(3) + A * K + B * (K @ K)
 
 
+def chi2_to_z(x: float, dof: int) -> float:
+    """The one-sided Gaussian z with the same upper-tail probability as ``x`` for a chi-square
+    of ``dof`` degrees of freedom (Wilson-Hilferty; within 0.05 of exact for dof 8 and z 0-6)."""
+    k = float(dof)
+    return ((max(x, 0.0) / k) ** (1.0 / 3.0) - (1.0 - 2.0 / (9.0 * k))) / math.sqrt(2.0 / (9.0 * k))
+
+
+# ------------------------------------------------------------------------- the model
+def _camera_points(R, v, obj, mode: str) -> np.ndarray:
+    """``obj: (4, 3)`` in the camera frame, ``(..., 4, 3)``, for rotations ``R: (..., 3, 3)`` and
+    positions ``v: (..., 3)``: ``R (P - C)`` in camera mode, ``R P + t`` in object mode."""
+    if mode == "camera":
+        return np.einsum("...ij,...kj->...ki", R, obj - v[..., None, :])
+    return np.einsum("...ij,kj->...ki", R, obj) + v[..., None, :]
+
+
+def _project(R, v, obj, intr, mode: str) -> np.ndarray:
+    """Corners ``(..., 4, 2)`` of ``obj: (4, 3)`` for rotations ``R: (..., 3, 3)`` and positions
+    ``v: (..., 3)`` (see the module docstring for ``mode``); ``inf`` behind the camera."""
+    X = _camera_points(R, v, obj, mode)
+    z = X[..., 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uv = np.stack([intr[0] * X[..., 0] / z + intr[2], intr[1] * X[..., 1] / z + intr[3]], axis=-1)
+    return np.where((z > 1e-6)[..., None], uv, np.inf)
+
+
+def _window_degree(n_frames: int, degree: int) -> int:
+    """The motion polynomial's degree over ``n_frames``: at most ``degree``, and at least twice
+    as many corner coordinates (8 a frame) as coefficients (6 per degree)."""
+    return int(max(0, min(degree, (2 * int(n_frames)) // 3 - 1)))
+
+
 def _residuals_and_jacobian(theta, V, R0, obj, intr, meas, sig, mode):
     """Normalised corner residuals ``(W, 8)`` of coefficients ``theta: (d + 1, 6)`` and their
     analytic Jacobian ``(W, 8, d + 1, 6)`` (rows: corner-major u, v; columns: rotation, position)."""
     p = V @ theta  # (W, 6)
     w, v = p[:, :3], p[:, 3:]
     R = exp_so3(w) @ R0
+    X = _camera_points(R, v, obj, mode)  # (W, 4, 3)
     if mode == "camera":
-        X = np.einsum("wij,wkj->wki", R, obj[None] - v[:, None, :])  # (W, 4, 3)
         dX_dv = -np.broadcast_to(R[:, None], (len(V), 4, 3, 3))
     else:
-        X = np.einsum("wij,kj->wki", R, obj) + v[:, None, :]
         dX_dv = np.broadcast_to(np.eye(3), (len(V), 4, 3, 3))
     # d(Exp(w + d) Y) / dd = -[X]x J_l(w), with X = Exp(w) Y (for camera mode X is R (P - C))
     Xr = X - v[:, None, :] if mode == "object" else X
@@ -184,12 +187,12 @@ class WindowFit:
 
 
 def fit_window(tau, corners, sigma, intr, width_m: float, height_m: float, R0, theta0, mode: str = "camera",
-               iterations: int = 20, fixed_weights=None) -> WindowFit:
+               iterations: int = 20) -> WindowFit:
     """Levenberg-Marquardt fit of the polynomial pose model to one window.
 
     ``tau: (W,)`` times, ``corners: (W, 4, 2)`` ideal-camera px, ``sigma: (W, 4)`` each corner's
     1-sigma px, ``R0: (3, 3)`` reference rotation, ``theta0: (d + 1, 6)`` start. Frames get a
-    Cauchy weight from their residual (re-estimated each iteration), or ``fixed_weights: (W,)``.
+    Cauchy weight from their residual (re-estimated each iteration).
     """
     obj = marker_object_points(width_m, height_m)
     V = np.vander(np.asarray(tau, np.float64), theta0.shape[0], increasing=True)
@@ -202,7 +205,7 @@ def fit_window(tau, corners, sigma, intr, width_m: float, height_m: float, R0, t
     if not np.all(np.isfinite(r)):
         raise InputError("fit_window: the starting pose puts the marker behind the camera")
     scale = _robust_scale(r, np.ones(len(V)), n_par)
-    w = _frame_weights(r, scale) if fixed_weights is None else np.asarray(fixed_weights, float)
+    w = _frame_weights(r, scale)
     cost = float(np.sum(w[:, None] * r ** 2))
     for _ in range(int(iterations)):
         Jm = J.reshape(len(V) * 8, n_par)
@@ -227,10 +230,9 @@ def fit_window(tau, corners, sigma, intr, width_m: float, height_m: float, R0, t
                 improved = True
                 break
             lam *= 10.0
-        if fixed_weights is None:
-            scale = _robust_scale(r, w, n_par)
-            w = _frame_weights(r, scale)
-            cost = float(np.sum(w[:, None] * r ** 2))
+        scale = _robust_scale(r, w, n_par)
+        w = _frame_weights(r, scale)
+        cost = float(np.sum(w[:, None] * r ** 2))
         if not improved or rel < 1e-10:
             break
     scale = _robust_scale(r, w, n_par)
@@ -384,8 +386,7 @@ def _fit_about(k, h, f, fk, idx, c, sig, intr, width_m, height_m, mode, degree, 
     with_pose = members[has_pose[members]]
     if with_pose.size == 0:
         return None
-    # at least twice as many corner coordinates as coefficients
-    d = int(max(0, min(degree, (2 * members.size) // 3 - 1)))
+    d = _window_degree(members.size, degree)
     tau = (f[members] - f[k]) / h
     starts = []
     if prev is not None and prev.theta.shape[0] == d + 1 and f[k] - prev_f <= h:
@@ -558,7 +559,7 @@ def position_bound(R, t, intr, width_m: float, height_m: float, sigma_px: float,
         else:
             lo, hi = _window_span(0, n - 1, k, half)
             m = np.arange(int(lo), int(hi) + 1)
-            d = int(min(degree, max(m.size - 2, 0)))
+            d = _window_degree(m.size, degree)
             V = np.vander((m - k) / half, d + 1, increasing=True)
             Jw = np.einsum("wec,wj->wejc", Jf[m], V).reshape(m.size * 8, (d + 1) * 6)
             A = Jw.T @ Jw
