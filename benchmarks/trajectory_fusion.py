@@ -88,6 +88,7 @@ def main() -> int:
                                                 render_sequence, write_sequence)
     from markerdepth.pose_fusion import error_quantiles, position_bound
     from markerdepth.tracking import track_path
+    from markerdepth.trajectory import DEFAULT_GATES
 
     out = Path(args.out)
     tpl = cv2.imread(str(REPO / "src/markerdepth/assets/default_marker.png"), cv2.IMREAD_COLOR)
@@ -152,8 +153,6 @@ def main() -> int:
                "bound_fused_med_mm": bw[0] * 1000, "bound_fused_p90_mm": bw[1] * 1000,
                "seconds_render": round(t_render, 1), "seconds_track": round(t_track, 1), "results": {}}
         summ = json.loads((seq / "track" / "summary.json").read_text())
-        from markerdepth.trajectory import DEFAULT_GATES
-
         for vname, kw in [("default (" + summ["fusion"]["method"] + f", {SMOOTH_DEFAULT})", {})] + list(variants.items()):
             base = dict(mode=mode, smooth=SMOOTH_DEFAULT, gates=DEFAULT_GATES)
             base.update(kw)

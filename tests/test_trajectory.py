@@ -337,3 +337,16 @@ def test_smooth_rotations_removes_noise_and_a_flipped_frame():
     assert e1[20] < 3.0 < e0[20]
     assert np.allclose(out[5], noisy[5])
     assert np.allclose(np.einsum("nij,nkj->nik", out, out), np.eye(3), atol=1e-9)
+
+
+def test_track_command_defaults_are_the_librarys():
+    """The command's fusion defaults are pose_fusion's (the CLI states them without importing NumPy)."""
+    import argparse
+
+    from markerdepth.cli import track
+    from markerdepth.pose_fusion import DEFAULT_DEGREE, DEFAULT_WINDOW
+
+    sub = argparse.ArgumentParser().add_subparsers()
+    track.register(sub)
+    args = sub.choices["track"].parse_args(["in", "--model", "m.onnx", "--out", "o"])
+    assert (args.fusion, args.fusion_window, args.fusion_degree) == ("window", DEFAULT_WINDOW, DEFAULT_DEGREE)

@@ -19,6 +19,7 @@ frames. Positions follow ``markerdepth.trajectory``'s output frames.
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -151,8 +152,9 @@ def track_path(log: FrameLog, intr, width_m: float, height_m: float, *, mode: st
     n = len(f)
     reasons = list(log.status)
     if fusion == "window":
-        sig = np.where(np.isfinite(csig), csig, np.nan)
-        sig = None if not np.isfinite(sig).any() else np.where(np.isfinite(sig), sig, np.nanmedian(sig))
+        # a frame without corner sigmas (the keypoint detector's) gets the sequence's median; none at all: 1 px
+        known = np.isfinite(csig)
+        sig = np.where(known, csig, np.median(csig[known])) if known.any() else None
         fz = fuse_poses(f, corners, sig, intr, width_m, height_m, mode, fusion_window, fusion_degree)
         scored = np.isfinite(fz.score)
         chosen, ok, rates = choose_gate(fz.score, int(found.sum()), gates, max_reject)
@@ -163,9 +165,10 @@ def track_path(log: FrameLog, intr, width_m: float, height_m: float, *, mode: st
             near = found & (np.min(np.abs(f[:, None] - f[rejected][None]), axis=1) <= 2 * half)
             fz2 = fuse_poses(f, corners, sig, intr, width_m, height_m, mode, fusion_window, fusion_degree,
                              exclude=rejected, only=near)
-            for name in ("position_m", "sigma_m", "cov_m2", "R", "t", "score", "scale", "n_used", "branch_changed",
-                         "window_used"):
-                getattr(fz, name)[near] = getattr(fz2, name)[near]
+            for fld in dataclasses.fields(fz):  # every per-frame array
+                arr = getattr(fz, fld.name)
+                if isinstance(arr, np.ndarray) and arr.shape[:1] == (n,):
+                    arr[near] = getattr(fz2, fld.name)[near]
         p = fz.position_m.copy()
         inlier = found & np.isfinite(fz.score) & ~rejected
         for i in range(n):
