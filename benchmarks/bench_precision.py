@@ -35,7 +35,7 @@ def main() -> None:
 
     from markerdepth.evaluate import is_wrong_region
     from markerdepth.export.onnx_export import export_checkpoint
-    from markerdepth.model_file import PRECISIONS
+    from markerdepth.contract import PRECISIONS
     from markerdepth.runtime import Ranger
 
     tpl, marker = default_marker()

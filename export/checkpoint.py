@@ -20,7 +20,7 @@ from pathlib import Path
 from markerdepth.atomic import atomic_write_bytes
 from markerdepth.errors import ModelFileError
 
-FORMAT = "markerdepth-checkpoint"
+CHECKPOINT_FORMAT = "markerdepth-checkpoint"
 VERSION = 1
 FILE_NAME = "checkpoint.pt"
 
@@ -34,7 +34,7 @@ def save_checkpoint(path, model, metadata: dict, proposer=None, patch_net=None) 
         return None if m is None else {"widths": list(m.widths), "state": m.state_dict()}
 
     hidden = int(model.mlp[0].out_features)
-    ckpt = {"format": FORMAT, "version": VERSION,
+    ckpt = {"format": CHECKPOINT_FORMAT, "version": VERSION,
             "regressor": {"args": {"width_m": model.width_m, "height_m": model.height_m, "hidden": hidden},
                           "state": model.state_dict()},
             "proposer": net(proposer), "patch_net": net(patch_net), "metadata": metadata}
@@ -61,7 +61,7 @@ def load_checkpoint(path):
         ckpt = torch.load(p, map_location="cpu", weights_only=True)
     except Exception as e:  # torch raises many types for a damaged or foreign file
         raise ModelFileError(f"{p}: not a readable checkpoint ({type(e).__name__}: {e})") from None
-    if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
+    if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
         raise ModelFileError(f"{p}: not a markerdepth checkpoint (format {ckpt.get('format') if isinstance(ckpt, dict) else type(ckpt).__name__!r})")
     if ckpt.get("version") != VERSION:
         raise ModelFileError(f"{p}: checkpoint version {ckpt.get('version')!r}; this markerdepth reads version {VERSION}")

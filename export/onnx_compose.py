@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import numpy as np
 
-PART_INPUT = "part"
+from markerdepth.contract import PART_INPUT  # the composed graph's part selector
 
 
 def _dims(value_info) -> list:

@@ -20,20 +20,19 @@ import numpy as np
 import torch
 
 from markerdepth.atomic import atomic_write_bytes
-from markerdepth.model_file import IDLE_INPUTS, METADATA_KEY, OPSETS, PART_INPUTS, part_feeds, validate_metadata
+from markerdepth.contract import (IDLE_INPUTS, IMAGE_INPUT, LEGACY_PROPOSER_GEOMETRY, METADATA_KEY, OPSETS, PART_INPUT,
+                                  PART_INPUTS, PARTS, PATCH_INPUT, PATCH_OUTPUT, PROPOSAL_OUTPUT, RANGE_INPUTS,
+                                  WORK_PIXELS, NetworkGeometry)
+from markerdepth.model_file import part_feeds, validate_metadata
 from markerdepth.models.regressor import OUTPUT_NAMES, RangeRegressor
 
-from .onnx_compose import PART_INPUT, compose_parts
+from .onnx_compose import compose_parts
 
 OPSET = 17
 # float32 graph vs float32 torch: relative tolerance on every output
 RTOL = 1e-3
 ATOL = 1e-4
 
-
-PROPOSAL_OUTPUT = "proposal"
-PATCH_OUTPUT = "patch_delta"
-PARTS = {"range": 0, "proposal": 1, "patch": 2}  # values of the ``part`` input of a learned-detector file
 
 
 class _ExportWrapper(torch.nn.Module):
@@ -102,13 +101,14 @@ def export_onnx(model: RangeRegressor, metadata: dict, path, proposer: torch.nn.
     With ``proposer`` and ``patch_net`` (``markerdepth.models.proposer``'s ``MarkerProposer``
     and ``PatchRefiner``) the graph also takes ``image`` ``(1, H, W, 3)`` and ``patch``
     ``(N, 64, 64, 3)`` float32 BGR 0-255 and returns ``proposal`` and ``patch_delta``; the
-    metadata's detector entry must then be of kind ``learned``. ``opset``: the ONNX opset
+    metadata's detector entry must then be of kind ``learned`` and gets ``networks``, the
+    geometry of these networks (:func:`networks_entry`). ``opset``: the ONNX opset
     (17 by default). ``precision``: ``fp32``, or ``fp16`` / ``int8`` for the detector networks'
     weights (``export/precision.py``; the comparison with torch then uses that precision's
     tolerance), recorded as ``io.precision``."""
     import onnx
 
-    from markerdepth.model_file import SCHEMA_VERSION
+    from markerdepth.contract import SCHEMA_VERSION
 
     from .precision import transform_for
 
@@ -120,23 +120,26 @@ def export_onnx(model: RangeRegressor, metadata: dict, path, proposer: torch.nn.
     metadata = dict(metadata)
     metadata["schema_version"] = SCHEMA_VERSION  # the graph is this version's, whatever the checkpoint's age
     metadata.setdefault("io", {})
-    inputs = {"corners": "(B, 4, 2) float32 px, TL TR BR BL", "intrinsics": "(B, 4) float32 fx, fy, cx, cy px"}
+    corners_in, intrinsics_in = RANGE_INPUTS
+    inputs = {corners_in: "(B, 4, 2) float32 px, TL TR BR BL", intrinsics_in: "(B, 4) float32 fx, fy, cx, cy px"}
     outputs = list(OUTPUT_NAMES)
-    dyn = {n: {0: "batch"} for n in ["corners", "intrinsics", *OUTPUT_NAMES]}
+    dyn = {n: {0: "batch"} for n in [*RANGE_INPUTS, *OUTPUT_NAMES]}
     c, k = random_valid_inputs(8, model.width_m, model.height_m)
     args = (torch.from_numpy(c), torch.from_numpy(k))
     if (proposer is None) != (patch_net is None):
         raise ValueError("export_onnx: give both the proposer and the patch network, or neither")
     if proposer is not None:
         proposer, patch_net = proposer.eval(), patch_net.eval()
-        inputs["image"] = "(1, H, W, 3) float32 BGR 0-255, H and W multiples of 8"
-        inputs["patch"] = "(N, 64, 64, 3) float32 BGR 0-255 canonical patches"
-        dyn["image"] = {1: "height", 2: "width"}
-        dyn["patch"] = {0: "patches"}
+        geometry = networks_entry(metadata, proposer, patch_net)
+        side = geometry.patch
+        inputs[IMAGE_INPUT] = f"(1, H, W, 3) float32 BGR 0-255, H and W multiples of {geometry.stride}"
+        inputs[PATCH_INPUT] = f"(N, {side}, {side}, 3) float32 BGR 0-255 canonical patches"
+        dyn[IMAGE_INPUT] = {1: "height", 2: "width"}
+        dyn[PATCH_INPUT] = {0: "patches"}
         dyn[PROPOSAL_OUTPUT] = {2: "cells_y", 3: "cells_x"}
         dyn[PATCH_OUTPUT] = {0: "patches"}
-        args = (*args, torch.zeros(1, 240, 320, 3), torch.zeros(2, 64, 64, 3))
-        inputs["part"] = "int64 scalar: which part runs (io.parts)"
+        args = (*args, torch.zeros(1, 240, 320, 3), torch.zeros(2, side, side, 3))
+        inputs[PART_INPUT] = "int64 scalar: which part runs (io.parts)"
     metadata["io"] = {"inputs": inputs, "outputs": outputs, "opset": int(opset), "precision": precision}
     if proposer is not None:
         metadata["io"].update(proposal_output=PROPOSAL_OUTPUT, patch_output=PATCH_OUTPUT, part_input=PART_INPUT,
@@ -146,11 +149,12 @@ def export_onnx(model: RangeRegressor, metadata: dict, path, proposer: torch.nn.
     if (proposer is not None) != (metadata["detector"].get("kind") == "learned"):
         raise ValueError("export_onnx: a proposer needs a detector entry of kind 'learned', and only then")
     tf = transform or (lambda name, proto: proto)
-    proto = tf("range", _to_onnx(_ExportWrapper(model), args[:2], ["corners", "intrinsics"], outputs, dyn, opset))
+    proto = tf("range", _to_onnx(_ExportWrapper(model), args[:2], list(RANGE_INPUTS), outputs, dyn, opset))
     if proposer is not None:
         parts = [proto,
-                 tf("proposal", _to_onnx(_ProposerWrapper(proposer), args[2:3], ["image"], [PROPOSAL_OUTPUT], dyn, opset)),
-                 tf("patch", _to_onnx(patch_net, args[3:], ["patch"], [PATCH_OUTPUT], dyn, opset))]
+                 tf("proposal", _to_onnx(_ProposerWrapper(proposer), args[2:3], [IMAGE_INPUT], [PROPOSAL_OUTPUT], dyn,
+                                         opset)),
+                 tf("patch", _to_onnx(patch_net, args[3:], [PATCH_INPUT], [PATCH_OUTPUT], dyn, opset))]
         proto = compose_parts(parts, opset)
     from markerdepth.model_file import graph_digest
 
@@ -169,6 +173,23 @@ def export_onnx(model: RangeRegressor, metadata: dict, path, proposer: torch.nn.
     atomic_write_bytes(Path(path), data)
     report["bytes"] = len(data)
     return report
+
+
+def networks_entry(metadata: dict, proposer: torch.nn.Module, patch_net: torch.nn.Module) -> NetworkGeometry:
+    """Write ``detector.networks`` into ``metadata`` (a shallow copy's detector entry is
+    replaced) from the networks being exported: their stride, size unit and patch geometry; the
+    working frame's pixels as training recorded them. The same keys, which files before schema
+    5 kept among the proposer's settings, are taken out of those. Returns the geometry."""
+    det = dict(metadata["detector"])
+    settings = dict(det.get("proposer") or {})
+    recorded = {**NetworkGeometry().to_dict(), **{k: settings.pop(k) for k in LEGACY_PROPOSER_GEOMETRY if k in settings},
+                **(det.get("networks") or {})}
+    geometry = NetworkGeometry(stride=int(proposer.stride), size_norm=float(proposer.size_norm),
+                               work_pixels=int(recorded["work_pixels"]), patch=int(patch_net.patch),
+                               patch_inner=int(patch_net.patch_inner))
+    det["proposer"], det["networks"] = settings, geometry.to_dict()
+    metadata["detector"] = det
+    return geometry
 
 
 def export_checkpoint(checkpoint, path, opset: int = OPSET, precision: str = "fp32") -> dict:
@@ -216,7 +237,7 @@ def verify_against_torch(model: RangeRegressor, onnx_bytes: bytes, proposer: tor
                 ref = torch.cat([torch.sigmoid(out[:, :1]), out[:, 1:]], dim=1).numpy()
             got = sess.run([PROPOSAL_OUTPUT], part_feed("proposal", image=img))[0]
             pairs.append((PROPOSAL_OUTPUT, ref, got, 1))
-        patch = rng.uniform(0, 255, (5, 64, 64, 3)).astype(np.float32)
+        patch = rng.uniform(0, 255, (5, patch_net.patch, patch_net.patch, 3)).astype(np.float32)
         with torch.no_grad():
             ref = patch_net(torch.from_numpy(patch)).numpy()
         got = sess.run([PATCH_OUTPUT], part_feed("patch", patch=patch))[0]
@@ -234,12 +255,16 @@ def verify_against_torch(model: RangeRegressor, onnx_bytes: bytes, proposer: tor
 
 def build_metadata(template_gray: np.ndarray, marker: dict, camera: dict, detector_config: dict,
                    power_fit: dict | None = None, training: dict | None = None,
-                   proposer_config: dict | None = None, refine_config: dict | None = None) -> dict:
-    """The metadata dict of a model file (schema in ``markerdepth.model_file``)."""
+                   proposer_config: dict | None = None, refine_config: dict | None = None,
+                   work_pixels: int = WORK_PIXELS) -> dict:
+    """The metadata dict of a model file (schema in ``markerdepth.model_file``); ``work_pixels``:
+    the proposer's working frame in training (the rest of ``detector.networks`` is written at
+    export, from the networks)."""
     from datetime import datetime, timezone
 
     from markerdepth import __version__
-    from markerdepth.model_file import FORMAT, SCHEMA_VERSION, encode_template
+    from markerdepth.contract import FORMAT, SCHEMA_VERSION
+    from markerdepth.model_file import encode_template
 
     return {
         "schema_version": SCHEMA_VERSION, "format": FORMAT, "package_version": __version__,
@@ -248,7 +273,7 @@ def build_metadata(template_gray: np.ndarray, marker: dict, camera: dict, detect
         "template": encode_template(template_gray),
         "detector": ({"kind": "sift-magsac-ecc", "config": dict(detector_config)} if proposer_config is None else
                      {"kind": "learned", "config": dict(detector_config), "proposer": dict(proposer_config),
-                      "refine": dict(refine_config or {})}),
+                      "refine": dict(refine_config or {}), "networks": NetworkGeometry(work_pixels=work_pixels).to_dict()}),
         "camera": dict(camera),
         "power_fit": power_fit,
         "training": dict(training or {}),

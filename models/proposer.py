@@ -22,9 +22,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-STRIDE = 8
-SIZE_NORM = 32.0
-N_OUT = 12
+from markerdepth.contract import N_OUT, PATCH, PATCH_INNER, PATCH_OUT, SIZE_NORM, STRIDE  # noqa: F401 (re-exported)
 
 
 def _cbr(cin: int, cout: int, stride: int = 1, dilation: int = 1) -> nn.Sequential:
@@ -37,7 +35,11 @@ class MarkerProposer(nn.Module):
 
     A 4x4 stride-4 stem, one stride-2 stage and three dilated 3x3 layers (receptive field about
     150 input px): about 85 k parameters, ~2 ms at 320 x 240 on one core with ONNX Runtime.
+    ``stride`` and ``size_norm`` are what this network computes (the export records them).
     """
+
+    stride = STRIDE  # the stem's 4 times the stride-2 stage's 2
+    size_norm = SIZE_NORM
 
     def __init__(self, widths: tuple[int, int, int] = (24, 32, 48)):
         super().__init__()
@@ -133,18 +135,20 @@ def proposer_loss(out: torch.Tensor, heat: torch.Tensor, off: torch.Tensor, weig
 
 
 # ----------------------------------------------------------------- stage 2: the patch network
-PATCH = 64         # canonical patch side (px)
-PATCH_INNER = 12   # the marker's outline maps to [PATCH_INNER, PATCH - PATCH_INNER] in the patch
 
 
 class PatchRefiner(nn.Module):
-    """``(N, 64, 64, 3)`` float BGR 0-255 canonical patches -> ``(N, 8)`` corner corrections.
+    """``(N, PATCH, PATCH, 3)`` float BGR 0-255 canonical patches -> ``(N, 8)`` corner corrections.
 
-    A patch is the frame warped by the homography that maps the current corner estimate to
-    the square ``[12, 52]^2``; the output is where the true corners lie in the patch minus
+    A patch is the frame warped by the homography that maps the current corner estimate to the
+    square ``[PATCH_INNER, PATCH - PATCH_INNER]^2``; the output is where the true corners lie in the patch minus
     those square corners (TL, TR, BR, BL; x, y), in patch pixels. Iterating it shrinks a coarse
     proposal's corner error to a few percent of the marker's size. About 0.2 ms per patch.
+    ``patch`` and ``patch_inner`` are the patches it is trained on (the export records them).
     """
+
+    patch = PATCH
+    patch_inner = PATCH_INNER
 
     def __init__(self, widths: tuple[int, int, int, int] = (16, 32, 64, 64)):
         super().__init__()
@@ -153,7 +157,7 @@ class PatchRefiner(nn.Module):
         self.features = nn.Sequential(_cbr(3, c0, 2), _cbr(c0, c1, 2), _cbr(c1, c1), _cbr(c1, c2, 2),
                                       _cbr(c2, c3, 2))
         self.fc = nn.Sequential(nn.Flatten(), nn.Linear(c3 * (PATCH // 16) ** 2, 128), nn.ReLU(inplace=True),
-                                nn.Linear(128, 8))
+                                nn.Linear(128, PATCH_OUT))
         with torch.no_grad():
             self.fc[-1].weight.mul_(0.1)
             self.fc[-1].bias.zero_()

@@ -17,10 +17,10 @@ import math
 import torch
 from torch import nn
 
+from markerdepth.contract import RANGE_OUTPUTS as OUTPUT_NAMES  # noqa: F401 (the range model's output names)
+
 from .geometry import check_corners_intrinsics, edge_lengths, pose_from_corners, area_range
 
-OUTPUT_NAMES = ("range_m", "depth_m", "view_angle_deg", "tilt_deg", "pan_deg", "range_sigma_m",
-                "position_m", "rotation")
 N_FEATURES = 12
 
 

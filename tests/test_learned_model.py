@@ -7,7 +7,9 @@ import numpy as np
 import pytest
 
 from helpers import default_template
+from markerdepth.contract import SCHEMA_VERSION, WORK_PIXELS, NetworkGeometry
 from markerdepth.errors import InputError
+from markerdepth.models.proposer import MarkerProposer, PatchRefiner
 from markerdepth.runtime import Ranger
 
 
@@ -26,7 +28,12 @@ def test_the_file_carries_the_learned_detector(tiny_learned_model):
 
     r = Ranger(tiny_learned_model, hfov_deg=62)
     assert r.detector_kind == "learned"
-    assert r.metadata["schema_version"] == 4 and r.metadata["detector"]["kind"] == "learned"
+    assert r.metadata["schema_version"] == SCHEMA_VERSION and r.metadata["detector"]["kind"] == "learned"
+    # the file records the geometry of the networks it holds (what the runtime then uses)
+    assert r.metadata["detector"]["networks"] == {"stride": MarkerProposer.stride, "size_norm": MarkerProposer.size_norm,
+                                                  "work_pixels": WORK_PIXELS, "patch": PatchRefiner.patch,
+                                                  "patch_inner": PatchRefiner.patch_inner}
+    assert r.learned.geometry == NetworkGeometry.from_dict(r.metadata["detector"]["networks"])
     assert {"image", "patch", "part"} <= set(r.metadata["io"]["inputs"])
     report = json.loads((tiny_learned_model.parent / "report.json").read_text())
     assert report["export"]["checked_proposer"] is True

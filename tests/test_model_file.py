@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 
 from markerdepth.errors import ModelFileError
-from markerdepth.model_file import (FORMAT, METADATA_KEY, SCHEMA_VERSION, decode_template, encode_template,
+from markerdepth.contract import FORMAT, METADATA_KEY, SCHEMA_VERSION
+from markerdepth.model_file import (decode_template, encode_template,
                                     load_session_and_metadata, validate_metadata)
 
 
@@ -128,14 +129,57 @@ def test_a_model_whose_weights_changed_is_refused(tmp_path):
     assert graph_digest(b"\x00\x01garbage") is None
 
 
-def _learned_io(**over):
+def _learned_io(networks=None, **over):
     io = {"inputs": {"corners": "", "intrinsics": "", "image": "", "patch": "", "part": ""},
           "outputs": ["range_m"], "proposal_output": "proposal", "patch_output": "patch_delta",
           "part_input": "part", "parts": {"range": 0, "proposal": 1, "patch": 2},
           "part_inputs": {"range": ["corners", "intrinsics"], "proposal": ["image"], "patch": ["patch"]},
           "idle_inputs": {"corners": [0, 4, 2], "intrinsics": [0, 4], "image": [1, 8, 8, 3], "patch": [0, 64, 64, 3]}}
     io.update(over)
-    return _meta(io=io, detector={"kind": "learned", "config": {}, "proposer": {}, "refine": {}})
+    from markerdepth.contract import NetworkGeometry
+
+    det = {"kind": "learned", "config": {}, "proposer": {}, "refine": {},
+           "networks": NetworkGeometry().to_dict() if networks is None else networks}
+    return _meta(io=io, detector=det)
+
+
+@pytest.mark.parametrize("networks, msg", [
+    ("missing", "expected an object"),
+    ({"stride": 8, "size_norm": 32.0, "work_pixels": 76800, "patch": 64}, r"missing keys \['patch_inner'\]"),
+    ({"stride": 8, "size_norm": 32.0, "work_pixels": 76800, "patch": 64, "patch_inner": 12, "strid": 8},
+     r"unknown keys \['strid'\]"),
+    ({"stride": 8.0, "size_norm": 32.0, "work_pixels": 76800, "patch": 64, "patch_inner": 12},
+     "stride 8.0 is not an integer"),
+    ({"stride": 8, "size_norm": "32", "work_pixels": 76800, "patch": 64, "patch_inner": 12},
+     "size_norm .32. is not a number"),
+    ({"stride": 8, "size_norm": 32.0, "work_pixels": 76800, "patch": 64, "patch_inner": 32}, "patch_inner 32 leaves no square"),
+])
+def test_networks_geometry_is_checked(networks, msg):
+    """Since schema 5 a learned detector's file names its networks' geometry; malformed: one
+    error naming the field."""
+    meta = _learned_io()
+    if networks == "missing":
+        del meta["detector"]["networks"]
+    else:
+        meta["detector"]["networks"] = networks
+    with pytest.raises(ModelFileError, match="detector.networks: " + msg):
+        validate_metadata(meta)
+
+
+def test_version_4_geometry_moves_from_the_proposer_settings_to_networks():
+    """A version-4 file kept stride, size unit and working pixels among the proposer's settings
+    (which are now strict): on load they become ``detector.networks`` (patch defaults: the only
+    values then), and the settings no longer hold them."""
+    from markerdepth.model_file import network_geometry
+
+    meta = _learned_io()
+    meta["schema_version"] = 4
+    del meta["detector"]["networks"]
+    meta["detector"]["proposer"] = {"stride": 8, "size_norm": 32.0, "work_pixels": 320 * 240, "min_score": 0.3}
+    got = validate_metadata(meta)
+    assert got["detector"]["proposer"] == {"min_score": 0.3}
+    g = network_geometry(got)
+    assert (g.stride, g.size_norm, g.work_pixels, g.patch, g.patch_inner) == (8, 32.0, 76800, 64, 12)
 
 
 @pytest.mark.parametrize("over, msg", [

@@ -277,7 +277,7 @@ def train_proposer_stage(opt: TrainOptions, base, hfov: float, progress_factory)
     bar = progress_factory("train patch network", popt.patch_steps)
     patch_net, phist = train_patch_net(train, popt, steps=popt.patch_steps, progress=bar.update)
     bar.close()
-    ev = evaluate_proposer(model, val, 8, 32.0, grey=popt.grey)
+    ev = evaluate_proposer(model, val, grey=popt.grey)
     absent, present = ev.pop("absent_scores"), ev.pop("present_scores")
     report = {"working_size": [w, h], "scenes": popt.n_train, "epochs": popt.epochs, "steps": steps,
               "seconds_render": round(t_render, 1), "seconds_train": round(hist["seconds"], 1),

@@ -134,20 +134,27 @@ def _photometric(imgs: np.ndarray, rng: np.random.Generator, grey: bool = False)
     """Cheap extra brightness / contrast jitter per crop (the renderer already damages scenes).
     ``grey``: every crop made grey in all three channels, as the runtime feeds grey networks
     (``grey_view``); half of them with random channel weights instead of BT.601's, as a mono
-    sensor weighs the spectrum its own way."""
-    x = imgs.astype(np.float32)
+    sensor weighs the spectrum its own way. ``imgs`` (N, h, w, 3) uint8 -> float32 in [0, 255]
+    (the grey level is computed and jittered once per pixel, then copied to the three channels:
+    an 8x cheaper batch than jittering three channels)."""
+    n = len(imgs)
     if grey:
-        w = np.tile(np.float32([0.114, 0.587, 0.299]), (len(x), 1))  # B, G, R: OpenCV's BGR2GRAY
-        own = rng.random(len(x)) < 0.5
+        w = np.tile(np.float32([0.114, 0.587, 0.299]), (n, 1))  # B, G, R: OpenCV's BGR2GRAY
+        own = rng.random(n) < 0.5
         w[own] = rng.dirichlet((3.0, 6.0, 4.0), int(own.sum())).astype(np.float32)
-        x = np.repeat((x * w[:, None, None, :]).sum(-1, keepdims=True), 3, axis=-1)
-    g = rng.uniform(0.75, 1.25, (len(x), 1, 1, 1)).astype(np.float32)
-    b = rng.uniform(-20, 20, (len(x), 1, 1, 1)).astype(np.float32)
-    return np.clip(x * g + b, 0, 255)
+    g = rng.uniform(0.75, 1.25, (n, 1, 1, 1)).astype(np.float32)
+    b = rng.uniform(-20, 20, (n, 1, 1, 1)).astype(np.float32)
+    if grey:
+        x = np.matmul(imgs.reshape(n, -1, 3).astype(np.float32), w[:, :, None]).reshape(*imgs.shape[:3], 1)
+    else:
+        x = imgs.astype(np.float32)
+    x *= g
+    x += b
+    np.clip(x, 0, 255, out=x)
+    return np.repeat(x, 3, axis=-1) if grey else x
 
 
-def evaluate_proposer(model, stack: SceneStack, stride: int, size_norm: float, batch: int = 32,
-                      grey: bool = False) -> dict:
+def evaluate_proposer(model, stack: SceneStack, batch: int = 32, grey: bool = False) -> dict:
     """Top-1 proposals on full working frames: recall (centre within 25 % of the marker's size),
     median / p90 corner RMS error (working px) of the recalled ones, and the best peak's score on
     absent scenes (what the false-alarm threshold is set against)."""
@@ -167,7 +174,7 @@ def evaluate_proposer(model, stack: SceneStack, stride: int, size_norm: float, b
                 i = s + k
                 o = out[k].copy()
                 o[0] = 1.0 / (1.0 + np.exp(-o[0]))
-                props = decode_proposals(o, stride, size_norm, min_score=0.0, max_candidates=3)
+                props = decode_proposals(o, model.stride, model.size_norm, min_score=0.0, max_candidates=3)
                 if not stack.present[i]:
                     scores_absent.append(props[0][0] if props else 0.0)
                     continue
@@ -249,20 +256,21 @@ def _perturb(corners: np.ndarray, rng: np.random.Generator) -> np.ndarray:
 
 
 def patch_batch(stack: SceneStack, idx: np.ndarray, rng: np.random.Generator):
-    """``(patches (N, 64, 64, 3) float32, target (N, 8) float32)`` from perturbed true corners."""
+    """``(patches (N, PATCH, PATCH, 3) float32, target (N, 8) float32)`` from perturbed true corners."""
+    from markerdepth.contract import PATCH, PATCH_INNER, PATCH_OUT
     from markerdepth.detect.proposals import extract_patches, patch_square
 
     truth = [stack.corners[i].astype(np.float64) for i in idx]
     starts = np.stack([_perturb(t, rng) for t in truth])
-    patches = np.empty((len(idx), 64, 64, 3), np.float32)
-    target = np.empty((len(idx), 8), np.float32)
-    sq = patch_square()
+    patches = np.empty((len(idx), PATCH, PATCH, 3), np.float32)
+    target = np.empty((len(idx), PATCH_OUT), np.float32)
+    sq = patch_square(PATCH, PATCH_INNER)
     for k, i in enumerate(idx):
-        p, Hs = extract_patches(stack.images[i], starts[k][None])
+        p, Hs = extract_patches(stack.images[i], starts[k][None], PATCH, PATCH_INNER)
         patches[k] = p[0]
         Hinv = np.linalg.inv(Hs[0])
         t = np.concatenate([truth[k], np.ones((4, 1))], 1) @ Hinv.T
-        target[k] = (t[:, :2] / t[:, 2:3] - sq).reshape(8)
+        target[k] = (t[:, :2] / t[:, 2:3] - sq).reshape(PATCH_OUT)
     return patches, target
 
 

@@ -1,18 +1,21 @@
 """The model file contract: one ONNX file whose metadata (key ``markerdepth``, JSON) carries
 everything the runtime needs. Torch-free; validated on load, schema version first.
 
-Metadata schema, version 4 (version 1 files, which have no proposer, and versions 2 and 3
-still load)::
+Metadata schema, version 5 (version 1 files, which have no proposer, and versions 2 to 4
+still load); the names and constants are ``markerdepth.contract``'s::
 
     {
-      "schema_version": 4,
+      "schema_version": 5,
       "format": "markerdepth-range-model",
       "package_version": "0.1.0",
       "created_utc": "...",
       "marker": {"name": str, "width_m": float, "height_m": float},
       "template": {"png_base64": str, "width": int, "height": int},   # PNG (grey, or BGR since v2)
       "detector": {"kind": "sift-magsac-ecc", "config": {...DetectorConfig}}
-               | {"kind": "learned", "config": {...DetectorConfig}, "proposer": {...ProposerConfig}},
+               | {"kind": "learned", "config": {...DetectorConfig}, "proposer": {...ProposerConfig},
+                  "refine": {...RefineConfig},
+                  "networks": {"stride": 8, "size_norm": 32.0, "work_pixels": 76800, "patch": 64,
+                               "patch_inner": 12}},   # the trained networks' geometry (since v5)
       "camera": {"mode": "hfov" | "calibrated" | "file", "image_size": [W, H],
                  "hfov_deg": float | null, "intrinsics": [fx, fy, cx, cy] | null,
                  "lens": {"width", "height", "fx", "fy", "cx", "cy", "dist": [k1, k2, p1, p2, k3...],
@@ -41,7 +44,8 @@ tensors of the shapes ``io.idle_inputs`` gives (they are never read). Version 4 
 defaults (version 3 gave every input a default value, which onnxruntime-node and -web take for a
 constant); ``docs/model_file.md`` shows the calls from other languages. In version 2 (which added
 the learned detector) the parts sat side by side and the runtime feeds a small dummy to the parts
-it does not need.
+it does not need. Up to version 4 the proposer's stride, size unit and working pixels sat among
+its settings (``detector.proposer``); on load they are moved to ``detector.networks``.
 """
 from __future__ import annotations
 
@@ -53,20 +57,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from .contract import (DETECTOR_KINDS, FORMAT, IDLE_INPUTS, LEGACY_PROPOSER_GEOMETRY, METADATA_KEY, PART_INPUTS,
+                       PARTS, PATCH, PRECISIONS, SCHEMA_VERSION, NetworkGeometry)
 from .errors import ModelFileError
 
-METADATA_KEY = "markerdepth"
-SCHEMA_VERSION = 4
-DETECTOR_KINDS = ("sift-magsac-ecc", "learned")
-FORMAT = "markerdepth-range-model"
 REQUIRED = ("marker", "template", "detector", "camera", "io")
-# A learned-detector file's parts: the inputs each reads, and what a caller feeds to the inputs of
-# the parts it does not run (zero-filled float32 of these shapes; an idle part never runs). Written
-# into io.part_inputs / io.idle_inputs by the export; version 3 files' defaults were the same.
-PART_INPUTS = {"range": ["corners", "intrinsics"], "proposal": ["image"], "patch": ["patch"]}
-IDLE_INPUTS = {"corners": [0, 4, 2], "intrinsics": [0, 4], "image": [1, 8, 8, 3], "patch": [0, 64, 64, 3]}
-PRECISIONS = ("fp32", "fp16", "int8")  # io.precision: the detector networks' weights
-OPSETS = (14, 21)  # the ONNX opsets (io.opset) the export is tested with, inclusive
 
 
 def encode_template(gray: np.ndarray) -> dict:
@@ -140,7 +135,7 @@ def _check_io(io, learned: bool, version: int, source: str) -> None:
                              "and io.patch_output")
     parts = io.get("parts")
     if version >= 3 and (not isinstance(io.get("part_input"), str) or not isinstance(parts, dict)
-                         or set(parts) != {"range", "proposal", "patch"}
+                         or set(parts) != set(PARTS)
                          or not all(isinstance(v, int) and not isinstance(v, bool) for v in parts.values())):
         raise ModelFileError(f"{source}: a version-3 learned detector needs io.part_input and io.parts "
                              "(range, proposal, patch: integers)")
@@ -157,6 +152,23 @@ def _check_io(io, learned: bool, version: int, source: str) -> None:
                                  f"each of the inputs {sorted(names)}")
 
 
+def _check_networks(det: dict, version: int, source: str) -> None:
+    """``detector.networks`` checked (version 5 on); an older file's geometry, kept among the
+    proposer's settings, moved there (the defaults where it had none: they were the only values)."""
+    if version < 5:
+        old = {k: det["proposer"].pop(k) for k in LEGACY_PROPOSER_GEOMETRY if k in det["proposer"]}
+        det["networks"] = {**NetworkGeometry().to_dict(), **old}
+    try:
+        NetworkGeometry.from_dict(det.get("networks"), f"{source}: detector.networks")
+    except ValueError as e:
+        raise ModelFileError(str(e)) from None
+
+
+def network_geometry(meta: dict) -> NetworkGeometry:
+    """The detector networks' geometry of validated metadata (a learned detector's)."""
+    return NetworkGeometry.from_dict(meta["detector"]["networks"])
+
+
 def part_feeds(io: dict) -> dict[str, dict[str, np.ndarray]]:
     """Per part of a learned-detector model (``io`` validated): the feed entries besides the
     part's own inputs, i.e. ``part`` and the idle tensors of the other parts' inputs."""
@@ -167,10 +179,9 @@ def part_feeds(io: dict) -> dict[str, dict[str, np.ndarray]]:
                     **{n: np.zeros(idle[n], np.float32) for n in idle if n not in pin[k]}}
                 for k, v in io["parts"].items()}
     # version 2: the parts side by side; zero-sized batches where the graph allows it
-    dummy = {"image": np.zeros((1, 16, 16, 3), np.float32), "patch": np.zeros((0, 64, 64, 3), np.float32),
+    dummy = {"image": np.zeros((1, 16, 16, 3), np.float32), "patch": np.zeros((0, PATCH, PATCH, 3), np.float32),
              "corners": np.zeros((0, 4, 2), np.float32), "intrinsics": np.zeros((0, 4), np.float32)}
-    own = {"range": ("corners", "intrinsics"), "proposal": ("image",), "patch": ("patch",)}
-    return {k: {n: a for n, a in dummy.items() if n not in v} for k, v in own.items()}
+    return {k: {n: a for n, a in dummy.items() if n not in v} for k, v in PART_INPUTS.items()}
 
 
 def validate_metadata(meta, source: str = "model") -> dict:
@@ -210,6 +221,8 @@ def validate_metadata(meta, source: str = "model") -> dict:
             raise ModelFileError(f"{source}: detector.{key} is {type(det[key]).__name__}, not an object")
     if det["kind"] == "learned" and not isinstance(det.get("proposer"), dict):
         raise ModelFileError(f"{source}: a learned detector needs detector.proposer")
+    if det["kind"] == "learned":
+        _check_networks(det, version, source)
     _check_io(meta["io"], det["kind"] == "learned", version, source)
     _check_camera(meta["camera"], source)
     if meta.get("graph_sha256") is not None and not isinstance(meta["graph_sha256"], str):

@@ -14,6 +14,7 @@ from typing import Iterable, Iterator
 import numpy as np
 
 from .camera import Camera, camera_from_metadata, check_hfov, load_camera_file
+from .contract import IMAGE_INPUT, PATCH_INPUT, RANGE_INPUTS
 from .detect import Detection, DetectorConfig, TemplateDetector
 from .detect.learned import LearnedDetector, ProposerConfig, default_refine_config
 from .detect.refine import QuadRefiner, RefineConfig
@@ -21,7 +22,7 @@ from .errors import InputError, MarkerDepthError, ModelFileError
 from .geometry import edge_lengths, rigid_shape_residual
 from .imageio import read_image, to_bgr_u8, to_gray_u8
 from .labels import MarkerSpec
-from .model_file import decode_template, load_session_and_metadata, part_feeds
+from .model_file import decode_template, load_session_and_metadata, network_geometry, part_feeds
 from .threads import limit_threads
 from .uncertainty import N_PERTURBED, corner_sigmas, perturbed_corners, propagated_variance
 
@@ -98,7 +99,8 @@ class Ranger:
                 tpl = template if template.shape[:2] == self.detector.template.shape else cv2.resize(
                     template, (self.detector.tw, self.detector.th), interpolation=cv2.INTER_AREA)
                 refiner = QuadRefiner(tpl, self._config(RefineConfig, "refine", default_refine_config().to_dict()))
-                self.learned = LearnedDetector(self._run_proposer, self._run_patch, self.detector, refiner, config=pcfg)
+                self.learned = LearnedDetector(self._run_proposer, self._run_patch, self.detector, refiner, config=pcfg,
+                                               geometry=network_geometry(self.metadata))
         self.detector_kind = "learned" if self.learned is not None else "classical"
 
     def _config(self, cls, key: str, default=None):
@@ -114,11 +116,11 @@ class Ranger:
         return self.learned is not None
 
     def _run_proposer(self, x: np.ndarray) -> np.ndarray:
-        out = self.session.run([self.metadata["io"]["proposal_output"]], {**self._part["proposal"], "image": x})
+        out = self.session.run([self.metadata["io"]["proposal_output"]], {**self._part["proposal"], IMAGE_INPUT: x})
         return out[0][0]
 
     def _run_patch(self, patches: np.ndarray) -> np.ndarray:
-        return self.session.run([self.metadata["io"]["patch_output"]], {**self._part["patch"], "patch": patches})[0]
+        return self.session.run([self.metadata["io"]["patch_output"]], {**self._part["patch"], PATCH_INPUT: patches})[0]
 
     # -------------------------------------------------------------- camera
     def camera_for(self, width: int, height: int) -> Camera:
@@ -200,7 +202,7 @@ class Ranger:
         if len(c) == 0:  # never fed to the graph: a batch of 0 fails on some runtimes (ORT 1.17, Node)
             shapes = {o.name: o.shape for o in self.session.get_outputs()}
             return {n: np.zeros([0] + [d if isinstance(d, int) else 0 for d in shapes[n][1:]]) for n in self.output_names}
-        feed = {"corners": c, "intrinsics": k, **self._part.get("range", {})}
+        feed = {**dict(zip(RANGE_INPUTS, (c, k))), **self._part.get("range", {})}
         outs = self.session.run(self.output_names, feed)
         return {n: np.asarray(v, np.float64) for n, v in zip(self.output_names, outs)}
 

@@ -7,7 +7,7 @@ import sys
 from pathlib import Path
 
 from ..errors import InputError
-from ..model_file import OPSETS, PRECISIONS
+from ..contract import OPSETS, PRECISIONS
 
 HELP = """\
 Rebuild a model file from the weights `markerdepth train` saved (RUN/checkpoint.pt), without

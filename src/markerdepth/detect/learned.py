@@ -24,6 +24,7 @@ from typing import NamedTuple
 import cv2
 import numpy as np
 
+from ..contract import NetworkGeometry
 from ..errors import InputError
 from .classical import Detection, TemplateDetector, quad_ok
 from .proposals import apply_patch_correction, decode_proposals, extract_patches, to_frame_px, working_size
@@ -46,11 +47,9 @@ def default_refine_config() -> RefineConfig:
 
 @dataclass
 class ProposerConfig:
-    """Settings of the learned detector (stored in the model file's metadata)."""
+    """Settings of the learned detector (stored in the model file's metadata). The networks'
+    geometry is not a setting: it is the trained networks' (``NetworkGeometry``)."""
 
-    stride: int = 8
-    size_norm: float = 32.0
-    work_pixels: int = 320 * 240
     min_score: float = 0.3       # centre-heatmap peak needed for a candidate
     max_candidates: int = 3      # peaks refined per frame, at most
     copy_min_score: float = 0.5  # after a marker is found, further peaks this strong are checked as copies
@@ -122,7 +121,8 @@ class LearnedDetector:
     ``run_proposer(x)`` maps a ``(1, h, w, 3)`` float32 working frame to the proposer's output
     ``(12, h/8, w/8)`` with the heat as probabilities; ``run_patch(p)`` maps ``(N, 64, 64, 3)``
     canonical patches to ``(N, 8)`` corner corrections (the patch network, ``patch_iters``
-    passes on the working frame). Each proposal's corners are then refined photometrically at
+    passes on the working frame); ``geometry``: the networks' (stride, sizes, patches; the
+    model file's ``detector.networks``). Each proposal's corners are then refined photometrically at
     full resolution (``QuadRefiner``) and must reach ``min_ecc_direct``; a proposal that fails
     is tried once more with keypoints in its region (``keypoints.detect_near``), refined the
     same way and held to ``min_ecc``. The corner labellings under which the template looks alike
@@ -143,8 +143,9 @@ class LearnedDetector:
     """
 
     def __init__(self, run_proposer, run_patch, keypoints: TemplateDetector, refiner: QuadRefiner,
-                 config: ProposerConfig | None = None):
+                 config: ProposerConfig | None = None, geometry: NetworkGeometry | None = None):
         self.run_proposer = run_proposer
+        self.geometry = geometry or NetworkGeometry()
         self.run_patch = run_patch
         self.keypoints = keypoints
         self.refiner = refiner
@@ -169,9 +170,9 @@ class LearnedDetector:
 
     def _working(self, bgr: np.ndarray):
         """``(working frame, (sx, sy) working px per frame px)``."""
-        cfg = self.config
+        g = self.geometry
         H, W = bgr.shape[:2]
-        w, h, sx, sy = working_size(W, H, cfg.stride, cfg.work_pixels)
+        w, h, sx, sy = working_size(W, H, g.stride, g.work_pixels)
         small = bgr if (w, h) == (W, H) else cv2.resize(
             bgr, (w, h), interpolation=cv2.INTER_AREA if w < W else cv2.INTER_LINEAR)
         return small, (sx, sy)
@@ -188,7 +189,8 @@ class LearnedDetector:
             small, scale = small
         view = np.ascontiguousarray(np.rot90(small, turn)) if turn else small
         out = self.run_proposer(view[None].astype(np.float32))
-        props = decode_proposals(out, cfg.stride, cfg.size_norm, cfg.min_score, cfg.max_candidates)
+        props = decode_proposals(out, self.geometry.stride, self.geometry.size_norm, cfg.min_score,
+                                 cfg.max_candidates)
         if turn:
             A = _turn_affine(small.shape[0], small.shape[1], turn)
             props = [(sc, c @ A[:, :2].T + A[:, 2]) for sc, c in props]
@@ -198,9 +200,10 @@ class LearnedDetector:
         """One peak's corners ``(4, 2)`` working px after ``patch_iters`` passes of the patch
         network, in frame px (one peak at a time: most frames need only the first)."""
         c = np.asarray(corners, np.float64)[None]
+        g = self.geometry
         for _ in range(self.config.patch_iters):
-            patches, Hs = extract_patches(small, c)
-            c = apply_patch_correction(Hs, self.run_patch(patches))
+            patches, Hs = extract_patches(small, c, g.patch, g.patch_inner)
+            c = apply_patch_correction(Hs, self.run_patch(patches), g.patch, g.patch_inner)
         return to_frame_px(c[0], *scale)
 
     def _screen(self, gray: np.ndarray, raw: np.ndarray, lens, weighted: bool = True) -> float:

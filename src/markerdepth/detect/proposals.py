@@ -11,12 +11,11 @@ import math
 import cv2
 import numpy as np
 
+from ..contract import N_OUT, PATCH, PATCH_INNER, STRIDE, WORK_PIXELS
 from ..errors import InputError
 
-WORK_PIXELS = 320 * 240  # the working frame's pixel count (the proposer is trained at 320 x 240)
 
-
-def working_size(width: int, height: int, stride: int = 8, pixels: int = WORK_PIXELS) -> tuple[int, int, float, float]:
+def working_size(width: int, height: int, stride: int = STRIDE, pixels: int = WORK_PIXELS) -> tuple[int, int, float, float]:
     """``(w, h, sx, sy)``: the working frame for a ``width`` x ``height`` frame, about ``pixels``
     pixels, the aspect kept, each side a multiple of ``stride``; ``sx, sy`` = working / original."""
     if width < 32 or height < 32:
@@ -37,8 +36,8 @@ def decode_proposals(out: np.ndarray, stride: int, size_norm: float, min_score: 
     mean of those its 3 x 3 neighbourhood predicts.
     """
     out = np.asarray(out, np.float32)
-    if out.ndim != 3 or out.shape[0] != 12:
-        raise InputError(f"proposer output: expected (12, h, w), got {out.shape}")
+    if out.ndim != 3 or out.shape[0] != N_OUT:
+        raise InputError(f"proposer output: expected ({N_OUT}, h, w), got {out.shape}")
     heat = out[0]
     h, w = heat.shape
     peaks = (heat >= cv2.dilate(heat, np.ones((3, 3), np.uint8))) & (heat >= min_score)
@@ -52,7 +51,7 @@ def decode_proposals(out: np.ndarray, stride: int, size_norm: float, min_score: 
         i0, i1, j0, j1 = max(0, i - 1), min(h, i + 2), max(0, j - 1), min(w, j + 2)
         wgt = heat[i0:i1, j0:j1].reshape(-1)
         gy, gx = np.mgrid[i0:i1, j0:j1]
-        reg = out[1:, i0:i1, j0:j1].reshape(11, -1)
+        reg = out[1:, i0:i1, j0:j1].reshape(N_OUT - 1, -1)
         cx = (gx.reshape(-1) + reg[0]) * stride + (stride - 1) / 2.0
         cy = (gy.reshape(-1) + reg[1]) * stride + (stride - 1) / 2.0
         size = size_norm * np.exp(np.clip(reg[2], -8.0, 8.0))
@@ -84,33 +83,33 @@ def to_frame_px(corners: np.ndarray, sx: float, sy: float) -> np.ndarray:
     return c
 
 
-PATCH = 64
-PATCH_INNER = 12
-
-
-def patch_square() -> np.ndarray:
-    """``(4, 2)`` the square the current corner estimate maps to in a canonical patch."""
-    a, b = PATCH_INNER - 0.5, PATCH - PATCH_INNER - 0.5
+def patch_square(patch: int = PATCH, inner: int = PATCH_INNER) -> np.ndarray:
+    """``(4, 2)`` the square the current corner estimate maps to in a canonical ``patch`` px
+    patch: ``[inner, patch - inner]`` in pixel-edge coordinates."""
+    a, b = inner - 0.5, patch - inner - 0.5
     return np.array([[a, a], [b, a], [b, b], [a, b]], np.float64)
 
 
-def extract_patches(bgr: np.ndarray, corners: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def extract_patches(bgr: np.ndarray, corners: np.ndarray, patch: int = PATCH,
+                    inner: int = PATCH_INNER) -> tuple[np.ndarray, np.ndarray]:
     """Canonical patches for the patch network: ``bgr`` (H, W, 3) uint8, ``corners`` (N, 4, 2)
-    px in that image. Returns ``(patches (N, 64, 64, 3) float32, H (N, 3, 3) patch px -> image px)``."""
+    px in that image. Returns ``(patches (N, patch, patch, 3) float32, H (N, 3, 3) patch px ->
+    image px)``."""
     c = np.asarray(corners, np.float64).reshape(-1, 4, 2)
-    sq = patch_square().astype(np.float32)
-    patches = np.empty((len(c), PATCH, PATCH, 3), np.float32)
+    sq = patch_square(patch, inner).astype(np.float32)
+    patches = np.empty((len(c), patch, patch, 3), np.float32)
     Hs = np.empty((len(c), 3, 3), np.float64)
     for i, q in enumerate(c):
         H = cv2.getPerspectiveTransform(sq, q.astype(np.float32))
         Hs[i] = H
-        patches[i] = cv2.warpPerspective(bgr, H, (PATCH, PATCH), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+        patches[i] = cv2.warpPerspective(bgr, H, (patch, patch), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                                          borderMode=cv2.BORDER_REPLICATE)
     return patches, Hs
 
 
-def apply_patch_correction(Hs: np.ndarray, delta: np.ndarray) -> np.ndarray:
+def apply_patch_correction(Hs: np.ndarray, delta: np.ndarray, patch: int = PATCH,
+                           inner: int = PATCH_INNER) -> np.ndarray:
     """New corners ``(N, 4, 2)`` image px from the patch network's ``delta`` ``(N, 8)``."""
-    pts = patch_square()[None] + np.asarray(delta, np.float64).reshape(-1, 4, 2)
+    pts = patch_square(patch, inner)[None] + np.asarray(delta, np.float64).reshape(-1, 4, 2)
     p = np.concatenate([pts, np.ones((*pts.shape[:2], 1))], axis=2) @ np.transpose(Hs, (0, 2, 1))
     return p[..., :2] / p[..., 2:3]
