@@ -138,16 +138,10 @@ def summary_ms(values_ms) -> dict:
 def rel_err_summary(est, actual) -> dict:
     """Relative range errors ``|est - actual| / actual`` over ``(N,)`` arrays (NaN est skipped):
     ``{"n", "median", "p90", "max"}`` as fractions, None when there is nothing."""
-    e = np.asarray(est, dtype=np.float64).reshape(-1)
-    a = np.asarray(actual, dtype=np.float64).reshape(-1)
-    if e.shape != a.shape:
-        raise ValueError(f"est and actual differ in shape: {e.shape} vs {a.shape}")
-    ok = np.isfinite(e)
-    r = np.abs(e[ok] - a[ok]) / a[ok]
-    if r.size == 0:
-        return {"n": 0, "median": None, "p90": None, "max": None}
-    return {"n": int(r.size), "median": float(np.median(r)), "p90": float(np.percentile(r, 90)),
-            "max": float(r.max())}
+    from markerdepth.metrics import rel_error_summary
+
+    s = rel_error_summary(est, actual)
+    return {"n": s["n"], "median": s["median_rel_err"], "p90": s["p90_rel_err"], "max": s["max_rel_err"]}
 
 
 def rate(k: int, n: int) -> float | None:

@@ -9,6 +9,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from markerdepth.metrics import rel_error_summary
 from markerdepth.models.regressor import RangeRegressor, gaussian_nll_log_range
 from markerdepth.uncertainty import N_PERTURBED, perturbed_corners, propagated_variance
 from markerdepth.uncertainty import sigma_coverage as _coverage
@@ -25,12 +26,11 @@ class FitConfig:
 
 
 def rel_errors(pred: np.ndarray, true: np.ndarray) -> dict:
-    """Relative-error summary of range predictions (N,) against truth (N,)."""
-    e = np.abs(np.asarray(pred) - np.asarray(true)) / np.asarray(true)
-    if e.size == 0:
-        return {"n": 0, "median_rel_err": None, "p90_rel_err": None, "max_rel_err": None}
-    return {"n": int(e.size), "median_rel_err": float(np.median(e)), "p90_rel_err": float(np.percentile(e, 90)),
-            "max_rel_err": float(e.max()), "mae_m": float(np.mean(np.abs(np.asarray(pred) - true)))}
+    """Relative-error summary of range predictions (N,) against truth (N,) metres: the training
+    report's keys of ``markerdepth.metrics.rel_error_summary``."""
+    s = rel_error_summary(pred, true)
+    return {"n": s["n"], "median_rel_err": s["median_rel_err"], "p90_rel_err": s["p90_rel_err"],
+            "max_rel_err": s["max_rel_err"], "mae_m": s["mae"]}
 
 
 def _tensors(corners, intr, rng):

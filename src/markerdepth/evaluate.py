@@ -51,6 +51,7 @@ from .baselines import (CurveFit, fit_curve, formula_range, marker_area, pnp_ran
 from .errors import InputError, MarkerDepthError
 from .imageio import read_image
 from .labels import UNIT_TO_M, LabelRecord, read_labels, relpath
+from .metrics import finite_or_none, rel_error_summary
 
 SCHEMA = "markerdepth-evaluate/1"
 METHODS = ("learned", "power_fit", "power_fit_quad", "quadratic", "rational", "formula", "thin_lens", "pnp_ippe")
@@ -60,35 +61,23 @@ WRONG_REGION_FRAC = 0.25
 
 
 # --------------------------------------------------------------------------- metrics
-def _f(v) -> float | None:
-    """A float for JSON, or None when not finite."""
-    return float(v) if v is not None and np.isfinite(v) else None
+_f = finite_or_none
 
 
 def method_metrics(est, actual, n_present: int, n_detected: int, false_alarms: int,
                    ms_total: float) -> dict:
     """Metrics of one method. ``est, actual: (N,)`` metres over the detections (NaN in
     ``est`` = the method produced nothing for that detection: counted in ``failed``)."""
-    est = np.asarray(est, dtype=np.float64).reshape(-1)
-    act = np.asarray(actual, dtype=np.float64).reshape(-1)
-    if est.shape != act.shape:
-        raise ValueError(f"est and actual differ in shape: {est.shape} vs {act.shape}")
-    ok = np.isfinite(est)
-    rel = np.abs(est[ok] - act[ok]) / act[ok]
-    out = {"status": "ok", "message": "", "n": int(ok.sum()), "failed": int((~ok).sum()),
+    s = rel_error_summary(est, actual)
+    out = {"status": "ok", "message": "", "n": s["n"], "failed": s["failed"],
            "detect_rate": _f(n_detected / n_present) if n_present else None,
            "false_alarms": int(false_alarms)}
-    if rel.size == 0:
+    if s["n"] == 0:
         out.update(status="failed", message="no estimates")
-        out.update({k: None for k in ("median_rel_err", "p90_rel_err", "max_rel_err", "mean_rel_err",
-                                      "bias_rel", "mae_m", "thesis_accuracy_pct")})
-    else:
-        out.update(median_rel_err=_f(np.median(rel)), p90_rel_err=_f(np.percentile(rel, 90)),
-                   max_rel_err=_f(rel.max()), mean_rel_err=_f(rel.mean()),
-                   bias_rel=_f(np.mean((est[ok] - act[ok]) / act[ok])),
-                   mae_m=_f(np.mean(np.abs(est[ok] - act[ok]))),
-                   thesis_accuracy_pct=_f(np.mean(100.0 * (1.0 - rel))))
-    out["ms_per_frame"] = _f(ms_total / est.size) if est.size else None
+    out.update({k: s[k] for k in ("median_rel_err", "p90_rel_err", "max_rel_err", "mean_rel_err", "bias_rel")},
+               mae_m=s["mae"], thesis_accuracy_pct=s["thesis_accuracy_pct"])
+    size = s["n"] + s["failed"]
+    out["ms_per_frame"] = _f(ms_total / size) if size else None
     return out
 
 

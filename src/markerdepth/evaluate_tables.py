@@ -40,30 +40,21 @@ from .atomic import atomic_write_text
 from .baselines import fit_power
 from .errors import InputError
 from .labels import read_area_table
+from .metrics import finite_or_none, rel_error_summary
 
 SCHEMA = "markerdepth-evaluate/1"
 # Errors closer than this (fractions) are the same fit up to float rounding: a tie.
 TIE_TOL = 1e-9
 
 
-def _f(v):
-    return float(v) if v is not None and np.isfinite(v) else None
+_f = finite_or_none
 
 
 def loo_metrics(est, actual, with_mae: bool = True) -> dict:
     """Metrics of leave-one-out predictions ``est, actual: (N,)`` (NaN = failed fold)."""
-    est = np.asarray(est, dtype=np.float64)
-    act = np.asarray(actual, dtype=np.float64)
-    ok = np.isfinite(est)
-    rel = np.abs(est[ok] - act[ok]) / act[ok]
-    if rel.size == 0:
-        return {"n": 0, "failed": int((~ok).sum()), "median_rel_err": None, "mean_rel_err": None,
-                "p90_rel_err": None, "max_rel_err": None, "mae": None, "thesis_accuracy_pct": None}
-    return {"n": int(ok.sum()), "failed": int((~ok).sum()), "median_rel_err": _f(np.median(rel)),
-            "mean_rel_err": _f(rel.mean()), "p90_rel_err": _f(np.percentile(rel, 90)),
-            "max_rel_err": _f(rel.max()),
-            "mae": _f(np.mean(np.abs(est[ok] - act[ok]))) if with_mae else None,
-            "thesis_accuracy_pct": _f(np.mean(100.0 * (1.0 - rel)))}
+    s = rel_error_summary(est, actual)
+    keys = ("n", "failed", "median_rel_err", "mean_rel_err", "p90_rel_err", "max_rel_err", "mae", "thesis_accuracy_pct")
+    return {**{k: s[k] for k in keys}, **({} if with_mae else {"mae": None})}
 
 
 def loo_predict(area: np.ndarray, dist: np.ndarray, fit_predict) -> np.ndarray:
