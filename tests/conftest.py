@@ -1,10 +1,23 @@
 """Shared fixtures: one tiny model trained by the real pipeline (render -> detect -> fit ->
-export), reused by the runtime, CLI and evaluation tests."""
+export), reused by the runtime, CLI and evaluation tests.
+
+Tiers: a test that uses a trained model (these fixtures, directly or through another fixture)
+is marked ``slow`` here, as are the tests marked so by hand (several seconds of real work
+each). ``pytest -m "not slow"`` is the fast tier (under a minute on 2 cores, every module
+covered); ``pytest`` runs everything (README, ``.ci/run``)."""
 from __future__ import annotations
 
 import pytest
 
 from helpers import default_template
+
+TRAINED_FIXTURES = {"tiny_model", "tiny_learned_model", "tiny_report"}
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if TRAINED_FIXTURES & set(getattr(item, "fixturenames", ())):
+            item.add_marker(pytest.mark.slow)
 
 
 @pytest.fixture(scope="session")

@@ -83,6 +83,7 @@ def test_clear_evidence_adopts_a_prior():
     assert _accuracy(predict_area_model(model, at), dt) > _accuracy(fit_power(area, d).predict(at), dt)
 
 
+@pytest.mark.slow  # several seconds of real work: not in the fast tier
 @pytest.mark.skipif(not all(p.is_file() for p in TABLES.values()), reason="shared thesis tables not present")
 def test_thesis_tables_choose_the_power_fit_and_predict_held_out_rows_as_well():
     for name in TABLES:

@@ -15,6 +15,7 @@ def physics_model(tmp_path_factory):
     return export_physics_model(default_template(), "default", 0.40, 0.30, tmp_path_factory.mktemp("m") / "m.onnx")
 
 
+@pytest.mark.slow  # several seconds of real work: not in the fast tier
 def test_bench_infer_smoke(physics_model, tmp_path):
     out = tmp_path / "r.json"
     r = subprocess.run([sys.executable, str(REPO / "benchmarks" / "bench_infer.py"), "--model", str(physics_model),

@@ -122,6 +122,7 @@ def test_image_mode_end_to_end(tmp_path, tiny_model, capsys):
     assert "## Detection (the thesis' table)" in md and "by view angle" in md
 
 
+@pytest.mark.slow  # several seconds of real work: not in the fast tier
 def test_image_mode_without_power_fit_marks_it_failed(tmp_path):
     pytest.importorskip("matplotlib")
     from markerdepth.evaluate import evaluate_images
@@ -143,6 +144,7 @@ def test_labels_without_ranges_are_an_error(tmp_path, tiny_model):
         _cli(["evaluate", "--model", str(tiny_model), "--labels", str(lab), "--out", str(tmp_path / "r")])
 
 
+@pytest.mark.slow  # several seconds of real work: not in the fast tier
 @pytest.mark.skipif(not all(p.is_file() for p in TABLES), reason="shared thesis tables not present")
 def test_area_table_mode_area_model_not_worse_than_power_fit(tmp_path):
     pytest.importorskip("torch")

@@ -162,6 +162,7 @@ def test_dark_black_white_and_saturated_frames(gain, offset, found):
         assert det.reason
 
 
+@pytest.mark.slow  # several seconds of real work: not in the fast tier
 @pytest.mark.parametrize("size", [(1280, 960), (320, 240), (1600, 900)])
 def test_frame_sizes_far_from_the_training_size(size):
     W, H = size

@@ -213,6 +213,7 @@ def physics_model(template, name: str, path):
     return export_physics_model(template, name, 0.4, 0.3, path)
 
 
+@pytest.mark.slow  # several seconds of real work: not in the fast tier
 def test_locate_cli_end_to_end_on_a_rendered_room(tmp_path, capsys):
     import cv2
 

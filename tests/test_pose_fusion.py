@@ -127,6 +127,7 @@ def test_object_mode_round_trip():
     assert np.median(ang) < 0.5
 
 
+@pytest.mark.slow  # several seconds of real work: not in the fast tier
 def test_track_path_rejects_decoys_and_resolves_pose_flips():
     truth, poses, c = _circle(n=150, seed=5)
     n = len(truth)

@@ -260,6 +260,7 @@ def test_photometric_helpers():
         jpeg_round_trip(img, 0)
 
 
+@pytest.mark.slow  # several seconds of real work: not in the fast tier
 def test_a_large_marker_seen_close_never_puts_its_frame_behind_the_camera():
     """A 2.6 x 2.0 m mural at 0.3-10 m, hfov 50, 800x640 (a report of a crash: "a point is behind
     the camera" when its picture frame was drawn): every scene renders."""

@@ -242,6 +242,7 @@ def test_parsers_and_input_errors():
 
 
 # ----------------------------------------------------------------- CLI, real pipeline
+@pytest.mark.slow  # several seconds of real work: not in the fast tier
 def test_track_cli_end_to_end_on_rendered_frames(tmp_path, capsys):
     import csv
     import json
