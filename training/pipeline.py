@@ -92,23 +92,100 @@ def run_training(opt: TrainOptions, progress_factory=_noop_progress) -> dict:
         tmp_dir.cleanup()
 
 
+# Seeds of the pipeline's scene streams: ``opt.seed`` plus these offsets (disjoint, so that no
+# validation scene repeats a training scene).
+SEED_OFFSETS = {"range_train": 0, "range_val": 1_000_003, "captures": 2_000_003, "proposer_train": 3_000_017,
+                "proposer_val": 4_000_037}
+
+
+@dataclass
+class CameraStage:
+    """Stage 1's result: the camera trained for (the metadata's ``camera`` entry), its angle of
+    view, and the captured photos' detections (None without ``--captured``)."""
+
+    camera: dict
+    hfov: float
+    size: tuple[int, int]
+    lens: dict | None
+    captured: object | None
+
+
+@dataclass
+class DetectorStage:
+    """Stage 2's result: the learned detector's networks (None: the classical detector only),
+    what the scenes are detected with (a temporary model file, or the keypoint settings), and
+    the captured photos detected with it."""
+
+    proposer: object | None
+    patch_net: object | None
+    report: dict | None
+    config: ProposerConfig
+    detect_with: object
+    captured: object | None
+
+
+@dataclass
+class RangeStage:
+    """Stage 4's result: the range model fitted on the detections, with its validation."""
+
+    model: object
+    history: dict
+    decision: dict
+    coverage: dict
+
+
 def _run(opt: TrainOptions, progress_factory, det_cfg, detector, captured_files, tmp: Path, t_start: float) -> dict:
+    """The design's loop as named stages: the camera (1), the detector's networks trained and
+    exported to a temporary file (2), synthetic scenes run through that real detector (3), the
+    range model fitted on its corners (4), the thesis' power fit (5), the files written (6)."""
+    from markerdepth.data_gen.render import SceneConfig
+
+    cam = camera_stage(opt, det_cfg, captured_files, progress_factory)
+    base = dict(image_size=cam.size, hfov_deg=(cam.hfov, cam.hfov), range_m=tuple(opt.range_m),
+                max_view_angle_deg=opt.max_view_angle_deg, background_dir=opt.background_dir, camera=cam.lens)
+    if opt.proposer and not opt.any_roll:  # the learned detector finds rolls up to max_roll_deg: so is the regressor
+        base["max_roll_deg"] = float(opt.proposer_options.max_roll_deg)
+    det = detector_stage(opt, cam, SceneConfig(**base), det_cfg, detector, captured_files, tmp, progress_factory)
+    sets = scene_stage(opt, base, det.detect_with, progress_factory)
+    rng = range_stage(opt, sets, det.captured, cam.camera, progress_factory)
+    power, power_val = power_stage(sets["captures"], sets["val"])
+    val = sets["val"]
+    final = rel_errors(predict(rng.model, val.corners, val.intrinsics)["range_m"], val.range_m)
+    report = {
+        "marker": opt.marker.to_json(),
+        "camera": cam.camera,
+        "data": {"train_scenes": opt.n_train, "train_detected": sets["train"].n, "val_scenes": opt.n_val,
+                 "val_detected": val.n, "val_detect_rate": val.n / max(opt.n_val, 1),
+                 "face_on_captures": sets["captures"].n,
+                 "captured_used": 0 if det.captured is None else int(det.captured.corners.shape[0]),
+                 "captured_errors": [] if det.captured is None else [f"{p}: {e}" for p, e in det.captured.errors]},
+        "validation": {"learned": final, "analytic_pose": rng.decision["analytic"], "power_fit": power_val,
+                       "correction_kept": rng.decision["correction_kept"], "sigma": rng.coverage,
+                       "detector": "learned" if det.proposer is not None else "classical"},
+        "proposer": det.report,
+        "power_fit": power,
+        "fit": {"epochs": rng.history["epochs"], "best_val_nll": rng.history["best_val_nll"]},
+        "seconds": round(time.perf_counter() - t_start, 1),
+        "seed": opt.seed,
+        "host": {"python": platform.python_version(), "torch": _torch_version(), "workers": opt.workers},
+    }
+    return write_stage(opt, report, cam, det, det_cfg, detector, rng.model, power, t_start)
+
+
+def _torch_version() -> str:
     import torch
 
-    from markerdepth.baselines import FitError, fit_power, marker_area
-    from markerdepth.data_gen.render import SceneConfig
-    from markerdepth.export.checkpoint import FILE_NAME as CHECKPOINT_NAME
-    from markerdepth.export.checkpoint import save_checkpoint
-    from markerdepth.export.onnx_export import build_metadata, export_onnx
-    from markerdepth.models.regressor import RangeRegressor
+    return torch.__version__
 
+
+def camera_stage(opt: TrainOptions, det_cfg, captured_files, progress_factory) -> CameraStage:
+    """Stage 1: the camera, told (``--camera``, ``--hfov``) or calibrated from the captured
+    photos at known ranges (their focal length); the captured photos detected by keypoints."""
     W, H = opt.image_size if opt.camera is None else opt.camera.size
     lens = None if opt.camera is None else opt.camera.to_dict()
-    # 1. camera: told, or calibrated from captured frames at known ranges
     captured = None
     if captured_files:
-        n_cap = sum(_count_lines(f) for f in captured_files)
-        bar = progress_factory("detect captured", n_cap)
+        bar = progress_factory("detect captured", sum(_count_lines(f) for f in captured_files))
         captured = captured_detections(captured_files, make_detect(opt.template_bgr, det_cfg, lens),
                                        progress=bar.update)
         bar.close()
@@ -124,61 +201,78 @@ def _run(opt: TrainOptions, progress_factory, det_cfg, detector, captured_files,
                   "intrinsics": intrinsics_from_hfov(opt.hfov_deg, W, H).tolist()}
         hfov = float(opt.hfov_deg)
     else:
-        cw, ch = (int(v) for v in captured.sizes[0])
+        W, H = (int(v) for v in captured.sizes[0])
         f = calibrate_focal(captured, opt.marker.width_m, opt.marker.height_m)
-        W, H = cw, ch
         hfov = hfov_from_focal(f, W)
         camera = {"mode": "calibrated", "hfov_deg": None, "image_size": [W, H],
                   "intrinsics": [f, f, (W - 1) / 2, (H - 1) / 2], "calibrated_hfov_deg": hfov,
                   "calibrated_from": len(captured.range_m)}
+    return CameraStage(camera, hfov, (W, H), lens, captured)
 
-    any_roll = bool(opt.proposer) and opt.any_roll
-    base = dict(image_size=(W, H), hfov_deg=(hfov, hfov), range_m=tuple(opt.range_m),
-                max_view_angle_deg=opt.max_view_angle_deg, background_dir=opt.background_dir, camera=lens)
-    if opt.proposer and not any_roll:  # the learned detector finds rolls up to max_roll_deg: so is the regressor trained
-        base["max_roll_deg"] = float(opt.proposer_options.max_roll_deg)
 
-    # 2. the learned detector's proposer; the regressor then learns from that detector's corners
-    detect_with = det_cfg
-    proposer = patch_net = proposer_report = None
-    pcfg = ProposerConfig(any_roll=any_roll, grey_networks=bool(opt.proposer_options.grey))
-    if opt.proposer:
-        proposer, patch_net, proposer_report = train_proposer_stage(opt, SceneConfig(**base), hfov, progress_factory)
-        meta = build_metadata(_template_for_file(opt.template_bgr, detector), opt.marker.to_json(), camera,
-                              det_cfg.to_dict(), proposer_config=pcfg.to_dict(), training={"stage": "proposer"},
-                              refine_config=default_refine_config().to_dict())
-        detect_with = tmp / "proposer.onnx"
-        export_onnx(RangeRegressor(opt.marker.width_m, opt.marker.height_m), meta, detect_with, proposer=proposer,
-                    patch_net=patch_net)
-        if captured_files:
-            bar = progress_factory("detect captured (learned)", sum(_count_lines(f) for f in captured_files))
-            captured = captured_detections(captured_files, make_detect(opt.template_bgr, detect_with),
-                                           progress=bar.update)
-            bar.close()
+def detector_stage(opt: TrainOptions, cam: CameraStage, scenes, det_cfg, detector, captured_files, tmp: Path,
+                   progress_factory) -> DetectorStage:
+    """Stage 2: the learned detector's networks trained on ``scenes`` (a ``SceneConfig``) and
+    exported to a temporary model file in ``tmp``, which then detects everything the range
+    model learns from (the captured photos again, with it). Without ``opt.proposer``: the
+    keypoint detector's settings."""
+    from markerdepth.export.onnx_export import build_metadata, export_onnx
+    from markerdepth.models.regressor import RangeRegressor
 
-    # 3. synthetic scenes through the runtime's detector
-    sets = {}
-    for split, n, seed, extra in (("train", opt.n_train, opt.seed, {}),
-                                  ("val", opt.n_val, opt.seed + 1_000_003, {}),
-                                  ("captures", opt.n_captures, opt.seed + 2_000_003,
-                                   {"face_on": True, "max_view_angle_deg": 0.0, "max_roll_deg": 0.0})):
-        cfg = SceneConfig(**{**base, **extra})
-        bar = progress_factory(f"render+detect {split}", n)
-        sets[split] = synthetic_detections(opt.template_bgr, opt.marker.width_m, opt.marker.height_m, cfg, n, seed,
-                                           detect_with, workers=opt.workers, progress=bar.update)
+    pcfg = ProposerConfig(any_roll=bool(opt.proposer) and opt.any_roll, grey_networks=bool(opt.proposer_options.grey))
+    if not opt.proposer:
+        return DetectorStage(None, None, None, pcfg, det_cfg, cam.captured)
+    proposer, patch_net, report = train_proposer_stage(opt, scenes, cam.hfov, progress_factory)
+    meta = build_metadata(_template_for_file(opt.template_bgr, detector), opt.marker.to_json(), cam.camera,
+                          det_cfg.to_dict(), proposer_config=pcfg.to_dict(), training={"stage": "proposer"},
+                          refine_config=default_refine_config().to_dict())
+    detect_with = tmp / "proposer.onnx"
+    export_onnx(RangeRegressor(opt.marker.width_m, opt.marker.height_m), meta, detect_with, proposer=proposer,
+                patch_net=patch_net)
+    captured = cam.captured
+    if captured_files:
+        bar = progress_factory("detect captured (learned)", sum(_count_lines(f) for f in captured_files))
+        captured = captured_detections(captured_files, make_detect(opt.template_bgr, detect_with),
+                                       progress=bar.update)
         bar.close()
-    train, val, caps = sets["train"], sets["val"], sets["captures"]
-    if train.n < 50 or val.n < 20:
-        raise TrainingError(f"the detector found the marker in only {train.n}/{opt.n_train} training and "
-                            f"{val.n}/{opt.n_val} validation scenes; the template may be too plain or too small")
+    return DetectorStage(proposer, patch_net, report, pcfg, detect_with, captured)
+
+
+def scene_stage(opt: TrainOptions, base: dict, detect_with, progress_factory) -> dict:
+    """Stage 3: the range model's synthetic scenes rendered and run through the real detector
+    (``detect_with``): ``{"train", "val", "captures": DetectionSet}`` (the face-on captures
+    are the power fit's data, the thesis' way)."""
+    from markerdepth.data_gen.render import SceneConfig
+
+    sets = {}
+    for split, n, seed, extra in (("train", opt.n_train, SEED_OFFSETS["range_train"], {}),
+                                  ("val", opt.n_val, SEED_OFFSETS["range_val"], {}),
+                                  ("captures", opt.n_captures, SEED_OFFSETS["captures"],
+                                   {"face_on": True, "max_view_angle_deg": 0.0, "max_roll_deg": 0.0})):
+        bar = progress_factory(f"render+detect {split}", n)
+        sets[split] = synthetic_detections(opt.template_bgr, opt.marker.width_m, opt.marker.height_m,
+                                           SceneConfig(**{**base, **extra}), n, opt.seed + seed, detect_with,
+                                           workers=opt.workers, progress=bar.update)
+        bar.close()
+    if sets["train"].n < 50 or sets["val"].n < 20:
+        raise TrainingError(f"the detector found the marker in only {sets['train'].n}/{opt.n_train} training and "
+                            f"{sets['val'].n}/{opt.n_val} validation scenes; the template may be too plain or too small")
+    return sets
+
+
+def range_stage(opt: TrainOptions, sets: dict, captured, camera: dict, progress_factory) -> RangeStage:
+    """Stage 4: the range model fitted on the detected training scenes (and the captured photos,
+    weighted ``opt.captured_weight``), its learned correction kept only when it beats the
+    analytic pose, its sigmas calibrated on the validation scenes."""
+    from markerdepth.models.regressor import RangeRegressor
+
+    train, val = sets["train"], sets["val"]
     weights = np.ones(train.n)
     if captured is not None and captured.corners.shape[0]:
         ck = np.tile(np.asarray(camera["intrinsics"], float), (captured.corners.shape[0], 1))
         cap_set = DetectionSet(captured.corners, ck, captured.range_m, [{} for _ in captured.paths], len(captured.paths))
         train = DetectionSet.concat([train, cap_set])
         weights = np.concatenate([weights, np.full(cap_set.n, opt.captured_weight)])
-
-    # 4. fit
     model = RangeRegressor(opt.marker.width_m, opt.marker.height_m)
     bar = progress_factory("train", opt.epochs)
     hist = fit(model, train, val, FitConfig(epochs=opt.epochs, seed=opt.seed), sample_weight=weights,
@@ -188,49 +282,43 @@ def _run(opt: TrainOptions, progress_factory, det_cfg, detector, captured_files,
     sigma_factor = calibrate_sigma(model, val)
     coverage = sigma_coverage(model, val)
     coverage["calibration_factor"] = sigma_factor
+    return RangeStage(model, hist, decision, coverage)
 
-    # 5. power-fit baseline, fitted the thesis' way on face-on captures (box area)
-    power = None
-    power_val = None
-    if caps.n >= 3:
-        try:
-            pf = fit_power(marker_area(caps.corners, "box"), caps.range_m, unit="m")
-            power = {**pf.to_json(), "area": "box", "fitted_on": f"{caps.n} synthetic face-on captures"}
-            power_val = rel_errors(pf.predict(marker_area(val.corners, "box")), val.range_m)
-        except FitError as e:
-            power = {"failed": str(e)}
-    final = rel_errors(predict(model, val.corners, val.intrinsics)["range_m"], val.range_m)
 
-    seconds = time.perf_counter() - t_start
-    report = {
-        "marker": opt.marker.to_json(),
-        "camera": camera,
-        "data": {"train_scenes": opt.n_train, "train_detected": sets["train"].n, "val_scenes": opt.n_val,
-                 "val_detected": val.n, "val_detect_rate": val.n / max(opt.n_val, 1),
-                 "face_on_captures": caps.n,
-                 "captured_used": 0 if captured is None else int(captured.corners.shape[0]),
-                 "captured_errors": [] if captured is None else [f"{p}: {e}" for p, e in captured.errors]},
-        "validation": {"learned": final, "analytic_pose": decision["analytic"], "power_fit": power_val,
-                       "correction_kept": decision["correction_kept"], "sigma": coverage,
-                       "detector": "learned" if proposer is not None else "classical"},
-        "proposer": proposer_report,
-        "power_fit": power,
-        "fit": {"epochs": hist["epochs"], "best_val_nll": hist["best_val_nll"]},
-        "seconds": round(seconds, 1),
-        "seed": opt.seed,
-        "host": {"python": platform.python_version(), "torch": torch.__version__, "workers": opt.workers},
-    }
-    metadata = build_metadata(_template_for_file(opt.template_bgr, detector), opt.marker.to_json(), camera,
+def power_stage(caps, val) -> tuple[dict | None, dict | None]:
+    """Stage 5: the thesis' baseline ``a * area^b + c`` fitted on the face-on captures (box
+    area) and its errors on the validation scenes: ``(power-fit entry, validation errors)``."""
+    from markerdepth.baselines import FitError, fit_power, marker_area
+
+    if caps.n < 3:
+        return None, None
+    try:
+        pf = fit_power(marker_area(caps.corners, "box"), caps.range_m, unit="m")
+    except FitError as e:
+        return {"failed": str(e)}, None
+    power = {**pf.to_json(), "area": "box", "fitted_on": f"{caps.n} synthetic face-on captures"}
+    return power, rel_errors(pf.predict(marker_area(val.corners, "box")), val.range_m)
+
+
+def write_stage(opt: TrainOptions, report: dict, cam: CameraStage, det: DetectorStage, det_cfg, detector, model,
+                power, t_start: float) -> dict:
+    """Stage 6: the checkpoint (the weights: ``markerdepth export`` rebuilds the model file
+    from them), then the model file (exported and verified against torch), then the reports;
+    each written atomically. Returns the report."""
+    from markerdepth.export.checkpoint import FILE_NAME as CHECKPOINT_NAME
+    from markerdepth.export.checkpoint import save_checkpoint
+    from markerdepth.export.onnx_export import build_metadata, export_onnx
+
+    metadata = build_metadata(_template_for_file(opt.template_bgr, detector), opt.marker.to_json(), cam.camera,
                               det_cfg.to_dict(), power_fit=power if power and "failed" not in power else None,
                               training={k: report[k] for k in ("data", "validation", "seconds", "seed")},
-                              proposer_config=pcfg.to_dict() if proposer is not None else None,
+                              proposer_config=det.config.to_dict() if det.proposer is not None else None,
                               refine_config=default_refine_config().to_dict())
     out = Path(opt.out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    # the weights first (markerdepth export rebuilds the model file from them), then the file
-    save_checkpoint(out / CHECKPOINT_NAME, model, metadata, proposer=proposer, patch_net=patch_net)
-    verify = export_onnx(model, metadata, out / "marker.onnx", proposer=proposer, patch_net=patch_net)
-    report["export"] = verify
+    save_checkpoint(out / CHECKPOINT_NAME, model, metadata, proposer=det.proposer, patch_net=det.patch_net)
+    report["export"] = export_onnx(model, metadata, out / "marker.onnx", proposer=det.proposer,
+                                   patch_net=det.patch_net)
     report["seconds"] = round(time.perf_counter() - t_start, 1)
     atomic_write_text(out / "report.json", json.dumps(report, indent=2, allow_nan=False))
     atomic_write_text(out / "report.md", render_report_md(report))
@@ -263,11 +351,11 @@ def train_proposer_stage(opt: TrainOptions, base, hfov: float, progress_factory)
     cfg = proposer_scene_config(base, (w, h), hfov, popt)
     bar = progress_factory("render proposer scenes", popt.n_train + popt.n_val)
     train = render_scenes(opt.template_bgr, opt.marker.width_m, opt.marker.height_m, cfg, popt.n_train,
-                          opt.seed + 3_000_017, workers=opt.workers, progress=bar.update)
+                          opt.seed + SEED_OFFSETS["proposer_train"], workers=opt.workers, progress=bar.update)
     vcfg = replace(cfg, hfov_deg=(hfov, hfov), max_roll_deg=min(20.0, popt.max_roll_deg), absent_fraction=0.25,
                    allow_cut=False)
     val = render_scenes(opt.template_bgr, opt.marker.width_m, opt.marker.height_m, vcfg, popt.n_val,
-                        opt.seed + 4_000_037, workers=opt.workers, progress=bar.update)
+                        opt.seed + SEED_OFFSETS["proposer_val"], workers=opt.workers, progress=bar.update)
     bar.close()
     t_render = time.perf_counter() - t0
     steps = max(1, popt.n_train // popt.batch) * popt.epochs
