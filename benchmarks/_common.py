@@ -199,12 +199,11 @@ def write_json(path, obj: dict) -> None:
 
 
 def stderr_progress(desc: str, total: int):
-    """A tqdm bar on stderr (the training pipeline's ``progress_factory`` signature)."""
-    import sys
+    """A bar on stderr, shown even when it is not a terminal (``markerdepth.progress``'s
+    ``progress_factory(desc, total)`` convention)."""
+    from markerdepth.progress import Progress
 
-    from tqdm import tqdm
-
-    return tqdm(total=total, desc=desc, unit="it", file=sys.stderr, dynamic_ncols=True, leave=False)
+    return Progress(desc, total, enabled=True)
 
 
 def render_set(template_bgr, width_m, height_m, config, n: int, seed: int, desc: str):

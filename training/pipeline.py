@@ -1,7 +1,7 @@
 """``markerdepth train``: render, detect, calibrate, fit, validate, export, report.
 
-Library code: no printing. Progress is reported through ``progress_factory(desc, total)``,
-which returns an object with ``update(k)`` and ``close()`` (the CLI passes tqdm).
+Library code: no printing. Progress is reported through ``progress_factory(desc, total)``
+(``markerdepth.progress``: bars with ``update(k)`` and ``close()``; the CLI passes ``Progress``).
 """
 from __future__ import annotations
 
@@ -17,9 +17,11 @@ import numpy as np
 from markerdepth.atomic import atomic_write_text
 from markerdepth.camera import check_hfov, hfov_from_focal, intrinsics_from_hfov
 from markerdepth.detect import DetectorConfig, TemplateDetector
-from markerdepth.detect.learned import ProposerConfig, default_refine_config
+from markerdepth.detect.learned import ProposerConfig
+from markerdepth.detect.refine import RefineConfig
 from markerdepth.errors import InputError, TrainingError
 from markerdepth.labels import MarkerSpec
+from markerdepth.progress import silent
 
 from .data import (DetectionSet, calibrate_focal, captured_detections, check_captured_files, make_detect,
                    synthetic_detections)
@@ -56,18 +58,7 @@ def _count_lines(path) -> int:
         return sum(1 for line in fh if line.strip())
 
 
-def _noop_progress(desc, total):
-    class _P:
-        def update(self, k=1):
-            pass
-
-        def close(self):
-            pass
-
-    return _P()
-
-
-def run_training(opt: TrainOptions, progress_factory=_noop_progress) -> dict:
+def run_training(opt: TrainOptions, progress_factory=silent) -> dict:
     """Train a marker end to end; writes ``marker.onnx``, ``report.md`` and ``report.json``
     into ``opt.out_dir``. Returns the report dict."""
     import torch
@@ -225,7 +216,7 @@ def detector_stage(opt: TrainOptions, cam: CameraStage, scenes, det_cfg, detecto
     proposer, patch_net, report = train_proposer_stage(opt, scenes, cam.hfov, progress_factory)
     meta = build_metadata(_template_for_file(opt.template_bgr, detector), opt.marker.to_json(), cam.camera,
                           det_cfg.to_dict(), proposer_config=pcfg.to_dict(), training={"stage": "proposer"},
-                          refine_config=default_refine_config().to_dict())
+                          refine_config=RefineConfig().to_dict())
     detect_with = tmp / "proposer.onnx"
     export_onnx(RangeRegressor(opt.marker.width_m, opt.marker.height_m), meta, detect_with, proposer=proposer,
                 patch_net=patch_net)
@@ -313,7 +304,7 @@ def write_stage(opt: TrainOptions, report: dict, cam: CameraStage, det: Detector
                               det_cfg.to_dict(), power_fit=power if power and "failed" not in power else None,
                               training={k: report[k] for k in ("data", "validation", "seconds", "seed")},
                               proposer_config=det.config.to_dict() if det.proposer is not None else None,
-                              refine_config=default_refine_config().to_dict())
+                              refine_config=RefineConfig().to_dict())
     out = Path(opt.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     save_checkpoint(out / CHECKPOINT_NAME, model, metadata, proposer=det.proposer, patch_net=det.patch_net)

@@ -52,6 +52,7 @@ from .errors import InputError, MarkerDepthError
 from .imageio import read_image
 from .labels import UNIT_TO_M, LabelRecord, read_labels, relpath
 from .metrics import finite_or_none, rel_error_summary
+from .progress import silent
 
 SCHEMA = "markerdepth-evaluate/1"
 METHODS = ("learned", "power_fit", "power_fit_quad", "quadratic", "rational", "formula", "thin_lens", "pnp_ippe")
@@ -301,11 +302,11 @@ def run_methods(ranger, rows: list[FrameRow], fits: dict, area: str) -> dict:
 
 
 def evaluate_images(model, labels, out_dir, fit_baseline=None, hfov_deg=None, camera=None, area: str = "box",
-                    progress_factory=None) -> dict:
+                    progress_factory=silent) -> dict:
     """Run the whole image-mode evaluation and write its report into ``out_dir``.
 
-    Returns the metrics dict (also written as ``metrics.json``). ``progress_factory(total,
-    desc)`` may supply a progress bar with ``update()``.
+    Returns the metrics dict (also written as ``metrics.json``); progress through
+    ``progress_factory(desc, total)`` (``markerdepth.progress``).
     """
     from .runtime import Ranger
     from . import report
@@ -315,11 +316,8 @@ def evaluate_images(model, labels, out_dir, fit_baseline=None, hfov_deg=None, ca
     ranger = Ranger(model, hfov_deg=hfov_deg, camera=camera, threads=1)
     records = read_labels(labels, require_range=True)
     fits, fit_info = baseline_fits(ranger, fit_baseline, area)
-    if progress_factory is not None:
-        with progress_factory(len(records), "detecting") as bar:
-            rows = detect_frames(ranger, records, bar, Path(labels).resolve().parent)
-    else:
-        rows = detect_frames(ranger, records, base=Path(labels).resolve().parent)
+    with progress_factory("detecting", len(records)) as bar:
+        rows = detect_frames(ranger, records, bar, Path(labels).resolve().parent)
     if rows and all(r.error for r in rows):
         raise InputError(f"{labels}: none of its {len(rows)} images could be read (first: {rows[0].image}: "
                          f"{rows[0].error})")

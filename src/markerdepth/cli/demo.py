@@ -39,7 +39,7 @@ def run(args) -> int:
     from ..errors import InputError
     from ..imageio import read_image
     from ..labels import read_marker_json
-    from .train import tqdm_progress
+    from ..progress import Progress
 
     try:
         from markerdepth.data_gen.dataset import write_synth_dataset
@@ -65,19 +65,19 @@ def run(args) -> int:
     say(f"1/4 training marker {marker.name!r} ({marker.width_m} x {marker.height_m} m), hfov {hfov} deg")
     report = run_training(TrainOptions(template_bgr=template, marker=marker, out_dir=out / "model", hfov_deg=hfov,
                                        seed=args.seed, n_train=args.n_train, workers=args.workers),
-                          progress_factory=tqdm_progress)
+                          progress_factory=Progress)
     say(f"    trained in {report['seconds']} s -> {out / 'model' / 'marker.onnx'}")
 
     say("2/4 rendering held-out test scenes and face-on captures")
     n_all = args.n_test + args.n_absent
     test_cfg = SceneConfig(hfov_deg=(hfov, hfov), range_m=(0.6, 6.0), max_view_angle_deg=55.0, max_roll_deg=20.0,
                            absent_fraction=args.n_absent / max(n_all, 1))
-    bar = tqdm_progress("render test", n_all)
+    bar = Progress("render test", n_all)
     write_synth_dataset(out / "test", template, marker, n_all, test_cfg, seed=args.seed + 777, progress=bar.update)
     bar.close()
     cap_cfg = SceneConfig(hfov_deg=(hfov, hfov), range_m=(0.6, 6.0), face_on=True, max_view_angle_deg=0.0,
                           max_roll_deg=0.0)
-    bar = tqdm_progress("render captures", 40)
+    bar = Progress("render captures", 40)
     write_synth_dataset(out / "captures", template, marker, 40, cap_cfg, seed=args.seed + 999, progress=bar.update)
     bar.close()
 

@@ -72,11 +72,11 @@ def run(args) -> int:
 
             check_hfov(args.hfov)
         from ..evaluate import evaluate_images
-        from ._progress import Progress
+        from ..progress import Progress
 
         metrics = evaluate_images(args.model, args.labels, args.out, fit_baseline=args.fit_baseline,
                                   hfov_deg=args.hfov, camera=camera_from_args(args), area=args.area,
-                                  progress_factory=lambda n, desc: Progress(n, desc))
+                                  progress_factory=Progress)
         d = metrics["detection"]
         print(f"detected {d['detected']}/{d['n_present']} marker images, "
               f"{d['false_alarms']} false alarm(s) in {d['n_absent']} without; "

@@ -88,7 +88,7 @@ def run(args) -> int:
     from ..atomic import check_output_dir, check_output_file, results_writer
     from ..labels import expand_image_inputs, unique_names
     from ..runtime import Ranger
-    from ._progress import Progress
+    from ..progress import Progress
 
     if args.out:
         check_output_file(args.out)
@@ -99,7 +99,7 @@ def run(args) -> int:
     paths = expand_image_inputs(args.inputs, keep_missing=True)
     names = unique_names(paths, "_annotated.jpg") if ann else []
     n_found = n_err = 0
-    with results_writer(args.out) as out, Progress(len(paths), "infer", enabled=None if args.out else False) as bar:
+    with results_writer(args.out) as out, Progress("infer", len(paths), enabled=None if args.out else False) as bar:
         for i, path in enumerate(paths):
             results = range_with_all(rangers, path)
             for r, res in zip(rangers, results):

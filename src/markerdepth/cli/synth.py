@@ -134,14 +134,14 @@ def run(args) -> int:
     template = read_image(path, gray=False)
     cfg = build_config(args)
 
-    from ._progress import Progress
+    from ..progress import Progress
 
     torch.set_num_threads(1)
     renderer = SceneRenderer(template, marker.width_m, marker.height_m, cfg, seed=args.seed)
     if renderer.photos is not None:
         for f, why in renderer.photos.skipped:
             print(f"markerdepth synth: warning: skipping background {why}", file=sys.stderr)
-    with Progress(args.n, "synth") as bar:
+    with Progress("synth", args.n) as bar:
         labels = write_synth_dataset(args.out, template, marker, args.n, cfg, args.seed,
                                      progress=bar.update, renderer=renderer)
     print(f"wrote {args.n} scenes of {marker.name!r} ({marker.width_m} x {marker.height_m} m) to {labels}")

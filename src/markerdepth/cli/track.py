@@ -147,7 +147,7 @@ def run(args) -> int:
     from ..tracking import FrameLog, track_path
     from ..trajectory import gfv_camera_path, gfv_object_points, gfv_pan_angle, parse_gates, parse_smooth
     from ..video import open_frames
-    from ._progress import Progress
+    from ..progress import Progress
 
     gates = parse_gates(args.gates)
     parse_smooth(args.smooth)
@@ -173,7 +173,7 @@ def run(args) -> int:
     log = FrameLog()
     raw_corners, ranges, n_err = [], [], 0
     size = cam = None
-    with results_writer(out / "frames.jsonl") as fh, Progress(len(src), "track") as bar:
+    with results_writer(out / "frames.jsonl") as fh, Progress("track", len(src)) as bar:
         for fr in src:
             status = ""
             if fr.image is None:

@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
 from ..errors import InputError
@@ -65,16 +64,11 @@ def register(sub) -> None:
     p.set_defaults(func=run)
 
 
-def tqdm_progress(desc, total):
-    from tqdm import tqdm
-
-    return tqdm(total=total, desc=desc, unit="it", file=sys.stderr, dynamic_ncols=True, leave=False)
-
-
 def run(args) -> int:
     from ..camera import check_hfov, parse_image_size
     from ..imageio import read_image
     from ..labels import make_marker_spec
+    from ..progress import Progress
 
     from ..atomic import check_output_dir
 
@@ -117,7 +111,7 @@ def run(args) -> int:
                        proposer_options=ProposerOptions(n_train=args.proposer_scenes, epochs=args.proposer_epochs,
                                                         max_roll_deg=args.max_roll, patch_steps=args.patch_steps,
                                                         seed=args.seed))
-    run_training(opt, progress_factory=tqdm_progress)
+    run_training(opt, progress_factory=Progress)
     print(Path(args.out) / "report.md")
     print((Path(args.out) / "report.md").read_text(encoding="utf-8"))
     return 0
