@@ -41,6 +41,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import InputError
+from .lsq import levenberg_marquardt
 
 DEFAULT_ANGLE_SIGMA_RAD = 0.003  # 1-sigma of the angle between two markers' directions
 DEFAULT_ROT_SIGMA_RAD = 0.03  # 1-sigma of a single marker's orientation (homography pose)
@@ -275,29 +276,11 @@ def _jacobian(p, args, h: float = 1e-6) -> np.ndarray:
 
 
 def _lm(p0, args, iters: int = 100) -> tuple[np.ndarray, float]:
-    p = np.asarray(p0, dtype=np.float64).copy()
-    r = _residuals(p, *args)
-    cost = float(r @ r)
-    lam = 1e-3
-    for _ in range(iters):
-        J = _jacobian(p, args)
-        A = J.T @ J
-        g = J.T @ r
-        step = np.linalg.solve(A + lam * np.diag(np.diag(A) + 1e-12), -g)
-        pn = p + step
-        rn = _residuals(pn, *args)
-        cn = float(rn @ rn)
-        if cn < cost:
-            p, r, lam = pn, rn, lam * 0.3
-            done = cost - cn < 1e-12 * (1 + cost) or np.linalg.norm(step) < 1e-10
-            cost = cn
-            if done:
-                break
-        else:
-            lam *= 10.0
-            if lam > 1e10:
-                break
-    return p, cost
+    """The camera position from ``p0`` by the package's one Levenberg-Marquardt solver
+    (``lsq.levenberg_marquardt``): ``(position (3,), sum of squared residuals)``."""
+    res = levenberg_marquardt(lambda p: _residuals(p, *args), lambda p: _jacobian(p, args), p0, max_iter=iters,
+                              gtol=1e-12, ftol=1e-12, xtol=1e-10)
+    return res.params, res.ssr
 
 
 def linear_starts(M, rho) -> list:
