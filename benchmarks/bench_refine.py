@@ -98,11 +98,12 @@ def render(template_bgr, spec, cfg, seed: int, n: int) -> list[tuple[np.ndarray,
 def make_refiners(template_bgr) -> dict:
     """``{name: f(gray, corners) -> (corners or None, score or None)}``."""
     from markerdepth.detect.classical import TemplateDetector
-    from markerdepth.detect.refine import QuadRefiner
+    from markerdepth.detect.refine import QuadRefiner, RefineConfig
 
     gray_t = cv2.cvtColor(template_bgr, cv2.COLOR_BGR2GRAY)
     det = TemplateDetector(gray_t)
-    q_bgr, q_grey = QuadRefiner(template_bgr), QuadRefiner(gray_t)
+    start_far = RefineConfig.coarse_start()  # from perturbed true corners, up to 12 px off
+    q_bgr, q_grey = QuadRefiner(template_bgr, start_far), QuadRefiner(gray_t, start_far)
 
     def old(gray, c):
         H = cv2.getPerspectiveTransform(det.outline.astype(np.float32), c.astype(np.float32))

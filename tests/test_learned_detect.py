@@ -10,9 +10,9 @@ import torch
 
 from helpers import default_template
 from markerdepth.detect import DetectorConfig, TemplateDetector
-from markerdepth.detect.learned import LearnedDetector, ProposerConfig, default_refine_config
+from markerdepth.detect.learned import LearnedDetector, ProposerConfig
 from markerdepth.detect.proposals import working_size
-from markerdepth.detect.refine import QuadRefiner
+from markerdepth.detect.refine import QuadRefiner, RefineConfig
 from markerdepth.models.proposer import make_targets
 
 TPL = default_template()
@@ -81,7 +81,7 @@ def _detector(proposer, **cfg):
     kp = TemplateDetector(TPL, DetectorConfig())
     tpl = cv2.resize(TPL, (kp.tw, kp.th), interpolation=cv2.INTER_AREA)
     return LearnedDetector(proposer, lambda p: np.zeros((len(p), 8), np.float32), kp,
-                           QuadRefiner(tpl, default_refine_config()), ProposerConfig(**cfg))
+                           QuadRefiner(tpl, RefineConfig()), ProposerConfig(**cfg))
 
 
 def _rms(a, b):

@@ -10,8 +10,8 @@ import pytest
 from markerdepth.camera import Camera, camera_from_metadata, load_camera_file, save_camera_file
 from markerdepth.data_gen.render import SceneConfig, SceneRenderer, _through_lens
 from markerdepth.detect import DetectorConfig, TemplateDetector
-from markerdepth.detect.learned import LearnedDetector, ProposerConfig, default_refine_config, self_similar_moves
-from markerdepth.detect.refine import QuadRefiner
+from markerdepth.detect.learned import LearnedDetector, ProposerConfig, self_similar_moves
+from markerdepth.detect.refine import QuadRefiner, RefineConfig
 from markerdepth.errors import InputError
 from test_learned_detect import TPL, PerfectProposer, _quad, _rms, _scene
 
@@ -29,7 +29,7 @@ def _learned(template, proposer, **cfg):
     kp = TemplateDetector(template, DetectorConfig())
     tpl = cv2.resize(template, (kp.tw, kp.th), interpolation=cv2.INTER_AREA)
     return LearnedDetector(proposer, lambda p: np.zeros((len(p), 8), np.float32), kp,
-                           QuadRefiner(tpl, default_refine_config()), ProposerConfig(**cfg))
+                           QuadRefiner(tpl, RefineConfig()), ProposerConfig(**cfg))
 
 
 # ------------------------------------------------------------------ Camera

@@ -52,7 +52,7 @@ def radial(est: np.ndarray, true: np.ndarray) -> float:
 
 @pytest.fixture(scope="module")
 def refiner():
-    return QuadRefiner(default_template())
+    return QuadRefiner(default_template(), RefineConfig.coarse_start())
 
 
 def pasted(width: int):
@@ -102,7 +102,7 @@ def test_exact_paste_round_trip(refiner, width, tol):
     area-averaging of the frame matches no template level exactly (a known 0.1-0.2 px residual)."""
     frame, true = pasted(width)
     rng = np.random.default_rng(width)
-    grey = QuadRefiner(cv2.cvtColor(default_template(), cv2.COLOR_BGR2GRAY))
+    grey = QuadRefiner(cv2.cvtColor(default_template(), cv2.COLOR_BGR2GRAY), RefineConfig.coarse_start())
     for q in (refiner, grey):
         for _ in range(2):
             c0 = perturb(true, rng, 3.0, 0.03)
@@ -173,7 +173,7 @@ def test_wrong_region_gets_low_correlation(refiner):
 
 
 def test_config_round_trip():
-    cfg = RefineConfig(max_pixels=500, deblur=False)
+    cfg = RefineConfig.coarse_start(max_pixels=500, deblur=False)
     assert RefineConfig(**cfg.to_dict()) == cfg
     frame, true = pasted(120)
     r = QuadRefiner(default_template(), cfg).refine(frame, perturb(true, np.random.default_rng(0)))
@@ -199,11 +199,9 @@ def test_robust_weights_keep_an_occluded_marker():
     corners within 0.2 px and the correlation near 1; without them the correlation drops by more
     than 0.2. (Blur matching is off here: an occluder's edge can pass for blur, a separate
     matter; measured on held-out scenes, weighting the blur's choice too did not help.)"""
-    from markerdepth.detect.learned import default_refine_config
-
     frame, true = pasted(170)
     occ = _occluded(frame, true, 0.1, 0)
-    base = {**default_refine_config().to_dict(), "deblur": False}
+    base = {**RefineConfig().to_dict(), "deblur": False}
     robust = QuadRefiner(default_template(), RefineConfig(**base))
     plain = QuadRefiner(default_template(), RefineConfig(**{**base, "prefit_iters": 0, "weighted_ecc": False}))
     rng = np.random.default_rng(4)
@@ -267,10 +265,8 @@ def test_corner_covariance_matches_the_scatter_over_noise():
     of the corners' actual scatter about the truth, per corner; a symmetric positive definite
     (8, 8) every time. (Rendered scenes' noise is blurred, JPEG-coded and resampled, hence
     correlated: there the default ``cov_scale`` of 2.5 is what matches, see docs/detector.md.)"""
-    from markerdepth.detect.learned import default_refine_config
-
     frame, true = pasted(120)
-    ref = QuadRefiner(default_template(), RefineConfig(**{**default_refine_config().to_dict(), "deblur": False,
+    ref = QuadRefiner(default_template(), RefineConfig(**{**RefineConfig().to_dict(), "deblur": False,
                                                           "cov_scale": 1.0}))
     rng = np.random.default_rng(7)
     errs, sig = [], []
@@ -289,10 +285,8 @@ def test_corner_covariance_matches_the_scatter_over_noise():
 def test_corner_covariance_grows_where_a_corner_is_covered():
     """A flat patch over the lower right corner (BR, index 2): that corner's reported sigma is the
     largest and at least twice what it is on the uncovered marker; more noise, more sigma."""
-    from markerdepth.detect.learned import default_refine_config
-
     frame, true = pasted(170)
-    ref = QuadRefiner(default_template(), RefineConfig(**{**default_refine_config().to_dict(), "deblur": False}))
+    ref = QuadRefiner(default_template(), RefineConfig(**{**RefineConfig().to_dict(), "deblur": False}))
 
     def sig(img):
         r = ref.refine(img, true + 0.7)

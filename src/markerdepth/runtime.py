@@ -16,7 +16,7 @@ import numpy as np
 from .camera import Camera, camera_from_metadata, check_hfov, load_camera_file
 from .contract import IMAGE_INPUT, PATCH_INPUT, RANGE_INPUTS
 from .detect import Detection, DetectorConfig, TemplateDetector
-from .detect.learned import LearnedDetector, ProposerConfig, default_refine_config
+from .detect.learned import LearnedDetector, ProposerConfig
 from .detect.refine import QuadRefiner, RefineConfig
 from .errors import InputError, MarkerDepthError, ModelFileError
 from .geometry import edge_lengths, rigid_shape_residual
@@ -98,7 +98,7 @@ class Ranger:
                 pcfg = self._config(ProposerConfig, "proposer")
                 tpl = template if template.shape[:2] == self.detector.template.shape else cv2.resize(
                     template, (self.detector.tw, self.detector.th), interpolation=cv2.INTER_AREA)
-                refiner = QuadRefiner(tpl, self._config(RefineConfig, "refine", default_refine_config().to_dict()))
+                refiner = QuadRefiner(tpl, self._config(RefineConfig, "refine", RefineConfig().to_dict()))
                 self.learned = LearnedDetector(self._run_proposer, self._run_patch, self.detector, refiner, config=pcfg,
                                                geometry=network_geometry(self.metadata))
         self.detector_kind = "learned" if self.learned is not None else "classical"

@@ -29,20 +29,7 @@ from ..errors import InputError
 from .classical import Detection, TemplateDetector, quad_ok
 from .proposals import apply_patch_correction, decode_proposals, extract_patches, to_frame_px, working_size
 from ..geometry import apply_homography, edge_lengths, homography_4pt
-from .refine import QuadRefiner, RefineConfig
-
-
-def default_refine_config() -> RefineConfig:
-    """The refiner settings the learned detector uses. Its corners start within a few percent
-    of the truth: a short smoothed first stage at full resolution (no half-resolution step),
-    the frame's blur matched before the fine stage (motion streaks only when no Gaussian
-    explains it to 0.97), 600 sampled pixels. Occluders: robust appearance weights before the
-    first step and a correlation weighted by them; corners may move up to half the shortest
-    side (proposals of foreshortened markers are that far off). Measured on 300 held-out
-    scenes (``docs/detector.md``)."""
-    return RefineConfig(coarse_min_side_px=1e9, deblur_after_fine=False, max_pixels=600, prefit_iters=3,
-                        weighted_ecc=True, huber_iters=1, max_shift_frac=0.5, motion_below=0.97,
-                        coarse_iters=4, fine_iters=6)
+from .refine import QuadRefiner
 
 
 @dataclass

@@ -53,39 +53,59 @@ from ._refine_core import Level, blur_bank, edge_distance, lsq, lsq_normal, scal
 
 @dataclass
 class RefineConfig:
-    """Tunable refiner settings."""
+    """Tunable refiner settings; the defaults are the runtime's (the learned detector's: its
+    corners start within a few percent of the truth). :meth:`coarse_start` gives the settings
+    for starts further off (a coarse half-resolution stage first, more iterations).
+
+    The defaults: a short smoothed first stage at full resolution (no half-resolution step), the
+    frame's blur matched before the fine stage (motion streaks only when no Gaussian explains it
+    to 0.97), 600 sampled pixels. Occluders: robust appearance weights before the first step and
+    a correlation weighted by them; corners may move up to half the shortest side (proposals of
+    foreshortened markers are that far off). Measured on 300 held-out scenes (``docs/detector.md``).
+    """
 
     max_side_px: int = 160         # larger markers are fitted area-downscaled by round(longer side / this)
-    max_pixels: int = 1000         # Gauss-Newton on at most this many template pixels (even subsample)
+    max_pixels: int = 600          # Gauss-Newton on at most this many template pixels (even subsample)
     coarse_pixels: int = 600       # ... in the coarse stage
     rim_px: float = 1.5            # frame px inside the outline left out (anti-aliased edge)
-    coarse_min_side_px: float = 40.0  # a half-resolution stage first when the marker is at least this big
+    coarse_min_side_px: float = 1e9  # a half-resolution stage first when the marker is at least this big
     coarse_sigma: float = 1.0      # smoothing (template px) of the coarse stage (x 2 without the half step)
     fine_sigma: float = 0.6        # smoothing (template px) of the fine stage
     match_blur: float = 0.25       # extra template variance per ((level / frame scale)^2 - 1)
-    coarse_iters: int = 8
-    fine_iters: int = 8
+    coarse_iters: int = 4
+    fine_iters: int = 6
     coarse_eps_px: float = 0.05    # a stage stops when no corner moves more than this (stage px)
     fine_eps_px: float = 0.01
     max_step_frac: float = 0.1     # a Gauss-Newton step moving a corner by more than this share of the template is damped
     huber: float = 1.5             # Huber threshold (robust standard deviations), first iterations
     tukey: float = 4.0             # Tukey biweight threshold afterwards (0: Huber throughout)
-    huber_iters: int = 3
-    prefit_iters: int = 0          # robust appearance-only fits at the start geometry (weights for the first step)
-    weighted_ecc: bool = False     # the correlation weighted by the final robust weights (occluders left out)
+    huber_iters: int = 1
+    prefit_iters: int = 3          # robust appearance-only fits at the start geometry (weights for the first step)
+    weighted_ecc: bool = True      # the correlation weighted by the final robust weights (occluders left out)
     deblur: bool = True            # estimate the frame's blur (Gaussian or linear streak) and match it
-    deblur_after_fine: bool = True  # estimate it after the fine stage and refit (else before it: faster)
+    deblur_after_fine: bool = False  # estimate it after the fine stage and refit (else before it: faster)
     refit_iters: int = 4           # iterations of that refit
     deblur_min_sigma: float = 0.4  # a Gaussian blur below this (template px) is not refitted
     deblur_below: float = 0.995    # ... when the sharp template's correlation is below this
     deblur_min_gain: float = 0.003  # a kernel must raise the correlation by this
-    motion_below: float = 1.0      # motion streaks are tried only when the best Gaussian correlates below this
+    motion_below: float = 0.97     # motion streaks are tried only when the best Gaussian correlates below this
     max_shift_px: float = 8.0      # refused when a corner moves further than this ...
-    max_shift_frac: float = 0.15   # ... or this share of the marker's shortest side, whichever is larger
+    max_shift_frac: float = 0.5    # ... or this share of the marker's shortest side, whichever is larger
     min_side_px: float = 6.0       # initial / refined quads with a shorter side are refused
     min_pixels: int = 40           # fewer usable template pixels than this: refused
     cov_scale: float = 2.5         # the corner covariance's standard deviations are multiplied by this (measured:
     # the median Mahalanobis distance of the learned detector's corners on 2 x 300 held-out scenes: 2.64 and 2.30)
+
+    @classmethod
+    def coarse_start(cls, **overrides) -> "RefineConfig":
+        """Settings for corners that start far off (the keypoint detector's, a perturbed truth):
+        a half-resolution stage first for markers of 40 px and more, 1000 sampled pixels, 8 + 8
+        iterations, three Huber iterations, the blur matched after the fine stage, no robust
+        pre-fit or weighted correlation, corners allowed to move 15 % of the shortest side."""
+        base = dict(coarse_min_side_px=40.0, deblur_after_fine=True, max_pixels=1000, prefit_iters=0,
+                    weighted_ecc=False, huber_iters=3, max_shift_frac=0.15, motion_below=1.0, coarse_iters=8,
+                    fine_iters=8)
+        return cls(**{**base, **overrides})
 
     @classmethod
     def from_dict(cls, d: dict | None, source: str = "RefineConfig") -> "RefineConfig":
