@@ -78,7 +78,7 @@ def test_a_degenerate_camera_is_refused_and_a_non_finite_range_is_never_found(ti
     monkeypatch.setattr(r, "regress", nan_range)
     res = r.range(img)
     assert not res["found"] and res["range_m"] is None and "non-finite" in res["reason"]
-    json.dumps(res, allow_nan=False)
+    json.dumps(res.to_dict(), allow_nan=False)
 
 
 def test_output_paths_are_checked_before_any_work(tmp_path, capsys):

@@ -37,7 +37,7 @@ def test_runtime_never_imports_torch(tiny_model, tmp_path):
         from markerdepth import Ranger
         from markerdepth.cli import main
         r = Ranger({str(tiny_model)!r}, hfov_deg=62)
-        res = [r.range({str(tmp_path)!r} + f'/s{{i}}.jpg') for i in range(4)]
+        res = [r.range({str(tmp_path)!r} + f'/s{{i}}.jpg').to_dict() for i in range(4)]
         bad = [m for m in sys.modules if m.split('.')[0] in ('torch', 'kornia', 'onnx')]
         print(json.dumps({{"res": res, "bad": bad}}))
     """)
@@ -202,3 +202,27 @@ def test_a_found_quad_that_is_no_view_of_the_marker_is_refused(tiny_model):
     r.detect = lambda image: Detection(True, true, score=0.9, extra={"ideal_corners": true})
     res = r.range(img)
     assert res["found"] is True and abs(res["range_m"] - float(np.linalg.norm([0.1, 0.0, 1.5]))) < 0.02
+
+
+def test_range_result_is_typed_and_its_dict_is_the_results_line(tiny_model):
+    """``Ranger.range`` returns a ``RangeResult``: typed fields, ``to_dict()`` the results
+    file's line (the conventions' fields in their order; ``ms``/``reason``/``error`` only when
+    set), and read access as that dict for older callers."""
+    from markerdepth.runtime import NUMERIC_FIELDS, RangeResult, empty_result
+
+    rng = np.random.default_rng(5)
+    R, t = random_pose(rng, 0.8, 1.5, 20)
+    img, _ = warp_scene(default_template(), R, t, camera(), seed=3)
+    r = Ranger(tiny_model, hfov_deg=62)
+    res = r.range(img, name="a.jpg")
+    assert isinstance(res, RangeResult) and res.found and res.image == "a.jpg"
+    d = res.to_dict()
+    assert list(d) == ["image", "found", *NUMERIC_FIELDS, "corner_sigma_px", "corners_px", "score", "position_m",
+                       "rotation", "ms"]
+    assert res.range_m == d["range_m"] == res["range_m"] and abs(res.range_m - np.linalg.norm(t)) < 0.05 * res.range_m
+    json.dumps(d, allow_nan=False)
+    miss = r.range(np.full((480, 640, 3), 128, np.uint8), name="grey.jpg")
+    assert not miss.found and miss.range_m is None and miss.get("reason")
+    assert list(miss.to_dict())[:9] == ["image", "found", *NUMERIC_FIELDS, "corners_px"]
+    bad = empty_result("x.jpg", error="cannot read").to_dict()
+    assert bad["error"] == "cannot read" and "reason" not in bad and "ms" not in bad

@@ -110,7 +110,10 @@ def results_writer(path):
 
 
 def json_safe(obj):
-    """NaN and infinities to None (JSON has no NaN), recursively; NumPy scalars to Python."""
+    """NaN and infinities to None (JSON has no NaN), recursively; NumPy scalars to Python; a
+    result object (``to_dict()``, e.g. ``RangeResult``) as its dict."""
+    if hasattr(obj, "to_dict") and callable(obj.to_dict):
+        obj = obj.to_dict()
     if isinstance(obj, dict):
         return {str(k): json_safe(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):

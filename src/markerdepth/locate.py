@@ -189,7 +189,8 @@ class Observation:
 
 
 def observation_from_result(name: str, result: dict) -> Observation | None:
-    """An ``Observation`` from a runtime result dict, or None when the marker was not found."""
+    """An ``Observation`` from a runtime result (a ``RangeResult`` or its dict, as the results
+    files hold it), or None when the marker was not found."""
     if not result.get("found") or result.get("range_m") is None:
         return None
     rng = float(result["range_m"])

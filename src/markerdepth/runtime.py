@@ -3,11 +3,12 @@ exported ONNX model. Needs only NumPy, OpenCV and ONNX Runtime.
 
     from markerdepth import Ranger
     ranger = Ranger("run/marker.onnx", hfov_deg=62)
-    result = ranger.range("frame.jpg")      # dict, fields as in the conventions
+    result = ranger.range("frame.jpg")      # RangeResult; result.to_dict(): the conventions' fields
 """
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable, Iterator
 
@@ -36,13 +37,66 @@ SHAPE_MIN_PX = 1.0
 NUMERIC_FIELDS = ("range_m", "depth_m", "view_angle_deg", "tilt_deg", "pan_deg", "range_sigma_m")
 
 
-def empty_result(name: str | None, **extra) -> dict:
-    """A result for a frame where the marker was not found: numeric fields are null."""
-    r = {"image": name, "found": False}
-    r.update({k: None for k in NUMERIC_FIELDS})
-    r.update({"corners_px": None, "corner_sigma_px": None, "score": 0.0, "position_m": None, "rotation": None})
-    r.update(extra)
-    return r
+@dataclass
+class RangeResult:
+    """One image's result (``Ranger.range``). ``to_dict()`` is the results-file line (the
+    conventions' fields, strict JSON: a found result holds only finite numbers). It also reads
+    like that dict (``result["range_m"]``, ``result.get("reason")``) for code written against
+    the dicts earlier versions returned.
+
+    ``range_m`` (camera centre to marker centre), ``depth_m``, ``view_angle_deg``, ``tilt_deg``,
+    ``pan_deg``, ``range_sigma_m``: None when not found; ``corners_px`` (4 x [x, y], raw px,
+    TL TR BR BL), ``corner_sigma_px`` (4), ``position_m`` (3, marker centre in the camera
+    frame), ``rotation`` (3 x 3, marker to camera); ``score`` in [0, 1]; ``ms`` the time taken;
+    ``reason`` why it was not found, ``error`` why the image could not be read.
+    """
+
+    image: str | None
+    found: bool = False
+    range_m: float | None = None
+    depth_m: float | None = None
+    view_angle_deg: float | None = None
+    tilt_deg: float | None = None
+    pan_deg: float | None = None
+    range_sigma_m: float | None = None
+    corners_px: list | None = None
+    corner_sigma_px: list | None = None
+    score: float = 0.0
+    position_m: list | None = None
+    rotation: list | None = None
+    ms: float | None = None
+    reason: str | None = None
+    error: str | None = None
+
+    def to_dict(self) -> dict:
+        """The results-file fields (``ms``, ``reason`` and ``error`` only when set)."""
+        d = {"image": self.image, "found": self.found, **{k: getattr(self, k) for k in NUMERIC_FIELDS}}
+        if self.found:  # the order earlier versions wrote
+            d.update(corner_sigma_px=self.corner_sigma_px, corners_px=self.corners_px)
+        else:
+            d.update(corners_px=self.corners_px, corner_sigma_px=self.corner_sigma_px)
+        d.update(score=self.score, position_m=self.position_m, rotation=self.rotation)
+        d.update({k: getattr(self, k) for k in ("ms", "reason", "error") if getattr(self, k) is not None})
+        return d
+
+    # read access as the dict of to_dict()
+    def __getitem__(self, key: str):
+        return self.to_dict()[key]
+
+    def get(self, key: str, default=None):
+        return self.to_dict().get(key, default)
+
+    def __contains__(self, key) -> bool:
+        return key in self.to_dict()
+
+    def keys(self):
+        return self.to_dict().keys()
+
+
+def empty_result(name: str | None, **extra) -> RangeResult:
+    """A result for a frame where the marker was not found (``reason``) or that could not be
+    read (``error``): numeric fields are None."""
+    return RangeResult(name, **extra)
 
 
 class Ranger:
@@ -207,8 +261,8 @@ class Ranger:
         return {n: np.asarray(v, np.float64) for n, v in zip(self.output_names, outs)}
 
     # ------------------------------------------------------------- whole
-    def range(self, image, name: str | None = None) -> dict:
-        """Range one image (path, or grey/BGR/BGRA array). Returns a result dict (conventions).
+    def range(self, image, name: str | None = None) -> RangeResult:
+        """Range one image (path, or grey/BGR/BGRA array). Returns a :class:`RangeResult`.
 
         A path that cannot be read raises ``ImageReadError``; ``range_many`` turns that into
         an ``error`` entry and goes on.
@@ -238,28 +292,25 @@ class Ranger:
             return empty_result(name, ms=round((time.perf_counter() - t0) * 1000, 2),
                                 reason=f"not a view of the marker for this camera: its best pose misses the corners "
                                        f"by {miss:.1f} px RMS (limit {limit:.1f})")
-        res = {"image": name, "found": True}
-        for k in NUMERIC_FIELDS:
-            res[k] = float(est[k][0])
-        res["corner_sigma_px"] = None
+        num = {k: float(est[k][0]) for k in NUMERIC_FIELDS}
+        corner_sigma = None
         if cov is not None:
             var = float(propagated_variance(est["range_m"][None], cov[None])[0])
-            res["range_sigma_m"] = float(np.hypot(res["range_sigma_m"], np.sqrt(var)))
-            res["corner_sigma_px"] = np.round(corner_sigmas(det.extra.get("corner_cov", cov)), 3).tolist()
-        bad = [k for k in NUMERIC_FIELDS if not np.isfinite(res[k])]
+            num["range_sigma_m"] = float(np.hypot(num["range_sigma_m"], np.sqrt(var)))
+            corner_sigma = np.round(corner_sigmas(det.extra.get("corner_cov", cov)), 3).tolist()
+        bad = [k for k in NUMERIC_FIELDS if not np.isfinite(num[k])]
         if bad or not np.all(np.isfinite(est["position_m"][0])):
             # a degenerate camera or quad: never a found result holding a non-finite number
             return empty_result(name, ms=round((time.perf_counter() - t0) * 1000, 2),
                                 reason=f"non-finite estimate ({', '.join(bad) or 'position_m'}): check the camera")
-        res["corners_px"] = np.round(det.corners, 3).tolist()
-        res["score"] = round(float(det.score), 4)
-        res["position_m"] = [float(v) for v in est["position_m"][0]]
-        res["rotation"] = np.round(est["rotation"][0], 6).tolist()
-        res["ms"] = round((time.perf_counter() - t0) * 1000, 2)
-        return res
+        return RangeResult(name, True, **num, corners_px=np.round(det.corners, 3).tolist(),
+                           corner_sigma_px=corner_sigma, score=round(float(det.score), 4),
+                           position_m=[float(v) for v in est["position_m"][0]],
+                           rotation=np.round(est["rotation"][0], 6).tolist(),
+                           ms=round((time.perf_counter() - t0) * 1000, 2))
 
-    def range_many(self, paths: Iterable) -> Iterator[dict]:
-        """Range many image files; an unreadable one yields ``{"image", "found": False, "error"}``."""
+    def range_many(self, paths: Iterable) -> Iterator[RangeResult]:
+        """Range many image files; an unreadable one yields a result with ``error`` set."""
         for p in paths:
             try:
                 yield self.range(p)

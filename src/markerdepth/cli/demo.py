@@ -87,8 +87,8 @@ def run(args) -> int:
     n_found = 0
     with open(out / "results.jsonl", "w", encoding="utf-8") as fh:
         for res in ranger.range_many(paths):
-            fh.write(json.dumps(res, allow_nan=False) + "\n")
-            n_found += bool(res.get("found"))
+            fh.write(json.dumps(res.to_dict(), allow_nan=False) + "\n")
+            n_found += res.found
     say(f"    {len(paths)} images, marker found in {n_found} -> {out / 'results.jsonl'}")
 
     say("4/4 evaluating every method on the same detections")

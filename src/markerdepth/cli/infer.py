@@ -74,13 +74,13 @@ def range_with_all(rangers, path) -> list[dict]:
     try:
         img = read_image(path, gray=not any(r.wants_colour for r in rangers))
     except MarkerDepthError as e:
-        return [empty_result(str(path), error=str(e)) for _ in rangers]
+        return [empty_result(str(path), error=str(e)).to_dict() for _ in rangers]
     out = []
     for r in rangers:
         try:
-            out.append(r.range(img, name=str(path)))
+            out.append(r.range(img, name=str(path)).to_dict())
         except MarkerDepthError as e:
-            out.append(empty_result(str(path), error=str(e)))
+            out.append(empty_result(str(path), error=str(e)).to_dict())
     return out
 
 

@@ -78,7 +78,7 @@ def run(args) -> int:
     seen, obs = {}, []
     for name, r in rangers.items():
         res = r.range(img, name=str(args.image))
-        seen[name] = {k: res.get(k) for k in ("found", "range_m", "range_sigma_m", "score", "corners_px")}
+        seen[name] = {k: getattr(res, k) for k in ("found", "range_m", "range_sigma_m", "score", "corners_px")}
         o = observation_from_result(name, res)
         if o is not None:
             obs.append(o)

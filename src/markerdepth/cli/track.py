@@ -194,6 +194,7 @@ def run(args) -> int:
                     res = empty_result(fr.name, error=str(e))
                     status = f"unreadable: {e}"
                     n_err += 1
+            res = res.to_dict()
             res["frame"] = fr.index
             found = bool(res.get("found")) and res.get("rotation") is not None
             ranger.set_track_hint(res["corners_px"] if found else None)
