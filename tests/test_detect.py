@@ -93,7 +93,7 @@ def test_large_frames_are_searched_downscaled_and_refined(detector):
     K = camera(62, (2560, 1920))
     img, truth = warp_scene(default_template(), R, t, K, size=(2560, 1920), seed=4)
     det = detector.detect(img)
-    assert det.found and det.extra.get("downscaled") == 0.5
+    assert det.found and det.downscaled == 0.5
     side = np.linalg.norm(truth[1] - truth[0])
     assert np.sqrt(((det.corners - truth) ** 2).sum(1).mean()) < 0.005 * side  # of a ~530 px wide marker
 

@@ -93,7 +93,7 @@ def test_refines_a_coarse_proposal_to_subpixel():
     img = _scene([q])
     det = _detector(PerfectProposer([q], (640, 480), error=2.0)).detect(img)
     assert det.found, det.reason
-    assert det.extra["model"] == "learned/direct" and det.extra["copies"] == 1
+    assert det.model == "learned/direct" and det.copies == 1
     assert _rms(det.corners, q) < 0.3
     assert 0.0 < det.score <= 1.0 and det.ecc > 0.9
 
@@ -109,10 +109,10 @@ def test_two_copies_best_returned_and_counted():
     a, b = _quad(170, 200, 180, 135), _quad(480, 260, 110, 82)
     img = _scene([a, b], seed=1)
     det = _detector(PerfectProposer([a, b], (640, 480))).detect(img)
-    assert det.found and det.extra["copies"] == 2
+    assert det.found and det.copies == 2
     best, other = (a, b) if _rms(det.corners, a) < _rms(det.corners, b) else (b, a)
     assert _rms(det.corners, best) < 0.3
-    assert _rms(det.extra["others"][0], other) < 0.5
+    assert _rms(det.others[0], other) < 0.5
 
 
 def test_a_weak_second_peak_is_screened_not_refined():
@@ -132,7 +132,7 @@ def test_a_weak_second_peak_is_screened_not_refined():
 
         det.refiner.refine = counted
         out = det.detect(img)
-        assert out.found and out.extra["copies"] == 1 and _rms(out.corners, q) < 0.3
+        assert out.found and out.copies == 1 and _rms(out.corners, q) < 0.3
         calls[screen] = n[0]
     assert calls == {0.3: 1, 0.0: 2}
 
@@ -142,11 +142,11 @@ def test_tracking_hint_skips_the_proposer():
     img = _scene([q], seed=2)
     prop = PerfectProposer([q], (640, 480))
     det = _detector(prop).detect(img, hint=q + 1.5)
-    assert det.found and det.extra["model"] == "learned/track" and prop.calls == 0
+    assert det.found and det.model == "learned/track" and prop.calls == 0
     assert _rms(det.corners, q) < 0.3
     # a hint where the marker is not: the proposer runs and finds it
     det = _detector(prop).detect(img, hint=_quad(100, 100, 60, 45))
-    assert det.found and det.extra["model"] == "learned/direct" and prop.calls == 1
+    assert det.found and det.model == "learned/direct" and prop.calls == 1
 
 
 @pytest.mark.parametrize("gain,offset,found", [(0.15, 0.0, True), (0.0, 0.0, False), (0.0, 255.0, False),
@@ -232,7 +232,7 @@ def test_a_turned_tag_proposed_with_relabelled_corners_is_found():
         assert out.found, out.reason
         # the right labelling (a wrong one is ~170 px off); on this pasted two-level tag the fit
         # itself drifts by a few px (rendered tags: 0.19 px median, benchmarks/README.md)
-        assert out.extra["model"] == "learned/turned" and _rms(out.corners, q) < 17
+        assert out.model == "learned/turned" and _rms(out.corners, q) < 17
         off = _detector(PerfectProposer([wrong], (640, 480)), region_keypoints=False, try_rotations=False)
         res = off.detect(img)
         assert not res.found or _rms(res.corners, q) > 100

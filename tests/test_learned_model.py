@@ -98,7 +98,7 @@ def test_range_sigma_holds_the_corners_share(tiny_learned_model):
     r = Ranger(tiny_learned_model, hfov_deg=62)
     img, _ = _scenes(1, seed=11)[0]
     det = r.detect(img)
-    assert det.found and det.extra["corner_cov"].shape == (8, 8)
+    assert det.found and det.corner_cov.shape == (8, 8)
     res = r.range(img)
     k = r.intrinsics(img.shape[1], img.shape[0])[None]
     c = det.corners.ravel()
@@ -107,12 +107,12 @@ def test_range_sigma_holds_the_corners_share(tiny_learned_model):
         d = np.zeros(8)
         d[i] = 1.0
         J[i] = (r.regress((c + d).reshape(1, 4, 2), k)["range_m"][0] - r.regress((c - d).reshape(1, 4, 2), k)["range_m"][0]) / 2
-    share = math.sqrt(J @ det.extra["corner_cov"] @ J)
+    share = math.sqrt(J @ det.corner_cov @ J)
     model_sigma = r.regress(det.corners[None], k)["range_sigma_m"][0]
     assert res["range_sigma_m"] == pytest.approx(math.hypot(model_sigma, share), rel=0.05)
     assert share > 0 and res["range_sigma_m"] > model_sigma
     assert len(res["corner_sigma_px"]) == 4 and all(0 < s < 5 for s in res["corner_sigma_px"])
-    assert np.allclose(res["corner_sigma_px"], np.sqrt(np.diag(det.extra["corner_cov"]).reshape(4, 2).sum(1)), atol=1e-3)
+    assert np.allclose(res["corner_sigma_px"], np.sqrt(np.diag(det.corner_cov).reshape(4, 2).sum(1)), atol=1e-3)
     report = json.loads((tiny_learned_model.parent / "report.json").read_text())
     assert 0.4 < report["validation"]["sigma"]["within_1_sigma"] < 0.95
 

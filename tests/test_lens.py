@@ -125,12 +125,12 @@ def test_detector_through_the_lens_is_exact_where_a_homography_on_raw_pixels_is_
     prop = PerfectProposer([raw_true], (640, 480), error=2.0)
     det = _learned(TPL, prop).detect(img, lens=CAM)
     assert det.found, det.reason
-    assert _rms(det.extra["ideal_corners"], q) < 0.2 and _rms(det.corners, raw_true) < 0.2
+    assert _rms(det.ideal_corners, q) < 0.2 and _rms(det.corners, raw_true) < 0.2
     naive = _learned(TPL, PerfectProposer([raw_true], (640, 480), error=2.0)).detect(img)
     # without the lens model the fit is a compromise across the bent outline
     if naive.found:
-        assert _rms(CAM.undistort_points(naive.corners), q) > 2 * _rms(det.extra["ideal_corners"], q)
-    cov = det.extra["corner_cov"]
+        assert _rms(CAM.undistort_points(naive.corners), q) > 2 * _rms(det.ideal_corners, q)
+    cov = det.corner_cov
     assert cov.shape == (8, 8) and np.all(np.linalg.eigvalsh(cov) > 0)
 
 

@@ -194,12 +194,12 @@ def test_a_found_quad_that_is_no_view_of_the_marker_is_refused(tiny_model):
     r = Ranger(tiny_model, hfov_deg=62)
     img = np.full((480, 640, 3), 128, np.uint8)
     squashed = np.array([[220, 200], [420, 200], [420, 265], [220, 265]], np.float64)
-    r.detect = lambda image: Detection(True, squashed, score=0.9, extra={"ideal_corners": squashed})
+    r.detect = lambda image: Detection(True, squashed, score=0.9, ideal_corners=squashed)
     res = r.range(img)
     assert res["found"] is False and "not a view of the marker" in res["reason"]
     true = project_points(marker_object_points(0.4, 0.3), rotation_from_angles(30, 10, 5), np.array([0.1, 0.0, 1.5]),
                           r.intrinsics(640, 480))
-    r.detect = lambda image: Detection(True, true, score=0.9, extra={"ideal_corners": true})
+    r.detect = lambda image: Detection(True, true, score=0.9, ideal_corners=true)
     res = r.range(img)
     assert res["found"] is True and abs(res["range_m"] - float(np.linalg.norm([0.1, 0.0, 1.5]))) < 0.02
 

@@ -59,7 +59,7 @@ _STATE: dict = {}
 def make_detect(template_bgr: np.ndarray, det: DetectorConfig | str | Path, camera: dict | None = None):
     """A function ``BGR uint8 image -> Detection``: the classical detector for a
     ``DetectorConfig``, or the runtime's detector of a model file (a path), learned included
-    (with the model's own camera and lens). ``Detection.extra["ideal_corners"]`` is set: the
+    (with the model's own camera and lens). ``Detection.ideal_corners`` is set: the
     corners in the ideal camera's pixels (``camera``: ``Camera.to_dict()`` of the frames, for the
     classical detector; a model file knows its own)."""
     if isinstance(det, DetectorConfig):
@@ -74,7 +74,7 @@ def make_detect(template_bgr: np.ndarray, det: DetectorConfig | str | Path, came
             d = td.detect(cv2.cvtColor(img, cv2.COLOR_BGR2GRAY) if img.ndim == 3 else img)
             if d.found:
                 cam = None if lens is None else lens.scaled(img.shape[1], img.shape[0])
-                d.extra["ideal_corners"] = d.corners if cam is None else cam.undistort_points(d.corners)
+                d.ideal_corners = d.corners if cam is None else cam.undistort_points(d.corners)
             return d
 
         return detect
@@ -102,8 +102,8 @@ def _render_detect(index: int) -> tuple[dict, np.ndarray | None, np.ndarray | No
     det = _STATE["detect"](img)
     if not det.found:
         return label, None, None
-    return label, det.extra.get("ideal_corners", det.corners), det.extra.get("ideal_corner_cov",
-                                                                          det.extra.get("corner_cov"))
+    cov = det.ideal_corner_cov if det.ideal_corner_cov is not None else det.corner_cov
+    return label, det.ideal_corners if det.ideal_corners is not None else det.corners, cov
 
 
 def synthetic_detections(template_bgr: np.ndarray, width_m: float, height_m: float, config, n: int, seed: int,
@@ -188,7 +188,7 @@ def captured_detections(label_files, detect, progress=None) -> CapturedSet:
             if not det.found:
                 errors.append((str(rec.image), f"marker not found ({det.reason})"))
                 continue
-            corners.append(det.extra.get("ideal_corners", det.corners))
+            corners.append(det.ideal_corners if det.ideal_corners is not None else det.corners)
             ranges.append(rec.range_m)
             sizes.append((img.shape[1], img.shape[0]))
             paths.append(str(rec.image))

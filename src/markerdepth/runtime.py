@@ -223,7 +223,7 @@ class Ranger:
 
     def detect(self, image) -> Detection:
         """Detect the marker in a grey or BGR array (tracking hint first, if set).
-        ``Detection.extra["ideal_corners"]`` holds the corners in the ideal camera's pixels."""
+        ``Detection.ideal_corners`` holds the corners in the ideal camera's pixels."""
         if self.learned is not None:
             img = np.asarray(image)
             if not (img.dtype == np.uint8 and (img.ndim == 2 or (img.ndim == 3 and img.shape[2] == 3))):
@@ -234,7 +234,7 @@ class Ranger:
         det = self._detect_classical(img)
         if det.found:  # keypoints and ECC on the raw frame; the geometry wants ideal px
             lens = self._lens(img.shape[1], img.shape[0])
-            det.extra["ideal_corners"] = det.corners if lens is None else lens.undistort_points(det.corners)
+            det.ideal_corners = det.corners if lens is None else lens.undistort_points(det.corners)
         return det
 
     def _detect_classical(self, image) -> Detection:
@@ -280,8 +280,8 @@ class Ranger:
             return empty_result(name, ms=round((time.perf_counter() - t0) * 1000, 2), reason=det.reason)
         cam = self.camera_for(w, h)
         intr = cam.intrinsics
-        ideal = det.extra["ideal_corners"]  # both detectors' (Ranger.detect)
-        cov = det.extra.get("ideal_corner_cov", det.extra.get("corner_cov"))
+        ideal = det.ideal_corners  # both detectors' (Ranger.detect)
+        cov = det.ideal_corner_cov if det.ideal_corner_cov is not None else det.corner_cov
         if cov is None:
             est = self.regress(ideal[None], intr[None])
         else:  # the quad and its 16 one-coordinate nudges in one call: the corners' share of the sigma
@@ -297,7 +297,7 @@ class Ranger:
         if cov is not None:
             var = float(propagated_variance(est["range_m"][None], cov[None])[0])
             num["range_sigma_m"] = float(np.hypot(num["range_sigma_m"], np.sqrt(var)))
-            corner_sigma = np.round(corner_sigmas(det.extra.get("corner_cov", cov)), 3).tolist()
+            corner_sigma = np.round(corner_sigmas(det.corner_cov if det.corner_cov is not None else cov), 3).tolist()
         bad = [k for k in NUMERIC_FIELDS if not np.isfinite(num[k])]
         if bad or not np.all(np.isfinite(est["position_m"][0])):
             # a degenerate camera or quad: never a found result holding a non-finite number

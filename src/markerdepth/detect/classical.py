@@ -61,7 +61,15 @@ class DetectorConfig:
 
 @dataclass
 class Detection:
-    """Result of one detection. ``corners`` is ``(4, 2)`` float64 px (TL, TR, BR, BL) or None."""
+    """Result of one detection (both detectors'). ``corners``: ``(4, 2)`` float64 raw frame px
+    (TL, TR, BR, BL) or None; ``ideal_corners``: the same in the ideal (undistorted) camera's
+    pixels (``Ranger.detect`` fills it for both detectors; the range is computed from them);
+    ``corner_cov`` / ``ideal_corner_cov``: ``(8, 8)`` px^2 covariance of the corners
+    (``x0, y0, ..., y3``; the learned detector's refiner, see ``RefineResult.corner_cov``) or
+    None; ``model``: how it was found (``homography``, ``affine+ecc``, ``learned/direct``,
+    ``learned/turned``, ``learned/keypoints``, ``learned/track``, ...); ``copies``: the copies of
+    the marker that passed every gate, ``others`` the corners of the ones not returned;
+    ``downscaled``: the scale a large frame was searched at (keypoints), None when it was not."""
 
     found: bool
     corners: np.ndarray | None = None
@@ -71,7 +79,13 @@ class Detection:
     ecc: float | None = None
     ms: float = 0.0
     reason: str = ""
-    extra: dict = field(default_factory=dict)
+    model: str = ""
+    ideal_corners: np.ndarray | None = None
+    corner_cov: np.ndarray | None = None
+    ideal_corner_cov: np.ndarray | None = None
+    copies: int = 1
+    others: list = field(default_factory=list)
+    downscaled: float | None = None
 
 
 def quad_ok(corners: np.ndarray, image_size: tuple[int, int], min_side: float) -> str:
@@ -241,7 +255,7 @@ class TemplateDetector:
                 refined, ecc = self._refine(gray, H, c) if self.config.refine else (None, det.ecc)
                 det.corners = c if refined is None else refined
                 det.ecc = det.ecc if ecc is None else ecc
-                det.extra["downscaled"] = float(s)
+                det.downscaled = float(s)
         else:
             det = self._detect(gray, roi)
         det.ms = (time.perf_counter() - t0) * 1000.0
@@ -286,7 +300,7 @@ class TemplateDetector:
             if refine and self.config.refine:
                 H = cv2.getPerspectiveTransform(self.outline.astype(np.float32), q.astype(np.float32))
                 refined, ecc = self._refine(gray, H.astype(np.float64), q)
-                need = self.config.min_ecc_fallback if det.extra.get("model") == "affine+ecc" else self.config.min_ecc
+                need = self.config.min_ecc_fallback if det.model == "affine+ecc" else self.config.min_ecc
                 if refined is None or ecc is None or ecc < need:
                     det = Detection(False, inliers=det.inliers, matches=det.matches, ecc=ecc,
                                     reason=f"photometric check failed (ecc {ecc if ecc is None else round(ecc, 3)})")
@@ -388,7 +402,7 @@ class TemplateDetector:
             return Detection(False, matches=n_match, inliers=n_inl, reason="affine fallback needs refinement")
         score = (1.0 - math.exp(-n_inl / 20.0)) * (1.0 if ecc is None else float(np.clip((ecc - 0.3) / 0.6, 0, 1)))
         return Detection(True, corners=corners.astype(np.float64), score=float(score), inliers=n_inl,
-                         matches=n_match, ecc=ecc, extra={"model": "affine+ecc" if fallback else "homography"})
+                         matches=n_match, ecc=ecc, model="affine+ecc" if fallback else "homography")
 
     def _fit_homography(self, src, dst, n_match, size):
         """MAGSAC homography + least-squares polish; (H, inliers, '' or why not)."""

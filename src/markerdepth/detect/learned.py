@@ -11,8 +11,8 @@ Behaviour at the edges, each tested:
   frames fail the photometric check: ``found`` is False with the reason;
 * a marker cut by the frame edge: found (corners outside the frame extrapolated by the
   homography) when at least ``min_visible_frac`` of its area is inside and the check passes;
-* two copies in view: the best-scoring one is returned, ``extra["copies"]`` counts the copies
-  that passed every gate and ``extra["others"]`` holds their corners.
+* two copies in view: the best-scoring one is returned, ``Detection.copies`` counts the copies
+  that passed every gate and ``Detection.others`` holds their corners.
 """
 from __future__ import annotations
 
@@ -324,7 +324,7 @@ class LearnedDetector:
         kd = self.keypoints
         H = cv2.getPerspectiveTransform(kd.outline.astype(np.float32), det.corners.astype(np.float32))
         rc, recc = kd._refine(gray, H.astype(np.float64), det.corners)
-        need = kd.config.min_ecc_fallback if det.extra.get("model") == "affine+ecc" else kd.config.min_ecc
+        need = kd.config.min_ecc_fallback if det.model == "affine+ecc" else kd.config.min_ecc
         if rc is not None and recc is not None and recc >= need:
             fit = self._fit(gray, rc, cfg.min_ecc, lens)
             if fit.corners is not None:
@@ -410,14 +410,10 @@ class LearnedDetector:
     def _found(fit: Fit, score, others, t0, mode) -> Detection:
         ecc = float(fit.ecc)
         conf = float(score) * float(np.clip((ecc - 0.3) / 0.6, 0.0, 1.0))
-        extra = {"model": f"learned/{mode}", "copies": 1 + len(others), "ideal_corners": fit.ideal}
-        if fit.cov is not None:
-            extra["corner_cov"] = fit.cov  # (8, 8) raw frame px^2, see RefineResult.corner_cov
-            extra["ideal_corner_cov"] = fit.ideal_cov
-        if others:
-            extra["others"] = [np.round(o, 3).tolist() for o in others]
         return Detection(True, corners=np.asarray(fit.corners, np.float64), score=conf, ecc=ecc,
-                         ms=(time.perf_counter() - t0) * 1000, extra=extra)
+                         ms=(time.perf_counter() - t0) * 1000, model=f"learned/{mode}", ideal_corners=fit.ideal,
+                         corner_cov=fit.cov, ideal_corner_cov=fit.ideal_cov if fit.cov is not None else None,
+                         copies=1 + len(others), others=[np.round(o, 3).tolist() for o in others])
 
 
 def grey_view(bgr: np.ndarray) -> np.ndarray:
