@@ -124,20 +124,22 @@ def main(argv=None) -> int:
     torch.set_num_threads(1)  # the renderer's warps
     cv2.setNumThreads(1)
     t0 = time.perf_counter()
-    rangers = {"learned": Ranger(args.model, hfov_deg=args.hfov, threads=1),
+    from markerdepth.detect.learned import ProposerConfig
+    from markerdepth.detect.refine import RefineConfig
+
+    settings = {}  # the file's settings with the overrides, as whole configs (Ranger takes them)
+    if args.refine or args.proposer:
+        lrn = Ranger(args.model, hfov_deg=args.hfov, threads=1).learned
+        if lrn is None:
+            ap.error(f"{args.model} has no learned detector")
+        if args.refine:
+            settings["refine_config"] = RefineConfig.from_dict({**lrn.refiner.config.to_dict(), **overrides["refine"]})
+        if args.proposer:
+            settings["proposer_config"] = ProposerConfig.from_dict({**lrn.config.to_dict(), **overrides["proposer"]})
+    rangers = {"learned": Ranger(args.model, hfov_deg=args.hfov, threads=1, **settings),
                "classical": Ranger(args.model, hfov_deg=args.hfov, threads=1, detector="classical")}
     if rangers["learned"].detector_kind != "learned":
         ap.error(f"{args.model} has no learned detector")
-    lrn = rangers["learned"].learned
-    if args.refine:
-        from markerdepth.detect.refine import QuadRefiner, RefineConfig
-
-        base = lrn.refiner.config.to_dict()
-        lrn.refiner = QuadRefiner(lrn.refiner.template, RefineConfig.from_dict({**base, **overrides["refine"]}))
-    if args.proposer:
-        from markerdepth.detect.learned import ProposerConfig
-
-        lrn.config = ProposerConfig.from_dict({**lrn.config.to_dict(), **overrides["proposer"]})
     if args.only_learned:
         del rangers["classical"]
     meta = rangers["learned"].metadata

@@ -107,7 +107,7 @@ def make_refiners(template_bgr) -> dict:
 
     def old(gray, c):
         H = cv2.getPerspectiveTransform(det.outline.astype(np.float32), c.astype(np.float32))
-        return det._refine(gray, H, c)
+        return det.refine_ecc(gray, H, c)
 
     def new(q):
         def f(gray, c):

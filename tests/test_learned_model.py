@@ -201,3 +201,19 @@ def test_grey_frames_are_found_like_colour_ones(tiny_learned_model):
     colour = sum(r.range(img)["found"] for img, _ in scenes)
     grey = sum(r.range(cv2.cvtColor(img, cv2.COLOR_BGR2GRAY))["found"] for img, _ in scenes)
     assert grey >= colour - 1, f"grey {grey} / colour {colour} of 10"
+
+
+def test_ranger_takes_whole_typed_detection_configs(tiny_learned_model):
+    """The file's detection settings are the default; a whole ProposerConfig / RefineConfig
+    given to Ranger replaces them (no swapping of a built detector's parts by hand)."""
+    from markerdepth.detect.learned import ProposerConfig
+    from markerdepth.detect.refine import RefineConfig
+
+    own = Ranger(tiny_learned_model, hfov_deg=62)
+    assert own.learned.config == ProposerConfig.from_dict(own.metadata["detector"]["proposer"])
+    strict = ProposerConfig.from_dict({**own.learned.config.to_dict(), "min_score": 0.99})
+    fewer = RefineConfig(max_pixels=300)
+    r = Ranger(tiny_learned_model, hfov_deg=62, proposer_config=strict, refine_config=fewer)
+    assert r.learned.config.min_score == 0.99 and r.learned.refiner.config.max_pixels == 300
+    with pytest.raises(InputError, match="did you mean 'min_score'"):
+        ProposerConfig.from_dict({"min_scor": 0.5})

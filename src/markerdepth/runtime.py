@@ -113,11 +113,16 @@ class Ranger:
     :mod:`markerdepth.threads`). 1 suits small CPUs. The keypoint fallback's template index is
     built on first use.
     ``detector``: ``"auto"`` (the model's: the learned proposer when the file has one),
-    ``"learned"`` or ``"classical"`` (keypoints over the whole frame).
+    ``"learned"`` or ``"classical"`` (keypoints over the whole frame). The detection settings
+    are the model file's; ``detector_config`` (keypoints), ``proposer_config`` (the learned
+    detector) and ``refine_config`` (its sub-pixel refiner), each a whole typed config
+    (``DetectorConfig``, ``ProposerConfig``, ``RefineConfig``; ``from_dict`` loads one
+    strictly), replace the file's.
     """
 
     def __init__(self, model_path, hfov_deg: float | None = None, threads: int = 1,
-                 detector_config: DetectorConfig | None = None, detector: str = "auto", camera=None):
+                 detector_config: DetectorConfig | None = None, detector: str = "auto", camera=None,
+                 proposer_config: ProposerConfig | None = None, refine_config: RefineConfig | None = None):
         import cv2
 
         self.thread_pools = limit_threads(threads)  # OpenCV and NumPy's BLAS; ONNX Runtime's per session
@@ -149,10 +154,10 @@ class Ranger:
         if kind == "learned":
             self._part = part_feeds(self.metadata["io"])
             if detector != "classical":
-                pcfg = self._config(ProposerConfig, "proposer")
+                pcfg = proposer_config or self._config(ProposerConfig, "proposer")
                 tpl = template if template.shape[:2] == self.detector.template.shape else cv2.resize(
                     template, (self.detector.tw, self.detector.th), interpolation=cv2.INTER_AREA)
-                refiner = QuadRefiner(tpl, self._config(RefineConfig, "refine", RefineConfig().to_dict()))
+                refiner = QuadRefiner(tpl, refine_config or self._config(RefineConfig, "refine", RefineConfig().to_dict()))
                 self.learned = LearnedDetector(self._run_proposer, self._run_patch, self.detector, refiner, config=pcfg,
                                                geometry=network_geometry(self.metadata))
         self.detector_kind = "learned" if self.learned is not None else "classical"

@@ -252,7 +252,7 @@ class TemplateDetector:
             if det.found:
                 c = to_frame_px(det.corners, sx, sy)
                 H = cv2.getPerspectiveTransform(self.outline.astype(np.float32), c.astype(np.float32))
-                refined, ecc = self._refine(gray, H, c) if self.config.refine else (None, det.ecc)
+                refined, ecc = self.refine_ecc(gray, H, c) if self.config.refine else (None, det.ecc)
                 det.corners = c if refined is None else refined
                 det.ecc = det.ecc if ecc is None else ecc
                 det.downscaled = float(s)
@@ -299,7 +299,7 @@ class TemplateDetector:
             det.corners = q
             if refine and self.config.refine:
                 H = cv2.getPerspectiveTransform(self.outline.astype(np.float32), q.astype(np.float32))
-                refined, ecc = self._refine(gray, H.astype(np.float64), q)
+                refined, ecc = self.refine_ecc(gray, H.astype(np.float64), q)
                 need = self.config.min_ecc_fallback if det.model == "affine+ecc" else self.config.min_ecc
                 if refined is None or ecc is None or ecc < need:
                     det = Detection(False, inliers=det.inliers, matches=det.matches, ecc=ecc,
@@ -391,7 +391,7 @@ class TemplateDetector:
             if fallback and not cfg.refine:
                 return Detection(False, matches=n_match, inliers=n_inl, reason="affine fallback needs refinement")
         elif cfg.refine:
-            refined, ecc = self._refine(gray, H, corners)
+            refined, ecc = self.refine_ecc(gray, H, corners)
             if refined is not None:
                 corners = refined
             need = cfg.min_ecc_fallback if fallback else cfg.min_ecc
@@ -443,8 +443,9 @@ class TemplateDetector:
             self._ecc_cache[tw] = (img, img.shape[1] / self.tw, img.shape[0] / self.th)
         return self._ecc_cache[tw]
 
-    def _refine(self, gray: np.ndarray, H: np.ndarray, corners: np.ndarray):
-        """ECC homography refinement; returns (corners or None, correlation or None)."""
+    def refine_ecc(self, gray: np.ndarray, H: np.ndarray, corners: np.ndarray):
+        """OpenCV's ECC homography refinement of ``corners`` (4, 2) px, ``H`` template px -> frame px,
+        on the template scaled near the quad's size: ``(corners or None, correlation or None)``."""
         cfg = self.config
         sides = np.linalg.norm(np.roll(corners, -1, axis=0) - corners, axis=1)
         scale = float(np.clip(max(sides[0], sides[2]) / self.tw, 0.05, 1.0))

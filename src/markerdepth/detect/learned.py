@@ -323,7 +323,7 @@ class LearnedDetector:
         # keypoint detector's own ECC (raw px, no lens model), with its own gate, then the refiner from there
         kd = self.keypoints
         H = cv2.getPerspectiveTransform(kd.outline.astype(np.float32), det.corners.astype(np.float32))
-        rc, recc = kd._refine(gray, H.astype(np.float64), det.corners)
+        rc, recc = kd.refine_ecc(gray, H.astype(np.float64), det.corners)
         need = kd.config.min_ecc_fallback if det.model == "affine+ecc" else kd.config.min_ecc
         if rc is not None and recc is not None and recc >= need:
             fit = self._fit(gray, rc, cfg.min_ecc, lens)
