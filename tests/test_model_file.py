@@ -207,3 +207,39 @@ def test_part_feeds_give_every_other_input_its_idle_tensor():
     # a version-3 file (inputs with defaults, no idle_inputs listed): the same feeds
     v3 = {k: v for k, v in io.items() if k not in ("idle_inputs", "part_inputs")}
     assert {k: set(v) for k, v in part_feeds(v3).items()} == {k: set(v) for k, v in feeds.items()}
+
+
+def test_model_info_reads_the_metadata_once_into_typed_settings(tmp_path):
+    """``load_model``: the session and a ``ModelInfo`` (marker, template, typed detector
+    settings, camera, output names); a bad settings entry is refused at load, naming it."""
+    import onnx
+
+    from helpers import default_template
+    from markerdepth.detect.classical import DetectorConfig
+    from markerdepth.export.onnx_export import export_physics_model
+    from markerdepth.model_file import load_model
+
+    path = export_physics_model(default_template(), "m", 0.4, 0.3, tmp_path / "m.onnx")
+    sess, info = load_model(path)
+    assert info.marker.width_m == 0.4 and info.marker.height_m == 0.3 and not info.learned
+    assert isinstance(info.detector_config, DetectorConfig) and info.proposer_config is None
+    assert info.outputs[0] == "range_m" and info.template.dtype == np.uint8 and info.camera is not None
+    proto = onnx.load(str(path))
+    entry = next(p for p in proto.metadata_props if p.key == METADATA_KEY)
+    meta = json.loads(entry.value)
+    meta["detector"]["config"]["ratio_test"] = 0.8  # a misspelt setting
+    entry.value = json.dumps(meta)
+    bad = tmp_path / "bad.onnx"
+    onnx.save(proto, str(bad))
+    with pytest.raises(ModelFileError, match="detector.config"):
+        load_model(bad)
+
+
+def test_a_version_4_file_validated_twice_keeps_its_geometry():
+    meta = _learned_io()
+    meta["schema_version"] = 4
+    del meta["detector"]["networks"]
+    meta["detector"]["proposer"] = {"stride": 16, "size_norm": 24.0}
+    validate_metadata(meta)
+    validate_metadata(meta)
+    assert meta["detector"]["networks"]["stride"] == 16 and meta["detector"]["networks"]["size_norm"] == 24.0

@@ -52,6 +52,7 @@ from __future__ import annotations
 import base64
 import json
 import math
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -155,7 +156,7 @@ def _check_io(io, learned: bool, version: int, source: str) -> None:
 def _check_networks(det: dict, version: int, source: str) -> None:
     """``detector.networks`` checked (version 5 on); an older file's geometry, kept among the
     proposer's settings, moved there (the defaults where it had none: they were the only values)."""
-    if version < 5:
+    if version < 5 and "networks" not in det:  # (not when validated twice: the geometry moved already)
         old = {k: det["proposer"].pop(k) for k in LEGACY_PROPOSER_GEOMETRY if k in det["proposer"]}
         det["networks"] = {**NetworkGeometry().to_dict(), **old}
     try:
@@ -331,3 +332,75 @@ def load_session_and_metadata(path, threads: int = 1):
     if unlisted:
         raise ModelFileError(f"{p}: the graph takes inputs {unlisted} that its metadata does not list")
     return sess, meta
+
+
+@dataclass(frozen=True)
+class ModelInfo:
+    """A model file's metadata read once, typed (:func:`load_model`). ``metadata`` is the JSON
+    as validated (older schemas upgraded in place); the rest is read from it: the marker, the
+    template as stored (grey or BGR uint8), the detector's kind and settings (strictly: a bad
+    entry is a ``ModelFileError`` naming it), the networks' geometry (a learned detector's, else
+    None), the camera trained for (None for an ``hfov`` camera, built per frame size), the range
+    outputs' names and the learned graph's output names and part feeds."""
+
+    source: str
+    metadata: dict
+    marker: object  # markerdepth.labels.MarkerSpec
+    template: np.ndarray
+    detector_kind: str
+    detector_config: object  # DetectorConfig
+    proposer_config: object | None  # ProposerConfig (learned)
+    refine_config: object | None  # RefineConfig (learned)
+    networks: NetworkGeometry | None
+    camera: object | None  # markerdepth.camera.Camera
+    outputs: tuple
+    proposal_output: str | None
+    patch_output: str | None
+    part_feeds: dict
+
+    @property
+    def learned(self) -> bool:
+        return self.detector_kind == "learned"
+
+
+def _settings(cls, det: dict, key: str, source: str, default=None):
+    """``det[key]`` as the typed config ``cls``, strictly (``ModelFileError`` naming the field)."""
+    from .errors import InputError
+
+    try:
+        return cls.from_dict(det.get(key) or default, f"{source}: detector.{key}")
+    except InputError as e:
+        raise ModelFileError(str(e)) from None
+
+
+def model_info(meta: dict, source: str = "model", validated: bool = False) -> ModelInfo:
+    """:class:`ModelInfo` of a metadata dict (validated here first unless ``validated``)."""
+    from .camera import camera_from_metadata
+    from .detect.classical import DetectorConfig
+    from .detect.learned import ProposerConfig
+    from .detect.refine import RefineConfig
+    from .labels import MarkerSpec
+
+    if not validated:
+        validate_metadata(meta, source)
+    m, det, io = meta["marker"], meta["detector"], meta["io"]
+    learned = det["kind"] == "learned"
+    return ModelInfo(
+        source=source, metadata=meta,
+        marker=MarkerSpec(str(m.get("name", "marker")), float(m["width_m"]), float(m["height_m"])),
+        template=decode_template(meta["template"], source), detector_kind=det["kind"],
+        detector_config=_settings(DetectorConfig, det, "config", source),
+        proposer_config=_settings(ProposerConfig, det, "proposer", source) if learned else None,
+        refine_config=_settings(RefineConfig, det, "refine", source, RefineConfig().to_dict()) if learned else None,
+        networks=network_geometry(meta) if learned else None,
+        camera=camera_from_metadata(meta["camera"], source), outputs=tuple(io["outputs"]),
+        proposal_output=io.get("proposal_output") if learned else None,
+        patch_output=io.get("patch_output") if learned else None,
+        part_feeds=part_feeds(io) if learned else {})
+
+
+def load_model(path, threads: int = 1):
+    """Open a markerdepth ONNX file: ``(onnxruntime.InferenceSession, ModelInfo)`` (the
+    metadata validated, checksum checked, read into typed settings once)."""
+    sess, meta = load_session_and_metadata(path, threads)
+    return sess, model_info(meta, str(path), validated=True)

@@ -14,16 +14,15 @@ from typing import Iterable, Iterator
 
 import numpy as np
 
-from .camera import Camera, camera_from_metadata, check_hfov, load_camera_file
+from .camera import Camera, check_hfov, load_camera_file
 from .contract import IMAGE_INPUT, PATCH_INPUT, RANGE_INPUTS
 from .detect import Detection, DetectorConfig, TemplateDetector
 from .detect.learned import LearnedDetector, ProposerConfig
 from .detect.refine import QuadRefiner, RefineConfig
-from .errors import InputError, MarkerDepthError, ModelFileError
+from .errors import InputError, MarkerDepthError
 from .geometry import edge_lengths, rigid_shape_residual
 from .imageio import read_image, to_bgr_u8, to_gray_u8
-from .labels import MarkerSpec
-from .model_file import decode_template, load_session_and_metadata, network_geometry, part_feeds
+from .model_file import load_model
 from .threads import limit_threads
 from .uncertainty import N_PERTURBED, corner_sigmas, perturbed_corners, propagated_variance
 
@@ -130,19 +129,19 @@ class Ranger:
             raise InputError("give a camera (file) or an angle of view (--hfov), not both")
         self.camera = camera if camera is None or isinstance(camera, Camera) else load_camera_file(camera)
         self.model_path = Path(model_path)
-        self.session, self.metadata = load_session_and_metadata(model_path, threads)
-        m = self.metadata["marker"]
-        self.marker = MarkerSpec(str(m.get("name", "marker")), float(m["width_m"]), float(m["height_m"]))
+        self.session, self.info = load_model(model_path, threads)  # the metadata, typed, read once
+        self.metadata = self.info.metadata
+        self.marker = self.info.marker
         self.hfov_deg = None if hfov_deg is None else check_hfov(hfov_deg)
-        self._model_camera = camera_from_metadata(self.metadata["camera"], str(self.model_path))
+        self._model_camera = self.info.camera
         self._cameras: dict[tuple[int, int], Camera] = {}
-        template = decode_template(self.metadata["template"], str(self.model_path))
-        cfg = detector_config or self._config(DetectorConfig, "config")
-        kind = self.metadata["detector"]["kind"]
+        template = self.info.template
+        cfg = detector_config or self.info.detector_config
+        kind = self.info.detector_kind
         # with a learned detector the keypoint index is a fallback: built on first use
         self.detector = TemplateDetector(template, cfg, name=f"{self.model_path} template",
                                          lazy=kind == "learned" and detector != "classical")
-        self.output_names = list(self.metadata["io"]["outputs"])
+        self.output_names = list(self.info.outputs)
         self._hint: np.ndarray | None = None
         if detector not in ("auto", "learned", "classical"):
             raise InputError(f"detector {detector!r} is not 'auto', 'learned' or 'classical'")
@@ -152,22 +151,15 @@ class Ranger:
         self.learned: LearnedDetector | None = None
         self._part: dict[str, dict] = {}
         if kind == "learned":
-            self._part = part_feeds(self.metadata["io"])
+            self._part = self.info.part_feeds
             if detector != "classical":
-                pcfg = proposer_config or self._config(ProposerConfig, "proposer")
                 tpl = template if template.shape[:2] == self.detector.template.shape else cv2.resize(
                     template, (self.detector.tw, self.detector.th), interpolation=cv2.INTER_AREA)
-                refiner = QuadRefiner(tpl, refine_config or self._config(RefineConfig, "refine", RefineConfig().to_dict()))
-                self.learned = LearnedDetector(self._run_proposer, self._run_patch, self.detector, refiner, config=pcfg,
-                                               geometry=network_geometry(self.metadata))
+                refiner = QuadRefiner(tpl, refine_config or self.info.refine_config)
+                self.learned = LearnedDetector(self._run_proposer, self._run_patch, self.detector, refiner,
+                                               config=proposer_config or self.info.proposer_config,
+                                               geometry=self.info.networks)
         self.detector_kind = "learned" if self.learned is not None else "classical"
-
-    def _config(self, cls, key: str, default=None):
-        """The model's ``detector.<key>`` settings as ``cls``, strictly (a bad file: ``ModelFileError``)."""
-        try:
-            return cls.from_dict(self.metadata["detector"].get(key) or default, f"{self.model_path}: detector.{key}")
-        except InputError as e:
-            raise ModelFileError(str(e)) from None
 
     @property
     def wants_colour(self) -> bool:
@@ -175,11 +167,11 @@ class Ranger:
         return self.learned is not None
 
     def _run_proposer(self, x: np.ndarray) -> np.ndarray:
-        out = self.session.run([self.metadata["io"]["proposal_output"]], {**self._part["proposal"], IMAGE_INPUT: x})
+        out = self.session.run([self.info.proposal_output], {**self._part["proposal"], IMAGE_INPUT: x})
         return out[0][0]
 
     def _run_patch(self, patches: np.ndarray) -> np.ndarray:
-        return self.session.run([self.metadata["io"]["patch_output"]], {**self._part["patch"], PATCH_INPUT: patches})[0]
+        return self.session.run([self.info.patch_output], {**self._part["patch"], PATCH_INPUT: patches})[0]
 
     # -------------------------------------------------------------- camera
     def camera_for(self, width: int, height: int) -> Camera:
