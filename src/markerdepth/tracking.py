@@ -69,6 +69,80 @@ class FrameLog:
 
 
 @dataclass
+class RangedSequence:
+    """:func:`range_sequence`'s result: the ``FrameLog`` (what :func:`track_path` takes), each
+    frame's raw corners ``(N, 4, 2)`` and range ``(N,)`` (NaN where not found; the GFV paper's
+    path is made from them, :func:`gfv_path`), the sequence's camera (None when no frame could
+    be read) and the number of frames that could not be read or ranged."""
+
+    log: FrameLog
+    raw_corners: np.ndarray
+    ranges: np.ndarray
+    camera: object | None
+    n_errors: int
+
+
+def range_sequence(ranger, frames, on_frame=None) -> RangedSequence:
+    """Range ``frames`` (``video.Frame``: index, name, image, or no image and the error) in order
+    with ``ranger`` (a ``runtime.Ranger``), each frame's corners the next frame's tracking hint.
+    One camera per sequence: a frame of another size than the first is an error for that frame,
+    reported and skipped. ``on_frame(result, error)``, when given, gets each frame's results
+    line as it is made (the ``RangeResult`` dict with ``frame``) and the error text of a frame
+    that could not be read or ranged (else None)."""
+    from .errors import MarkerDepthError
+    from .runtime import empty_result
+
+    log, raw, ranges, n_err = FrameLog(), [], [], 0
+    size = cam = None
+    for fr in frames:
+        error = fr.error if fr.image is None else None
+        res = empty_result(fr.name, error=error) if error is not None else None
+        if res is None:
+            h, w = fr.image.shape[:2]
+            if size is None:
+                size, cam = (w, h), ranger.camera_for(w, h)
+            try:
+                if (w, h) != size:
+                    raise InputError(f"{fr.name}: {w}x{h} px, the sequence's first frame is "
+                                     f"{size[0]}x{size[1]}: one camera per sequence")
+                res = ranger.range(fr.image, name=fr.name)
+            except MarkerDepthError as e:
+                error = str(e)
+                res = empty_result(fr.name, error=error)
+        found = res.found and res.rotation is not None
+        ranger.set_track_hint(res.corners_px if found else None)
+        if found:  # the pose from the ideal camera's corners (a lens bends the raw ones)
+            log.add(fr.index, cam.undistort_points(np.asarray(res.corners_px, float)), res.corner_sigma_px,
+                    res.rotation, res.position_m)
+        else:
+            log.add(fr.index, status=f"unreadable: {error}" if error is not None else "marker not found")
+        raw.append(res.corners_px if found else np.full((4, 2), np.nan))
+        ranges.append(res.range_m if found else np.nan)
+        n_err += error is not None
+        if on_frame is not None:
+            on_frame({**res.to_dict(), "frame": fr.index}, error)
+    return RangedSequence(log, np.asarray(raw, float).reshape(-1, 4, 2), np.asarray(ranges, float), cam, n_err)
+
+
+def gfv_path(seq: RangedSequence, width_m: float, height_m: float, found=None) -> np.ndarray | None:
+    """The GFV paper's own camera path ``(N, 3)`` from the raw corners and ranges (its object
+    points and pan angle) of the ``found`` frames (default: those with corners and a range;
+    NaN elsewhere), or None when nothing was found or no camera is known."""
+    from .trajectory import gfv_camera_path, gfv_object_points, gfv_pan_angle
+
+    if found is None:
+        found = np.all(np.isfinite(seq.raw_corners.reshape(len(seq.ranges), -1)), axis=1) & np.isfinite(seq.ranges)
+    found = np.asarray(found, bool)
+    if seq.camera is None or not found.any():
+        return None
+    cx, cy = (float(v) for v in seq.camera.intrinsics[2:])
+    c = seq.raw_corners[found]
+    path = np.full((len(seq.ranges), 3), np.nan)
+    path[found] = gfv_camera_path(gfv_object_points(c, seq.ranges[found], width_m, height_m, cx, cy), gfv_pan_angle(c))
+    return path
+
+
+@dataclass
 class TrackResult:
     """A cleaned path: ``trajectory`` (raw = the per-frame positions the method gives, gate,
     smoothing), ``sigma_m: (N, 3)`` 1-sigma per axis (NaN where unknown: ``fusion="none"``),

@@ -142,10 +142,10 @@ def run(args) -> int:
     import numpy as np
 
     from ..atomic import atomic_write_text, check_output_dir, json_safe, results_writer
-    from ..errors import InputError, MarkerDepthError
-    from ..runtime import Ranger, empty_result
-    from ..tracking import FrameLog, track_path
-    from ..trajectory import gfv_camera_path, gfv_object_points, gfv_pan_angle, parse_gates, parse_smooth
+    from ..errors import InputError
+    from ..runtime import Ranger
+    from ..tracking import gfv_path, range_sequence, track_path
+    from ..trajectory import parse_gates, parse_smooth
     from ..video import open_frames
     from ..progress import Progress
 
@@ -170,48 +170,19 @@ def run(args) -> int:
     ranger = Ranger(args.model, hfov_deg=args.hfov, camera=camera_from_args(args), threads=args.threads,
                     detector=args.detector)
     out.mkdir(parents=True, exist_ok=True)
-    log = FrameLog()
-    raw_corners, ranges, n_err = [], [], 0
-    size = cam = None
     with results_writer(out / "frames.jsonl") as fh, Progress("track", len(src)) as bar:
-        for fr in src:
-            status = ""
-            if fr.image is None:
-                res = empty_result(fr.name, error=fr.error)
-                status = f"unreadable: {fr.error}"
-                n_err += 1
-                print(f"markerdepth track: {fr.error}", file=sys.stderr)
-            else:
-                h, w = fr.image.shape[:2]
-                if size is None:
-                    size, cam = (w, h), ranger.camera_for(w, h)
-                try:
-                    if (w, h) != size:
-                        raise InputError(f"{fr.name}: {w}x{h} px, the sequence's first frame is "
-                                         f"{size[0]}x{size[1]}: one camera per sequence")
-                    res = ranger.range(fr.image, name=fr.name)
-                except MarkerDepthError as e:
-                    res = empty_result(fr.name, error=str(e))
-                    status = f"unreadable: {e}"
-                    n_err += 1
-            res = res.to_dict()
-            res["frame"] = fr.index
-            found = bool(res.get("found")) and res.get("rotation") is not None
-            ranger.set_track_hint(res["corners_px"] if found else None)
-            if found:
-                # the pose from the ideal camera's corners (a lens bends the raw ones)
-                log.add(fr.index, cam.undistort_points(np.asarray(res["corners_px"], float)),
-                        res.get("corner_sigma_px"), res["rotation"], res["position_m"])
-            else:
-                log.add(fr.index, status=status or "marker not found")
-            raw_corners.append(res["corners_px"] if found else [[math.nan] * 2] * 4)
-            ranges.append(res["range_m"] if found else math.nan)
+        def on_frame(res: dict, error: str | None) -> None:
+            if error is not None:
+                print(f"markerdepth track: {error}", file=sys.stderr)
             fh.write(json.dumps(res, allow_nan=False) + "\n")
             bar.update()
-    if not len(log):
+
+        seq = range_sequence(ranger, src, on_frame)
+    if not len(seq.log):
         raise InputError(f"{args.input}: no frames could be read")
+    cam, n_err = seq.camera, seq.n_errors
     intr = cam.intrinsics if cam is not None else np.array([1.0, 1.0, 0.0, 0.0])
-    tr = track_path(log, intr, ranger.marker.width_m, ranger.marker.height_m, mode=args.mode, fusion=args.fusion,
+    tr = track_path(seq.log, intr, ranger.marker.width_m, ranger.marker.height_m, mode=args.mode, fusion=args.fusion,
                     fusion_window=args.fusion_window, fusion_degree=args.fusion_degree, gates=gates,
                     max_reject=args.max_reject, smooth=args.smooth, window=args.window,
                     sigma_floor=args.sigma_floor, rotation_window=args.rotation_window)
@@ -219,13 +190,8 @@ def run(args) -> int:
     f, raw = traj.frames, traj.raw
     found = np.all(np.isfinite(raw), axis=1)
     write_csv(out / "trajectory.csv", f, found, traj.gate.inlier, raw, traj.smoothed, tr.sigma_m, tr.reasons)
-    cxcy = None if cam is None else cam.intrinsics[2:]
-    if args.mode == "camera" and found.any() and cxcy is not None:
-        c = np.asarray(raw_corners, float)[found]
-        pts = gfv_object_points(c, np.asarray(ranges, float)[found], ranger.marker.width_m,
-                                ranger.marker.height_m, float(cxcy[0]), float(cxcy[1]))
-        gfv = np.full_like(raw, np.nan)
-        gfv[found] = gfv_camera_path(pts, gfv_pan_angle(c))
+    gfv = gfv_path(seq, ranger.marker.width_m, ranger.marker.height_m, found) if args.mode == "camera" else None
+    if gfv is not None:
         write_csv(out / "trajectory_gfv.csv", f, found, found, gfv, np.full_like(raw, np.nan))
     if not args.no_plot:
         try:
