@@ -182,3 +182,45 @@ def test_bad_input_is_refused_with_the_name():
     # nothing found: an empty path, no crash
     tr = track_path(log, INTR, W, H)
     assert not tr.trajectory.gate.inlier.any() and tr.reasons == ["marker not found"]
+
+
+def test_range_sequence_logs_every_frame_and_keeps_one_camera():
+    """``tracking.range_sequence`` with a stand-in ranger: found frames logged with their ideal
+    corners and pose, the next frame hinted with them; an unreadable frame and a frame of another
+    size are errors of their own frame (the others ranged), each reported through ``on_frame``."""
+    from markerdepth.camera import Camera
+    from markerdepth.runtime import RangeResult
+    from markerdepth.tracking import range_sequence
+    from markerdepth.video import Frame
+
+    quad = [[100.0, 100.0], [200.0, 100.0], [200.0, 180.0], [100.0, 180.0]]
+
+    class StandIn:
+        hints = []
+
+        def camera_for(self, w, h):
+            return Camera.from_hfov(62.0, w, h)
+
+        def set_track_hint(self, corners):
+            self.hints.append(corners)
+
+        def range(self, image, name=None):
+            if image.mean() > 100:
+                return RangeResult(name, reason="marker not found")
+            return RangeResult(name, True, range_m=1.5, corners_px=quad, corner_sigma_px=[0.1] * 4,
+                               position_m=[0.0, 0.0, 1.5], rotation=np.eye(3).tolist())
+
+    dark, bright = np.zeros((480, 640, 3), np.uint8), np.full((480, 640, 3), 200, np.uint8)
+    frames = [Frame(0, "a", dark), Frame(1, "b", None, "b: cannot decode"), Frame(2, "c", bright),
+              Frame(3, "d", np.zeros((240, 320, 3), np.uint8)), Frame(4, "e", dark)]
+    seen = []
+    r = StandIn()
+    seq = range_sequence(r, frames, on_frame=lambda res, err: seen.append((res["frame"], res["found"], err)))
+    assert [s[:2] for s in seen] == [(0, True), (1, False), (2, False), (3, False), (4, True)]
+    assert seen[1][2] == "b: cannot decode" and "one camera per sequence" in seen[3][2] and seen[2][2] is None
+    assert seq.n_errors == 2 and seq.log.status[2] == "marker not found" and seq.log.status[1].startswith("unreadable")
+    f, corners, sig, R, t, found = seq.log.arrays()
+    assert found.tolist() == [True, False, False, False, True]
+    np.testing.assert_allclose(corners[0], quad)  # an ideal camera: the ideal corners are the raw ones
+    assert np.isnan(seq.ranges[1:4]).all() and seq.ranges[0] == 1.5
+    assert r.hints == [quad, None, None, None, quad]
