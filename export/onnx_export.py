@@ -106,8 +106,6 @@ def export_onnx(model: RangeRegressor, metadata: dict, path, proposer: torch.nn.
     (17 by default). ``precision``: ``fp32``, or ``fp16`` / ``int8`` for the detector networks'
     weights (``export/precision.py``; the comparison with torch then uses that precision's
     tolerance), recorded as ``io.precision``."""
-    import onnx
-
     from markerdepth.contract import SCHEMA_VERSION
 
     from .precision import transform_for
@@ -116,20 +114,42 @@ def export_onnx(model: RangeRegressor, metadata: dict, path, proposer: torch.nn.
         raise ValueError(f"opset {opset} is outside {OPSETS[0]}-{OPSETS[1]} (the opsets this export is tested with)")
     transform = transform_for(precision)
 
+    if (proposer is None) != (patch_net is None):
+        raise ValueError("export_onnx: give both the proposer and the patch network, or neither")
     model = model.eval()
+    proposer, patch_net = (None, None) if proposer is None else (proposer.eval(), patch_net.eval())
     metadata = dict(metadata)
     metadata["schema_version"] = SCHEMA_VERSION  # the graph is this version's, whatever the checkpoint's age
-    metadata.setdefault("io", {})
+    outputs, dyn, args = _io_entry(metadata, model, proposer, patch_net, opset, precision)
+    validate_metadata(metadata, "export metadata")
+    if (proposer is not None) != (metadata["detector"].get("kind") == "learned"):
+        raise ValueError("export_onnx: a proposer needs a detector entry of kind 'learned', and only then")
+    tf = transform or (lambda name, proto: proto)
+    proto = tf("range", _to_onnx(_ExportWrapper(model), args[:2], list(RANGE_INPUTS), outputs, dyn, opset))
+    if proposer is not None:
+        parts = [proto,
+                 tf("proposal", _to_onnx(_ProposerWrapper(proposer), args[2:3], [IMAGE_INPUT], [PROPOSAL_OUTPUT], dyn,
+                                         opset)),
+                 tf("patch", _to_onnx(patch_net, args[3:], [PATCH_INPUT], [PATCH_OUTPUT], dyn, opset))]
+        proto = compose_parts(parts, opset)
+    data = _with_metadata(proto, metadata)
+    report = verify_against_torch(model, data, proposer, patch_net, rtol=getattr(transform, "rtol", RTOL),
+                                  atol=getattr(transform, "atol", ATOL))
+    atomic_write_bytes(Path(path), data)
+    report["bytes"] = len(data)
+    return report
+
+
+def _io_entry(metadata: dict, model, proposer, patch_net, opset: int, precision: str):
+    """Write ``metadata["io"]`` (and, with the detector's networks, ``detector.networks``) for
+    the graph about to be exported; ``(range outputs, dynamic axes, example inputs)``."""
     corners_in, intrinsics_in = RANGE_INPUTS
     inputs = {corners_in: "(B, 4, 2) float32 px, TL TR BR BL", intrinsics_in: "(B, 4) float32 fx, fy, cx, cy px"}
     outputs = list(OUTPUT_NAMES)
     dyn = {n: {0: "batch"} for n in [*RANGE_INPUTS, *OUTPUT_NAMES]}
     c, k = random_valid_inputs(8, model.width_m, model.height_m)
     args = (torch.from_numpy(c), torch.from_numpy(k))
-    if (proposer is None) != (patch_net is None):
-        raise ValueError("export_onnx: give both the proposer and the patch network, or neither")
     if proposer is not None:
-        proposer, patch_net = proposer.eval(), patch_net.eval()
         geometry = networks_entry(metadata, proposer, patch_net)
         side = geometry.patch
         inputs[IMAGE_INPUT] = f"(1, H, W, 3) float32 BGR 0-255, H and W multiples of {geometry.stride}"
@@ -145,17 +165,14 @@ def export_onnx(model: RangeRegressor, metadata: dict, path, proposer: torch.nn.
         metadata["io"].update(proposal_output=PROPOSAL_OUTPUT, patch_output=PATCH_OUTPUT, part_input=PART_INPUT,
                               parts=dict(PARTS), part_inputs={k: list(v) for k, v in PART_INPUTS.items()},
                               idle_inputs={k: list(v) for k, v in IDLE_INPUTS.items()})
-    validate_metadata(metadata, "export metadata")
-    if (proposer is not None) != (metadata["detector"].get("kind") == "learned"):
-        raise ValueError("export_onnx: a proposer needs a detector entry of kind 'learned', and only then")
-    tf = transform or (lambda name, proto: proto)
-    proto = tf("range", _to_onnx(_ExportWrapper(model), args[:2], list(RANGE_INPUTS), outputs, dyn, opset))
-    if proposer is not None:
-        parts = [proto,
-                 tf("proposal", _to_onnx(_ProposerWrapper(proposer), args[2:3], [IMAGE_INPUT], [PROPOSAL_OUTPUT], dyn,
-                                         opset)),
-                 tf("patch", _to_onnx(patch_net, args[3:], [PATCH_INPUT], [PATCH_OUTPUT], dyn, opset))]
-        proto = compose_parts(parts, opset)
+    return outputs, dyn, args
+
+
+def _with_metadata(proto, metadata: dict) -> bytes:
+    """The graph's SHA-256 into ``metadata``, the metadata into the model, the model checked
+    (``onnx.checker``, full); the file's bytes."""
+    import onnx
+
     from markerdepth.model_file import graph_digest
 
     metadata["graph_sha256"] = graph_digest(proto.SerializeToString())
@@ -168,11 +185,7 @@ def export_onnx(model: RangeRegressor, metadata: dict, path, proposer: torch.nn.
     data = proto.SerializeToString()
     if graph_digest(data) != metadata["graph_sha256"]:
         raise RuntimeError("export_onnx: the graph's checksum changed when the metadata was added")
-    report = verify_against_torch(model, data, proposer, patch_net, rtol=getattr(transform, "rtol", RTOL),
-                                  atol=getattr(transform, "atol", ATOL))
-    atomic_write_bytes(Path(path), data)
-    report["bytes"] = len(data)
-    return report
+    return data
 
 
 def networks_entry(metadata: dict, proposer: torch.nn.Module, patch_net: torch.nn.Module) -> NetworkGeometry:

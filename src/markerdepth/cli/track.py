@@ -138,16 +138,10 @@ def plot_top_view(path: Path, raw, inlier, rejected, smooth, mode: str) -> None:
     atomic_write_bytes(path, buf.getvalue())
 
 
-def run(args) -> int:
-    import numpy as np
-
-    from ..atomic import atomic_write_text, check_output_dir, json_safe, results_writer
+def _checked_options(args):
+    """Every numeric option's range checked before any work; returns the parsed gates."""
     from ..errors import InputError
-    from ..runtime import Ranger
-    from ..tracking import gfv_path, range_sequence, track_path
     from ..trajectory import parse_gates, parse_smooth
-    from ..video import open_frames
-    from ..progress import Progress
 
     gates = parse_gates(args.gates)
     parse_smooth(args.smooth)
@@ -163,6 +157,20 @@ def run(args) -> int:
         raise InputError(f"--fusion-degree: {args.fusion_degree} must be 0-3")
     if args.rotation_window < 0:
         raise InputError(f"--rotation-window: {args.rotation_window} must be 0 or more frames")
+    return gates
+
+
+def run(args) -> int:
+    import numpy as np
+
+    from ..atomic import atomic_write_text, check_output_dir, json_safe, results_writer
+    from ..errors import InputError
+    from ..runtime import Ranger
+    from ..tracking import gfv_path, range_sequence, track_path
+    from ..video import open_frames
+    from ..progress import Progress
+
+    gates = _checked_options(args)
     out = check_output_dir(args.out)
     if out.exists() and not out.is_dir():
         raise InputError(f"--out: {out} exists and is not a folder")
