@@ -335,6 +335,44 @@ _K_KEYS = ("camera_matrix", "cameraMatrix", "K", "intrinsic_matrix", "M", "M1", 
 _D_KEYS = ("distortion_coefficients", "dist_coeffs", "distCoeffs", "distortion_coeffs", "D", "D1", "dist")
 
 
+def _fs_camera_matrix(root, src: str) -> tuple[float, float, float, float]:
+    """``fx, fy, cx, cy`` from a FileStorage root's camera matrix (3 x 3, upper triangular, or
+    the four numbers)."""
+    kk = next((k for k in _K_KEYS if not root.getNode(k).isNone()), None)
+    if kk is None:
+        raise InputError(f"{src}: no camera matrix (looked for {', '.join(_K_KEYS[:4])})")
+    K = _fs_numbers(root.getNode(kk), kk, src)
+    if len(K) == 4:
+        return tuple(K)
+    if len(K) != 9:
+        raise InputError(f"{src}: {kk} has {len(K)} numbers, expected 9 (3 x 3) or 4 (fx fy cx cy)")
+    if abs(K[1]) > 1e-9 * abs(K[0]) or K[3] or K[6] or K[7] or abs(K[8] - 1.0) > 1e-9:
+        raise InputError(f"{src}: {kk} is not an upper-triangular [fx 0 cx; 0 fy cy; 0 0 1] matrix")
+    return K[0], K[4], K[2], K[5]
+
+
+def _fs_image_size(root, src: str) -> list[int]:
+    """``[width, height]`` from ``image_width`` / ``image_height`` (or ``width`` / ``height``),
+    else ``image_size``."""
+    size = []
+    for keys in (("image_width", "width"), ("image_height", "height")):
+        k = next((k for k in keys if not root.getNode(k).isNone()), None)
+        if k is None:
+            size.append(None)
+            continue
+        v = root.getNode(k).real()
+        if not (v > 0 and float(v).is_integer()):
+            raise InputError(f"{src}: {k} {v!r} is not a positive integer")
+        size.append(int(v))
+    if None in size:
+        sz = root.getNode("image_size")
+        vals = _fs_numbers(sz, "image_size", src) if not sz.isNone() else []
+        if len(vals) != 2:
+            raise InputError(f"{src}: no image size (image_width and image_height)")
+        size = [int(vals[0]), int(vals[1])]
+    return size
+
+
 def load_camera_file(path) -> Camera:
     """Read a camera file: ROS ``camera_info`` YAML (``image_width``, ``image_height``,
     ``camera_matrix``, ``distortion_model``, ``distortion_coefficients``), OpenCV FileStorage
@@ -376,38 +414,12 @@ def load_camera_file(path) -> Camera:
         if not fs.isOpened():
             raise InputError(f"{src}: not a YAML, JSON or XML camera file")
         root = fs.root()
-        kk = next((k for k in _K_KEYS if not root.getNode(k).isNone()), None)
-        if kk is None:
-            raise InputError(f"{src}: no camera matrix (looked for {', '.join(_K_KEYS[:4])})")
-        K = _fs_numbers(root.getNode(kk), kk, src)
-        if len(K) == 4:
-            fx, fy, cx, cy = K
-        elif len(K) == 9:
-            fx, fy, cx, cy = K[0], K[4], K[2], K[5]
-            if abs(K[1]) > 1e-9 * abs(fx) or K[3] or K[6] or K[7] or abs(K[8] - 1.0) > 1e-9:
-                raise InputError(f"{src}: {kk} is not an upper-triangular [fx 0 cx; 0 fy cy; 0 0 1] matrix")
-        else:
-            raise InputError(f"{src}: {kk} has {len(K)} numbers, expected 9 (3 x 3) or 4 (fx fy cx cy)")
+        fx, fy, cx, cy = _fs_camera_matrix(root, src)
         dk = next((k for k in _D_KEYS if not root.getNode(k).isNone()), None)
         dist = _fs_numbers(root.getNode(dk), dk, src) if dk else []
         mnode = root.getNode("distortion_model")
         model = mnode.string() if not mnode.isNone() and mnode.isString() else PINHOLE
-        size = []
-        for keys in (("image_width", "width"), ("image_height", "height")):
-            k = next((k for k in keys if not root.getNode(k).isNone()), None)
-            if k is None:
-                size.append(None)
-                continue
-            v = root.getNode(k).real()
-            if not (v > 0 and float(v).is_integer()):
-                raise InputError(f"{src}: {k} {v!r} is not a positive integer")
-            size.append(int(v))
-        if None in size:
-            sz = root.getNode("image_size")
-            vals = _fs_numbers(sz, "image_size", src) if not sz.isNone() else []
-            if len(vals) != 2:
-                raise InputError(f"{src}: no image size (image_width and image_height)")
-            size = [int(vals[0]), int(vals[1])]
+        size = _fs_image_size(root, src)
     finally:
         fs.release()
     # ROS writes 8 rational coefficients as given; some tools pad the 5 with zeros: drop them
