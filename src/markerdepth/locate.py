@@ -97,6 +97,42 @@ def rotation_from_normal(normal, up=(0.0, 0.0, 1.0)) -> np.ndarray:
     return np.stack([np.cross(y, z), y, z], axis=1)
 
 
+def _room_marker(m, where: str, names: set) -> RoomMarker:
+    """One entry of a room map's ``markers`` (its name added to ``names``; a repeat is refused)."""
+    if not isinstance(m, dict):
+        raise InputError(f"{where}: expected an object")
+    if "name" not in m or not isinstance(m["name"], str) or not m["name"]:
+        raise InputError(f"{where}: missing key 'name' (a non-empty string)")
+    if m["name"] in names:
+        raise InputError(f"{where}: duplicate name {m['name']!r}")
+    names.add(m["name"])
+    if "position_m" not in m:
+        raise InputError(f"{where} ({m['name']}): missing key 'position_m'")
+    pos = _vec3(m["position_m"], f"{where}.position_m")
+    rot = normal = None
+    if m.get("rotation") is not None:
+        try:
+            rot = np.asarray(m["rotation"], dtype=np.float64)
+        except (TypeError, ValueError):
+            rot = None
+        if rot is None or rot.shape != (3, 3) or not np.all(np.isfinite(rot)):
+            raise InputError(f"{where}.rotation: expected a 3x3 list of numbers")
+        if not np.allclose(rot.T @ rot, np.eye(3), atol=1e-3) or np.linalg.det(rot) < 0:
+            raise InputError(f"{where}.rotation: not a rotation matrix (orthonormal, det +1)")
+        normal = -rot[:, 2]
+    if m.get("normal") is not None:
+        normal = _vec3(m["normal"], f"{where}.normal")
+        if np.linalg.norm(normal) < 1e-9:
+            raise InputError(f"{where}.normal: must not be zero")
+        normal = normal / np.linalg.norm(normal)
+        if rot is None and abs(normal[2]) < 0.999:
+            rot = rotation_from_normal(normal)
+    model = m.get("model")
+    if model is not None and not isinstance(model, str):
+        raise InputError(f"{where}.model: expected a file name")
+    return RoomMarker(m["name"], pos, rot, normal, model)
+
+
 def parse_room_map(obj, source: str = "room map") -> RoomMap:
     """Validate a decoded room-map object; errors name the key."""
     if not isinstance(obj, dict):
@@ -107,39 +143,7 @@ def parse_room_map(obj, source: str = "room map") -> RoomMap:
         raise InputError(f"{source}: 'markers' must be a non-empty list")
     markers, names = [], set()
     for i, m in enumerate(obj["markers"]):
-        where = f"{source}: markers[{i}]"
-        if not isinstance(m, dict):
-            raise InputError(f"{where}: expected an object")
-        if "name" not in m or not isinstance(m["name"], str) or not m["name"]:
-            raise InputError(f"{where}: missing key 'name' (a non-empty string)")
-        if m["name"] in names:
-            raise InputError(f"{where}: duplicate name {m['name']!r}")
-        names.add(m["name"])
-        if "position_m" not in m:
-            raise InputError(f"{where} ({m['name']}): missing key 'position_m'")
-        pos = _vec3(m["position_m"], f"{where}.position_m")
-        rot = normal = None
-        if m.get("rotation") is not None:
-            try:
-                rot = np.asarray(m["rotation"], dtype=np.float64)
-            except (TypeError, ValueError):
-                rot = None
-            if rot is None or rot.shape != (3, 3) or not np.all(np.isfinite(rot)):
-                raise InputError(f"{where}.rotation: expected a 3x3 list of numbers")
-            if not np.allclose(rot.T @ rot, np.eye(3), atol=1e-3) or np.linalg.det(rot) < 0:
-                raise InputError(f"{where}.rotation: not a rotation matrix (orthonormal, det +1)")
-            normal = -rot[:, 2]
-        if m.get("normal") is not None:
-            normal = _vec3(m["normal"], f"{where}.normal")
-            if np.linalg.norm(normal) < 1e-9:
-                raise InputError(f"{where}.normal: must not be zero")
-            normal = normal / np.linalg.norm(normal)
-            if rot is None and abs(normal[2]) < 0.999:
-                rot = rotation_from_normal(normal)
-        model = m.get("model")
-        if model is not None and not isinstance(model, str):
-            raise InputError(f"{where}.model: expected a file name")
-        markers.append(RoomMarker(m["name"], pos, rot, normal, model))
+        markers.append(_room_marker(m, f"{source}: markers[{i}]", names))
     bounds = None
     if obj.get("bounds_m") is not None:
         b = obj["bounds_m"]
