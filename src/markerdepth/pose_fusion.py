@@ -437,33 +437,11 @@ def fuse_poses(frames, corners, corner_sigma, intr, width_m: float, height_m: fl
     constant acceleration, 3 the default: a constant jerk). ``exclude: (N,)`` frames given no weight (a gate's rejections);
     ``only: (N,)`` fuse just these frames (the others stay NaN).
     """
-    if mode not in ("camera", "object"):
-        raise InputError(f"mode: {mode!r} is not 'camera' or 'object'")
-    f = np.asarray(frames, np.float64).reshape(-1)
-    c = np.asarray(corners, np.float64)
+    f, c, sig, intr, usable, targets = _checked_inputs(frames, corners, corner_sigma, intr, mode, window, degree,
+                                                       exclude, only)
     n = f.shape[0]
-    if c.shape != (n, 4, 2):
-        raise InputError(f"corners: expected shape ({n}, 4, 2), got {tuple(c.shape)}")
-    if n > 1 and np.any(np.diff(f) <= 0):
-        raise InputError("frames: must be strictly increasing")
-    if int(window) < 3:
-        raise InputError(f"window: must be at least 3 frames, got {window}")
-    if not 0 <= int(degree) <= 3:
-        raise InputError(f"degree: must be 0-3, got {degree}")
-    sig = np.ones((n, 4)) if corner_sigma is None else np.asarray(corner_sigma, np.float64)
-    if sig.shape != (n, 4):
-        raise InputError(f"corner_sigma: expected shape ({n}, 4), got {tuple(sig.shape)}")
-    sig = np.where(np.isfinite(sig) & (sig > 0), sig, 1.0)
-    intr = np.asarray(intr, np.float64).reshape(4)
     cands = ippe_candidates(c, intr, width_m, height_m)
     CR, Ct, has_pose = _candidate_arrays(cands)
-    found = np.all(np.isfinite(c.reshape(n, -1)), axis=1)
-    usable = found.copy()
-    if exclude is not None:
-        ex = np.asarray(exclude, bool).reshape(-1)
-        if ex.shape != (n,):
-            raise InputError(f"exclude: expected {n} flags, got {ex.shape[0]}")
-        usable &= ~ex
     res = FusionResult(mode, int(window), int(degree), np.full((n, 3), np.nan), np.full((n, 3), np.nan),
                        np.full((n, 3, 3), np.nan), np.full((n, 3, 3), np.nan), np.full((n, 3), np.nan),
                        np.full(n, np.nan), np.full(n, np.nan), np.zeros(n, int), np.zeros(n, bool), np.zeros(n, int))
@@ -473,12 +451,6 @@ def fuse_poses(frames, corners, corner_sigma, intr, width_m: float, height_m: fl
     half = max(int(window) // 2, 1)
     fk = f[idx]
     obj = marker_object_points(width_m, height_m)
-    targets = found.copy()
-    if only is not None:
-        on = np.asarray(only, bool).reshape(-1)
-        if on.shape != (n,):
-            raise InputError(f"only: expected {n} flags, got {on.shape[0]}")
-        targets &= on
     ref = res.noise_scale = _noise_scale(f, c, sig, intr, width_m, height_m, mode, idx, CR, Ct, has_pose, cands)
     prev, prev_f, since_restart = None, None, RESTART_EVERY
     for k in np.flatnonzero(targets):  # every found frame gets a fused pose and a score
@@ -500,26 +472,63 @@ def fuse_poses(frames, corners, corner_sigma, intr, width_m: float, height_m: fl
         else:
             prev = None
         res.window_used[k] = 2 * h + 1
-        th = best.theta
-        R = exp_so3(th[0, :3]) @ best.R0
-        v = th[0, 3:]
-        cov_v = best.cov[3:6, 3:6]
-        if mode == "camera":
-            res.position_m[k], res.t[k] = v * FLIP_Z, -R @ v
-            res.cov_m2[k] = cov_v * np.outer(FLIP_Z, FLIP_Z)
-        else:
-            res.position_m[k], res.t[k] = v, v
-            res.cov_m2[k] = cov_v
-        res.R[k] = R
-        res.sigma_m[k] = np.sqrt(np.clip(np.diag(cov_v), 0.0, None))
-        rk = (_project(R, v, obj, intr, mode) - c[k]) / np.maximum(sig[k], MIN_CORNER_SIGMA_PX)[:, None]
-        res.score[k] = chi2_to_z(float(np.sum((rk / best.scale) ** 2)), 8) if np.all(np.isfinite(rk)) else math.inf
-        res.scale[k] = best.scale
-        res.n_used[k] = int(np.sum(best.weights > 0.5))
-        # the fused rotation is nearer the frame's second IPPE branch than its best one
-        res.branch_changed[k] = len(cands[k]) > 1 and bool(rotation_angle(cands[k][1][0], R)
-                                                           < rotation_angle(cands[k][0][0], R))
+        _store(res, k, best, mode, obj, intr, c[k], sig[k], cands[k])
     return res
+
+
+def _checked_inputs(frames, corners, corner_sigma, intr, mode, window, degree, exclude, only):
+    """:func:`fuse_poses`' inputs checked and as arrays: ``(frames, corners, corner sigmas (1 px
+    where unknown), intrinsics, usable (found, not excluded), targets (found, in only))``."""
+    if mode not in ("camera", "object"):
+        raise InputError(f"mode: {mode!r} is not 'camera' or 'object'")
+    f = np.asarray(frames, np.float64).reshape(-1)
+    c = np.asarray(corners, np.float64)
+    n = f.shape[0]
+    if c.shape != (n, 4, 2):
+        raise InputError(f"corners: expected shape ({n}, 4, 2), got {tuple(c.shape)}")
+    if n > 1 and np.any(np.diff(f) <= 0):
+        raise InputError("frames: must be strictly increasing")
+    if int(window) < 3:
+        raise InputError(f"window: must be at least 3 frames, got {window}")
+    if not 0 <= int(degree) <= 3:
+        raise InputError(f"degree: must be 0-3, got {degree}")
+    sig = np.ones((n, 4)) if corner_sigma is None else np.asarray(corner_sigma, np.float64)
+    if sig.shape != (n, 4):
+        raise InputError(f"corner_sigma: expected shape ({n}, 4), got {tuple(sig.shape)}")
+    sig = np.where(np.isfinite(sig) & (sig > 0), sig, 1.0)
+    found = np.all(np.isfinite(c.reshape(n, -1)), axis=1)
+    flags = {}
+    for name, v in (("exclude", exclude), ("only", only)):
+        if v is not None:
+            flags[name] = np.asarray(v, bool).reshape(-1)
+            if flags[name].shape != (n,):
+                raise InputError(f"{name}: expected {n} flags, got {flags[name].shape[0]}")
+    usable = found & ~flags["exclude"] if "exclude" in flags else found.copy()
+    targets = found & flags["only"] if "only" in flags else found.copy()
+    return f, c, sig, np.asarray(intr, np.float64).reshape(4), usable, targets
+
+
+def _store(res: FusionResult, k: int, best, mode: str, obj, intr, corners, sig, cands) -> None:
+    """Frame ``k``'s fused pose from its window's fit ``best`` into ``res``: position, pose,
+    covariance and sigma, the chi-square score of its own corners, the branch flag."""
+    th = best.theta
+    R = exp_so3(th[0, :3]) @ best.R0
+    v = th[0, 3:]
+    cov_v = best.cov[3:6, 3:6]
+    if mode == "camera":
+        res.position_m[k], res.t[k] = v * FLIP_Z, -R @ v
+        res.cov_m2[k] = cov_v * np.outer(FLIP_Z, FLIP_Z)
+    else:
+        res.position_m[k], res.t[k] = v, v
+        res.cov_m2[k] = cov_v
+    res.R[k] = R
+    res.sigma_m[k] = np.sqrt(np.clip(np.diag(cov_v), 0.0, None))
+    rk = (_project(R, v, obj, intr, mode) - corners) / np.maximum(sig, MIN_CORNER_SIGMA_PX)[:, None]
+    res.score[k] = chi2_to_z(float(np.sum((rk / best.scale) ** 2)), 8) if np.all(np.isfinite(rk)) else math.inf
+    res.scale[k] = best.scale
+    res.n_used[k] = int(np.sum(best.weights > 0.5))
+    # the fused rotation is nearer the frame's second IPPE branch than its best one
+    res.branch_changed[k] = len(cands) > 1 and bool(rotation_angle(cands[1][0], R) < rotation_angle(cands[0][0], R))
 
 
 # ------------------------------------------------------------------ physical bound
