@@ -222,44 +222,57 @@ def track_path(log: FrameLog, intr, width_m: float, height_m: float, *, mode: st
     _check(fusion, mode, fusion_window, fusion_degree)
     if len(log) == 0:
         raise InputError("track_path: no frames")
+    if fusion == "window":
+        return _fused_path(log, intr, width_m, height_m, mode, fusion_window, fusion_degree, gates, max_reject, smooth)
+    return _per_frame_path(log, intr, width_m, height_m, mode, gates, max_reject, smooth, window, sigma_floor,
+                           rotation_window)
+
+
+def _fused_path(log: FrameLog, intr, width_m, height_m, mode, fusion_window, fusion_degree, gates, max_reject,
+                smooth) -> TrackResult:
+    """``track_path`` with temporal pose fusion: fuse, gate on the fused corner residuals, fuse
+    again without the rejected frames near them, smooth."""
     f, corners, csig, R, t, found = log.arrays()
     n = len(f)
     reasons = list(log.status)
-    if fusion == "window":
-        # a frame without corner sigmas (the keypoint detector's) gets the sequence's median; none at all: 1 px
-        known = np.isfinite(csig)
-        sig = np.where(known, csig, np.median(csig[known])) if known.any() else None
-        fz = fuse_poses(f, corners, sig, intr, width_m, height_m, mode, fusion_window, fusion_degree)
-        scored = np.isfinite(fz.score)
-        chosen, ok, rates = choose_gate(fz.score, int(found.sum()), gates, max_reject)
-        rejected = scored & (fz.score > chosen)
-        if rejected.any():
-            # the rejected frames leave their neighbours' fits (only the windows that held one change)
-            half = max(int(fusion_window) // 2, 1)
-            near = found & (np.min(np.abs(f[:, None] - f[rejected][None]), axis=1) <= 2 * half)
-            fz2 = fuse_poses(f, corners, sig, intr, width_m, height_m, mode, fusion_window, fusion_degree,
-                             exclude=rejected, only=near)
-            for fld in dataclasses.fields(fz):  # every per-frame array
-                arr = getattr(fz, fld.name)
-                if isinstance(arr, np.ndarray) and arr.shape[:1] == (n,):
-                    arr[near] = getattr(fz2, fld.name)[near]
-        p = fz.position_m.copy()
-        inlier = found & np.isfinite(fz.score) & ~rejected
-        for i in range(n):
-            if not found[i]:
-                continue
-            if not np.isfinite(fz.score[i]):
-                reasons[i] = "no pose from the window"
-            elif rejected[i]:
-                reasons[i] = f"corners off the fused motion by {fz.score[i]:.1f} sigma (gate {chosen:g})"
-        med = np.nanmedian(fz.sigma_m[inlier], axis=0) if inlier.any() else np.full(3, np.nan)
-        gate = GateResult(chosen, ok, rates, med, inlier, fz.score, p, int(found.sum()), float(max_reject),
-                          fz.sigma_m)
-        s = _smooth(f, p, inlier, smooth, np.where(np.isfinite(fz.sigma_m) & (fz.sigma_m > 0), fz.sigma_m, 1.0))
-        info = fz.summary()
-        info["scored_on"] = "each frame's corner residuals against the fused motion (chi-square as a Gaussian z)"
-        return TrackResult(TrajectoryResult(f, p, gate, s), fz.sigma_m, reasons, info, fz.R, fz.t)
-    # fusion "none": the frame's own pose, the GFV paper's gate on positions
+    # a frame without corner sigmas (the keypoint detector's) gets the sequence's median; none at all: 1 px
+    known = np.isfinite(csig)
+    sig = np.where(known, csig, np.median(csig[known])) if known.any() else None
+    fz = fuse_poses(f, corners, sig, intr, width_m, height_m, mode, fusion_window, fusion_degree)
+    scored = np.isfinite(fz.score)
+    chosen, ok, rates = choose_gate(fz.score, int(found.sum()), gates, max_reject)
+    rejected = scored & (fz.score > chosen)
+    if rejected.any():
+        # the rejected frames leave their neighbours' fits (only the windows that held one change)
+        half = max(int(fusion_window) // 2, 1)
+        near = found & (np.min(np.abs(f[:, None] - f[rejected][None]), axis=1) <= 2 * half)
+        fz2 = fuse_poses(f, corners, sig, intr, width_m, height_m, mode, fusion_window, fusion_degree,
+                         exclude=rejected, only=near)
+        for fld in dataclasses.fields(fz):  # every per-frame array
+            arr = getattr(fz, fld.name)
+            if isinstance(arr, np.ndarray) and arr.shape[:1] == (n,):
+                arr[near] = getattr(fz2, fld.name)[near]
+    p = fz.position_m.copy()
+    inlier = found & np.isfinite(fz.score) & ~rejected
+    for i in np.flatnonzero(found):
+        if not np.isfinite(fz.score[i]):
+            reasons[i] = "no pose from the window"
+        elif rejected[i]:
+            reasons[i] = f"corners off the fused motion by {fz.score[i]:.1f} sigma (gate {chosen:g})"
+    med = np.nanmedian(fz.sigma_m[inlier], axis=0) if inlier.any() else np.full(3, np.nan)
+    gate = GateResult(chosen, ok, rates, med, inlier, fz.score, p, int(found.sum()), float(max_reject), fz.sigma_m)
+    s = _smooth(f, p, inlier, smooth, np.where(np.isfinite(fz.sigma_m) & (fz.sigma_m > 0), fz.sigma_m, 1.0))
+    info = fz.summary()
+    info["scored_on"] = "each frame's corner residuals against the fused motion (chi-square as a Gaussian z)"
+    return TrackResult(TrajectoryResult(f, p, gate, s), fz.sigma_m, reasons, info, fz.R, fz.t)
+
+
+def _per_frame_path(log: FrameLog, intr, width_m, height_m, mode, gates, max_reject, smooth, window, sigma_floor,
+                    rotation_window) -> TrackResult:
+    """``track_path`` without fusion: each frame's own pose, the GFV paper's gate on positions."""
+    f, corners, csig, R, t, found = log.arrays()
+    n = len(f)
+    reasons = list(log.status)
     flips = 0
     if mode == "camera":
         R, flips = _per_frame_poses(f, corners, R, t, found, intr, width_m, height_m)
