@@ -454,6 +454,20 @@ def _select_order(norms: list[float], dof: list[int], min_gain: float, lookahead
     return len(rms) - 1
 
 
+def _legendre_fits(u: np.ndarray, y: np.ndarray, w, top: int):
+    """Legendre fits of ``y (n,)`` on ``u (n,)`` in [-1, 1] of orders 0 .. ``top`` (weights ``w``
+    or None): ``(coefficients per order, weighted residual norms, degrees of freedom)``."""
+    leg = np.polynomial.legendre
+    fits, norms, dofs = [], [], []
+    for order in range(top + 1):
+        c = leg.legfit(u, y, order, w=w)
+        r = y - leg.legval(u, c)
+        fits.append(c)
+        norms.append(float(np.linalg.norm(r if w is None else r * w)))
+        dofs.append(len(y) - order - 1)
+    return fits, norms, dofs
+
+
 def polynomial_smooth(frames, positions, keep, t=None, sigma=None, max_order: int = 15,
                       min_gain: float = 0.02, lookahead: int = 2) -> SmoothResult:
     """Per-coordinate polynomial smoothing with the order chosen where the residual norm
@@ -497,13 +511,7 @@ def polynomial_smooth(frames, positions, keep, t=None, sigma=None, max_order: in
     for d in range(p.shape[1]):
         y = p[k, d]
         w = None if sigma is None else 1.0 / sg[:, d]
-        fits, norms, dofs = [], [], []
-        for order in range(top + 1):
-            c = leg.legfit(u[k], y, order, w=w)
-            r = y - leg.legval(u[k], c)
-            fits.append(c)
-            norms.append(float(np.linalg.norm(r if w is None else r * w)))
-            dofs.append(n_keep - order - 1)
+        fits, norms, dofs = _legendre_fits(u[k], y, w, top)
         kbest = _select_order(norms, dofs, min_gain, lookahead)
         out[inside, d] = leg.legval(u[inside], fits[kbest])
         tss = float(np.sum((y - y.mean()) ** 2))
