@@ -138,6 +138,18 @@ def plot_top_view(path: Path, raw, inlier, rejected, smooth, mode: str) -> None:
     atomic_write_bytes(path, buf.getvalue())
 
 
+def _plot(path, traj, mode: str) -> None:
+    """The top view, when matplotlib is installed (the train / plots extra; a device install
+    has none: then a note on stderr)."""
+    try:
+        import matplotlib  # noqa: F401
+    except ImportError:
+        print("markerdepth track: no plot (matplotlib is not installed: pip install 'markerdepth[plots]')",
+              file=sys.stderr)
+        return
+    plot_top_view(path, traj.raw, traj.gate.inlier, traj.gate.rejected, traj.smoothed, mode)
+
+
 def _checked_options(args):
     """Every numeric option's range checked before any work; returns the parsed gates."""
     from ..errors import InputError
@@ -202,14 +214,7 @@ def run(args) -> int:
     if gfv is not None:
         write_csv(out / "trajectory_gfv.csv", f, found, found, gfv, np.full_like(raw, np.nan))
     if not args.no_plot:
-        try:
-            import matplotlib  # noqa: F401  (the train / plots extra; a device install has none)
-        except ImportError:
-            print("markerdepth track: no plot (matplotlib is not installed: pip install 'markerdepth[plots]')",
-                  file=sys.stderr)
-        else:
-            plot_top_view(out / "trajectory.png", raw, traj.gate.inlier, traj.gate.rejected, traj.smoothed,
-                          args.mode)
+        _plot(out / "trajectory.png", traj, args.mode)
     summary = tr.summary()
     summary.update(mode=args.mode, model=str(args.model), input=str(args.input), source=src.kind,
                    frames_expected=src.expected, frames_read=src.n_read, ended_early=src.ended_early,
