@@ -26,10 +26,12 @@ def main(argv=None) -> int:
     ap.add_argument("--model", required=True)
     ap.add_argument("--out", required=True)
     ap.add_argument("--frames", type=int, default=150)
+    ap.add_argument("--detector", default="auto", choices=("auto", "learned", "classical"),
+                    help="the Ranger's detector (default: the model's)")
     args = ap.parse_args(argv)
     from markerdepth.runtime import Ranger
 
-    r = Ranger(args.model, threads=1)
+    r = Ranger(args.model, threads=1, detector=args.detector)
     tpl, m = r.info.template, r.marker
     tpl = tpl if tpl.ndim == 3 else cv2.cvtColor(tpl, cv2.COLOR_GRAY2BGR)
     hfov = float(r.metadata["camera"].get("hfov_deg") or r.metadata["camera"].get("calibrated_hfov_deg") or 62.0)

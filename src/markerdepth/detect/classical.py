@@ -88,6 +88,42 @@ class Detection:
     downscaled: float | None = None
 
 
+def _search_region(gray: np.ndarray, roi):
+    """``(the part of gray to search, its offset (2,) float32)``; ``(None, None)`` when the
+    region ``roi`` (x0, y0, x1, y1), clipped to the frame, is under 16 px on a side."""
+    if roi is None:
+        return gray, np.zeros(2, np.float32)
+    H_img, W_img = gray.shape
+    x0, y0, x1, y1 = (int(v) for v in roi)
+    x0, y0 = max(0, x0), max(0, y0)
+    x1, y1 = min(W_img, x1), min(H_img, y1)
+    if x1 - x0 < 16 or y1 - y0 < 16:
+        return None, None
+    return gray[y0:y1, x0:x1], np.array([x0, y0], np.float32)
+
+
+def _ratio_matches(knn, tp: np.ndarray, kp, same_px: float, ratio: float) -> tuple[list, list]:
+    """Template and frame points of the matches that pass the ratio test against the nearest
+    neighbour at another template location (the same point seen at another template scale,
+    within ``same_px``, is no competitor)."""
+    src, dst = [], []
+    for m in knn:
+        if not m:
+            continue
+        best = m[0]
+        p0 = tp[best.trainIdx]
+        second = None
+        for cand in m[1:]:
+            q = tp[cand.trainIdx]
+            if abs(q[0] - p0[0]) + abs(q[1] - p0[1]) > same_px:
+                second = cand
+                break
+        if second is None or best.distance < ratio * second.distance:
+            src.append(p0)
+            dst.append(kp[best.queryIdx].pt)
+    return src, dst
+
+
 def quad_ok(corners: np.ndarray, image_size: tuple[int, int], min_side: float) -> str:
     """'' when the quad is plausible, else the reason it is not."""
     if not np.all(np.isfinite(corners)):
@@ -328,16 +364,9 @@ class TemplateDetector:
         where the marker's scale is known), with an exact matcher and fewer frame features."""
         cfg = self.config
         H_img, W_img = gray.shape
-        if roi is not None:
-            x0, y0, x1, y1 = (int(v) for v in roi)
-            x0, y0 = max(0, x0), max(0, y0)
-            x1, y1 = min(W_img, x1), min(H_img, y1)
-            if x1 - x0 < 16 or y1 - y0 < 16:
-                return Detection(False, reason="empty search region")
-            search = gray[y0:y1, x0:x1]
-            offset = np.array([x0, y0], np.float32)
-        else:
-            search, offset = gray, np.zeros(2, np.float32)
+        search, offset = _search_region(gray, roi)
+        if search is None:
+            return Detection(False, reason="empty search region")
         if cfg.equalize:
             search = cv2.equalizeHist(search)
         sift = self._sift if levels is None else self._sift_region
@@ -351,24 +380,7 @@ class TemplateDetector:
             matcher, idx = self._level_matcher(levels)
             knn = matcher.knnMatch(desc, k=4)
             tp = self.t_pts[idx]
-        src, dst = [], []
-        same = self._same_point_px
-        for m in knn:
-            if not m:
-                continue
-            best = m[0]
-            p0 = tp[best.trainIdx]
-            # ratio test against the nearest neighbour at another template location (the
-            # same point seen at another template scale is no competitor)
-            second = None
-            for cand in m[1:]:
-                q = tp[cand.trainIdx]
-                if abs(q[0] - p0[0]) + abs(q[1] - p0[1]) > same:
-                    second = cand
-                    break
-            if second is None or best.distance < cfg.ratio * second.distance:
-                src.append(p0)
-                dst.append(kp[best.queryIdx].pt)
+        src, dst = _ratio_matches(knn, tp, kp, self._same_point_px, cfg.ratio)
         n_match = len(src)
         if n_match < cfg.min_inliers:
             return Detection(False, matches=n_match, reason=f"too few matches ({n_match})")
