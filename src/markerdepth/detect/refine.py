@@ -269,23 +269,9 @@ class QuadRefiner:
         sides = np.linalg.norm(np.roll(c0, -1, axis=0) - c0, axis=1)
         work, to_work, H_w, size = self._setup(gray, c0, lens)
         rim = cfg.rim_px * float(to_work[0, 0])  # frame px -> working px
-        iters = 0
-        # coarse: half resolution for markers big enough, else more smoothing
-        if size >= cfg.coarse_min_side_px:
-            half = cv2.pyrDown(work)
-            to_img = scale_px(half.shape[1] / work.shape[1], half.shape[0] / work.shape[0])
-            sig_c, rim_c, base = cfg.coarse_sigma, rim * to_img[0, 0] + 0.5, half
-        else:
-            to_img, sig_c, rim_c, base = np.eye(3), 2.0 * cfg.coarse_sigma, rim, work
-        lvl, extra, ratio = self._level_for(size * to_img[0, 0])
-        stage = _Stage(cv2.GaussianBlur(base, (0, 0), sig_c / ratio), to_img)
-        H_s, n, why, _ = self._stage(stage, to_img @ H_w @ np.linalg.inv(lvl.to_level), lvl, sig_c,
-                                     math.hypot(sig_c, extra), rim_c, cfg.coarse_iters, cfg.coarse_eps_px,
-                                     budget=cfg.coarse_pixels)
-        iters += n
+        H_w, iters, why = self._coarse(work, H_w, size, rim)
         if why:
             return RefineResult(None, None, False, "coarse: " + why, iters)
-        H_w = np.linalg.inv(to_img) @ H_s @ lvl.to_level
         # fine, with the frame's blur matched
         lvl, extra, ratio = self._level_for(size)
         sig, sig_t = cfg.fine_sigma, math.hypot(cfg.fine_sigma, extra)
@@ -314,6 +300,31 @@ class QuadRefiner:
                     H_s, score, inliers, cov = H_b, s_b, i_b, c_b
         H_f = np.linalg.inv(to_work) @ H_s @ lvl.to_level
         H_f /= H_f[2, 2]
+        return self._checked(H_f, c0, sides, float(to_work[0, 0]), score, iters, kname, inliers, cov)
+
+    def _coarse(self, work: np.ndarray, H_w: np.ndarray, size: float, rim: float):
+        """The coarse stage: at half resolution for markers of ``coarse_min_side_px`` and more,
+        else at full resolution with more smoothing. ``(H_w, iterations, why it failed or '')``."""
+        cfg = self.config
+        if size >= cfg.coarse_min_side_px:
+            half = cv2.pyrDown(work)
+            to_img = scale_px(half.shape[1] / work.shape[1], half.shape[0] / work.shape[0])
+            sig_c, rim_c, base = cfg.coarse_sigma, rim * to_img[0, 0] + 0.5, half
+        else:
+            to_img, sig_c, rim_c, base = np.eye(3), 2.0 * cfg.coarse_sigma, rim, work
+        lvl, extra, ratio = self._level_for(size * to_img[0, 0])
+        stage = _Stage(cv2.GaussianBlur(base, (0, 0), sig_c / ratio), to_img)
+        H_s, n, why, _ = self._stage(stage, to_img @ H_w @ np.linalg.inv(lvl.to_level), lvl, sig_c,
+                                     math.hypot(sig_c, extra), rim_c, cfg.coarse_iters, cfg.coarse_eps_px,
+                                     budget=cfg.coarse_pixels)
+        if why:
+            return H_w, n, why
+        return np.linalg.inv(to_img) @ H_s @ lvl.to_level, n, ""
+
+    def _checked(self, H_f, c0, sides, to_work_scale: float, score, iters, kname, inliers, cov) -> RefineResult:
+        """The refined quad of the homography ``H_f`` (full template px -> frame px), refused when
+        not finite, implausible or moved too far from ``c0``; the covariance in frame px^2."""
+        cfg = self.config
         new = apply_h(H_f, self.outline)
         if not np.all(np.isfinite(new)):
             return RefineResult(None, score, False, "non-finite corners", iters)
@@ -325,7 +336,7 @@ class QuadRefiner:
         if moved > limit:
             return RefineResult(None, score, False, f"a corner moved {moved:.1f} px (limit {limit:.1f})", iters)
         if cov is not None:  # stage px (the fine stage works in working px) -> frame px
-            cov = cov * (cfg.cov_scale / float(to_work[0, 0])) ** 2
+            cov = cov * (cfg.cov_scale / to_work_scale) ** 2
         return RefineResult(new, score, True, "", iters, kname, H=H_f, inliers=inliers, corner_cov=cov)
 
     def _setup(self, gray: np.ndarray, c0: np.ndarray, lens=None):
