@@ -152,6 +152,19 @@ class RefineResult:
     corner_cov: np.ndarray | None = None
 
 
+def _solve_normal(M: np.ndarray, rhs: np.ndarray) -> np.ndarray | None:
+    """``M x = rhs``; singular ``M`` (e.g. a binary template, whose T^2 is its offset) gets a
+    trace of ridge (in place) and one more try; None when it stays singular."""
+    try:
+        return np.linalg.solve(M, rhs)
+    except np.linalg.LinAlgError:
+        M.flat[::M.shape[0] + 1] += 1e-9 * (np.trace(M) + 1.0)
+        try:
+            return np.linalg.solve(M, rhs)
+        except np.linalg.LinAlgError:
+            return None
+
+
 def quad_problem(corners: np.ndarray, min_side: float) -> str:
     """'' when ``corners (4, 2)`` is a convex TL TR BR BL quad with sides >= ``min_side``, else why not."""
     if not np.all(turn_crosses(corners) > 0):
@@ -447,14 +460,9 @@ class QuadRefiner:
             J[:, :8] = gx * X1 + gy * X2
             Jw = J * w
             M, rhs = (Jw.T @ J).astype(np.float64), (Jw.T @ Iw).astype(np.float64)
-            try:
-                sol = np.linalg.solve(M, rhs)
-            except np.linalg.LinAlgError:  # e.g. a binary template, whose T^2 is its offset: a trace of ridge
-                M.flat[::M.shape[0] + 1] += 1e-9 * (np.trace(M) + 1.0)
-                try:
-                    sol = np.linalg.solve(M, rhs)
-                except np.linalg.LinAlgError:
-                    return H_s, n, "singular normal equations (flat region)", (None, 0.0, None)
+            sol = _solve_normal(M, rhs)
+            if sol is None:
+                return H_s, n, "singular normal equations (flat region)", (None, 0.0, None)
             sol32 = sol.astype(np.float32)
             coef = sol32[8:]
             res = Iw - J @ sol32
