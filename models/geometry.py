@@ -372,6 +372,17 @@ def _marker_points(width: Tensor, height: Tensor) -> Tensor:
 POSE_METHODS = ("ippe", "homography")
 
 
+def _ippe_pose(a: Tensor, w: Tensor, h: Tensor, q: Tensor) -> tuple[Tensor, Tensor]:
+    """IPPE from the metric homography ``a`` (B, 3, 3): the two rotations fitting its Jacobian at
+    the marker centre, each with its least-squares translation; the one that reprojects the
+    normalized corners ``q`` (B, 4, 2) better: ``(R (B, 3, 3), t (B, 3))``."""
+    obj = _marker_points(w, h)
+    rot1, rot2 = _ippe_rotations(*_jacobian_at_centre(a))
+    t1, t2 = _translation_ls(rot1, obj, q), _translation_ls(rot2, obj, q)
+    first = _reprojection_sq_error(rot1, t1, obj, q) <= _reprojection_sq_error(rot2, t2, obj, q)
+    return torch.where(first[:, None, None], rot1, rot2), torch.where(first[:, None], t1, t2)
+
+
 def pose_from_corners(
     corners: Tensor,
     intrinsics: Tensor,
@@ -418,33 +429,25 @@ def pose_from_corners(
     a = a * torch.where(w22 >= 0, torch.ones_like(w22), -torch.ones_like(w22))
     a1, a2, a3 = a[:, :, 0], a[:, :, 1], a[:, :, 2]
     if method == "ippe":
-        obj = _marker_points(w, h)
-        rot1, rot2 = _ippe_rotations(*_jacobian_at_centre(a))
-        t1, t2 = _translation_ls(rot1, obj, q), _translation_ls(rot2, obj, q)
-        first = _reprojection_sq_error(rot1, t1, obj, q) <= _reprojection_sq_error(rot2, t2, obj, q)
-        rot = torch.where(first[:, None, None], rot1, rot2)
-        t = torch.where(first[:, None], t1, t2)
+        rot, t = _ippe_pose(a, w, h, q)
         r3 = rot[:, :, 2]
     else:
         r1, r2 = _orthonormal_pair(a1, a2)
         r3 = _normalize(_cross(r1, r2))
         t = a3 / _lambda(a1, a2, r1, r2, lambda_mode).unsqueeze(-1)
         rot = torch.stack([r1, r2, r3], dim=-1)
+    return {"R": rot, "t": t, "range": _norm(t), "depth": t[:, 2], **_view_angles(r3, t), "normal": r3,
+            "scale_ratio": _norm(a1) / _norm(a2)}
+
+
+def _view_angles(r3: Tensor, t: Tensor) -> dict[str, Tensor]:
+    """``view_angle_deg`` (between the marker's normal ``r3`` (B, 3) and the line of sight
+    ``t`` (B, 3)), ``tilt_deg`` and ``pan_deg`` of the normal, each (B,)."""
     nx, ny, nz = r3[:, 0], r3[:, 1], r3[:, 2]
     view = _safe_atan2(_norm(_cross(r3, t)), torch.abs((r3 * t).sum(-1)))
     tilt = _safe_atan2(-ny, nz)
     pan = _safe_atan2(nx, _safe_sqrt(ny * ny + nz * nz, _EPS_UNIT_SQ))
-    return {
-        "R": rot,
-        "t": t,
-        "range": _norm(t),
-        "depth": t[:, 2],
-        "view_angle_deg": view * _RAD2DEG,
-        "tilt_deg": tilt * _RAD2DEG,
-        "pan_deg": pan * _RAD2DEG,
-        "normal": r3,
-        "scale_ratio": _norm(a1) / _norm(a2),
-    }
+    return {"view_angle_deg": view * _RAD2DEG, "tilt_deg": tilt * _RAD2DEG, "pan_deg": pan * _RAD2DEG}
 
 
 def area_range(
