@@ -82,7 +82,7 @@ def main() -> int:
 
     from markerdepth.camera import Camera, intrinsics_from_hfov
     from markerdepth.cli import main as cli
-    from markerdepth.cli.track import SMOOTH_DEFAULT
+    from markerdepth.tracking import DEFAULT_SMOOTH as SMOOTH_DEFAULT
     from markerdepth.data_gen.render import SceneConfig, SceneRenderer
     from markerdepth.data_gen.sequences import (circle_path, corrupt_mask, look_at_poses, object_poses,
                                                 render_sequence, write_sequence)

@@ -219,6 +219,7 @@ def test_range_sequence_logs_every_frame_and_keeps_one_camera():
     assert [s[:2] for s in seen] == [(0, True), (1, False), (2, False), (3, False), (4, True)]
     assert seen[1][2] == "b: cannot decode" and "one camera per sequence" in seen[3][2] and seen[2][2] is None
     assert seq.n_errors == 2 and seq.log.status[2] == "marker not found" and seq.log.status[1].startswith("unreadable")
+    assert seq.log.kinds == ["", "unreadable", "marker not found", "unreadable", ""]
     f, corners, sig, R, t, found = seq.log.arrays()
     assert found.tolist() == [True, False, False, False, True]
     np.testing.assert_allclose(corners[0], quad)  # an ideal camera: the ideal corners are the raw ones

@@ -341,13 +341,16 @@ def test_smooth_rotations_removes_noise_and_a_flipped_frame():
 
 
 def test_track_command_defaults_are_the_librarys():
-    """The command's fusion defaults are pose_fusion's (the CLI states them without importing NumPy)."""
+    """The command's fusion and smoothing defaults are the library's (the CLI states them
+    without importing NumPy)."""
     import argparse
 
     from markerdepth.cli import track
     from markerdepth.pose_fusion import DEFAULT_DEGREE, DEFAULT_WINDOW
+    from markerdepth.tracking import DEFAULT_SMOOTH
 
     sub = argparse.ArgumentParser().add_subparsers()
     track.register(sub)
     args = sub.choices["track"].parse_args(["in", "--model", "m.onnx", "--out", "o"])
     assert (args.fusion, args.fusion_window, args.fusion_degree) == ("window", DEFAULT_WINDOW, DEFAULT_DEGREE)
+    assert args.smooth == DEFAULT_SMOOTH == track.SMOOTH_DEFAULT

@@ -31,6 +31,7 @@ from .trajectory import (DEFAULT_GATES, DEFAULT_MAX_REJECT, GateResult, Trajecto
                          smooth_rotations)
 
 FUSIONS = ("window", "none")
+DEFAULT_SMOOTH = "poly"  # measured best with fusion (docs/trajectories.md); `track --smooth`'s default too
 
 
 @dataclass
@@ -44,10 +45,13 @@ class FrameLog:
     R: list = field(default_factory=list)
     t: list = field(default_factory=list)
     status: list = field(default_factory=list)  # "" found, else why not
+    kinds: list = field(default_factory=list)  # "" found, else the kind of status (what summaries count)
 
-    def add(self, frame: int, ideal_corners=None, corner_sigma=None, R=None, t=None, status: str = "") -> None:
+    def add(self, frame: int, ideal_corners=None, corner_sigma=None, R=None, t=None, status: str = "",
+            kind: str | None = None) -> None:
         """One frame: its ideal-camera ``corners (4, 2)``, ``corner_sigma (4,)`` (None: unknown),
-        the runtime's pose ``R (3, 3)``, ``t (3,)``; or no corners and ``status`` saying why."""
+        the runtime's pose ``R (3, 3)``, ``t (3,)``; or no corners and ``status`` saying why
+        (``kind``: its kind, e.g. ``"unreadable"``; default the status itself)."""
         found = ideal_corners is not None and not status
         self.frames.append(int(frame))
         self.corners.append(np.asarray(ideal_corners, float).reshape(4, 2) if found else np.full((4, 2), np.nan))
@@ -56,6 +60,7 @@ class FrameLog:
         self.R.append(np.asarray(R, float).reshape(3, 3) if found and R is not None else np.full((3, 3), np.nan))
         self.t.append(np.asarray(t, float).reshape(3) if found and t is not None else np.full(3, np.nan))
         self.status.append("" if found else (status or "marker not found"))
+        self.kinds.append("" if found else (kind or self.status[-1]))
 
     def __len__(self) -> int:
         return len(self.frames)
@@ -115,7 +120,8 @@ def range_sequence(ranger, frames, on_frame=None) -> RangedSequence:
             log.add(fr.index, cam.undistort_points(np.asarray(res.corners_px, float)), res.corner_sigma_px,
                     res.rotation, res.position_m)
         else:
-            log.add(fr.index, status=f"unreadable: {error}" if error is not None else "marker not found")
+            log.add(fr.index, status=f"unreadable: {error}" if error is not None else "marker not found",
+                    kind="unreadable" if error is not None else None)
         raw.append(res.corners_px if found else np.full((4, 2), np.nan))
         ranges.append(res.range_m if found else np.nan)
         n_err += error is not None
@@ -146,7 +152,8 @@ def gfv_path(seq: RangedSequence, width_m: float, height_m: float, found=None) -
 class TrackResult:
     """A cleaned path: ``trajectory`` (raw = the per-frame positions the method gives, gate,
     smoothing), ``sigma_m: (N, 3)`` 1-sigma per axis (NaN where unknown: ``fusion="none"``),
-    ``reasons`` per frame ("" = kept), and the method's summary."""
+    ``reasons`` per frame ("" = kept) and their ``kinds`` (what the summary counts), and the
+    method's summary."""
 
     trajectory: TrajectoryResult
     sigma_m: np.ndarray
@@ -154,15 +161,15 @@ class TrackResult:
     fusion: dict
     R: np.ndarray  # (N, 3, 3) the pose used per frame (fused or the frame's own), NaN where none
     t: np.ndarray
+    kinds: list = field(default_factory=list)
 
     def summary(self) -> dict:
         out = self.trajectory.summary()
         out["fusion"] = self.fusion
         counts: dict = {}
-        for r in self.reasons:
-            if r:
-                key = r.split(":")[0] if r.startswith("unreadable") else r.split(" (")[0].split(" by ")[0]
-                counts[key] = counts.get(key, 0) + 1
+        for kind in self.kinds:
+            if kind:
+                counts[kind] = counts.get(kind, 0) + 1
         out["why_not_kept"] = counts
         return out
 
@@ -209,7 +216,7 @@ def _per_frame_poses(f, corners, R, t, found, intr, width_m, height_m):
 
 def track_path(log: FrameLog, intr, width_m: float, height_m: float, *, mode: str = "camera",
                fusion: str = "window", fusion_window: int = DEFAULT_WINDOW, fusion_degree: int = DEFAULT_DEGREE,
-               gates=DEFAULT_GATES, max_reject: float = DEFAULT_MAX_REJECT, smooth: str = "none",
+               gates=DEFAULT_GATES, max_reject: float = DEFAULT_MAX_REJECT, smooth: str = DEFAULT_SMOOTH,
                window: int = 15, sigma_floor: float = 0.003, rotation_window: int = 3) -> TrackResult:
     """The cleaned path of a sequence (see the module docstring).
 
@@ -234,7 +241,7 @@ def _fused_path(log: FrameLog, intr, width_m, height_m, mode, fusion_window, fus
     again without the rejected frames near them, smooth."""
     f, corners, csig, R, t, found = log.arrays()
     n = len(f)
-    reasons = list(log.status)
+    reasons, kinds = list(log.status), list(log.kinds)
     # a frame without corner sigmas (the keypoint detector's) gets the sequence's median; none at all: 1 px
     known = np.isfinite(csig)
     sig = np.where(known, csig, np.median(csig[known])) if known.any() else None
@@ -256,15 +263,16 @@ def _fused_path(log: FrameLog, intr, width_m, height_m, mode, fusion_window, fus
     inlier = found & np.isfinite(fz.score) & ~rejected
     for i in np.flatnonzero(found):
         if not np.isfinite(fz.score[i]):
-            reasons[i] = "no pose from the window"
+            reasons[i] = kinds[i] = "no pose from the window"
         elif rejected[i]:
             reasons[i] = f"corners off the fused motion by {fz.score[i]:.1f} sigma (gate {chosen:g})"
+            kinds[i] = "corners off the fused motion"
     med = np.nanmedian(fz.sigma_m[inlier], axis=0) if inlier.any() else np.full(3, np.nan)
     gate = GateResult(chosen, ok, rates, med, inlier, fz.score, p, int(found.sum()), float(max_reject), fz.sigma_m)
     s = _smooth(f, p, inlier, smooth, np.where(np.isfinite(fz.sigma_m) & (fz.sigma_m > 0), fz.sigma_m, 1.0))
     info = fz.summary()
     info["scored_on"] = "each frame's corner residuals against the fused motion (chi-square as a Gaussian z)"
-    return TrackResult(TrajectoryResult(f, p, gate, s), fz.sigma_m, reasons, info, fz.R, fz.t)
+    return TrackResult(TrajectoryResult(f, p, gate, s), fz.sigma_m, reasons, info, fz.R, fz.t, kinds)
 
 
 def _per_frame_path(log: FrameLog, intr, width_m, height_m, mode, gates, max_reject, smooth, window, sigma_floor,
@@ -272,7 +280,7 @@ def _per_frame_path(log: FrameLog, intr, width_m, height_m, mode, gates, max_rej
     """``track_path`` without fusion: each frame's own pose, the GFV paper's gate on positions."""
     f, corners, csig, R, t, found = log.arrays()
     n = len(f)
-    reasons = list(log.status)
+    reasons, kinds = list(log.status), list(log.kinds)
     flips = 0
     if mode == "camera":
         R, flips = _per_frame_poses(f, corners, R, t, found, intr, width_m, height_m)
@@ -286,8 +294,9 @@ def _per_frame_path(log: FrameLog, intr, width_m, height_m, mode, gates, max_rej
     g = adaptive_gate(f, p, gates=gates, max_reject=max_reject, window=window, sigma_floor=sigma_floor)
     for i in np.flatnonzero(g.rejected):
         reasons[i] = f"position off the running fit by {g.score[i]:.1f} sigma (gate {g.chosen_gate:g})"
+        kinds[i] = "position off the running fit"
     s = _smooth(f, p, g.inlier, smooth, g.local_sigma)
     info = {"method": "none", "rotation_window": int(rotation_window) if mode == "camera" else 0,
             "pose_flips_resolved": int(flips), "sigma_floor": float(sigma_floor),
             "scored_on": "each frame's position against a robust running fit, sigma units"}
-    return TrackResult(TrajectoryResult(f, p, g, s), np.full((n, 3), np.nan), reasons, info, R, t)
+    return TrackResult(TrajectoryResult(f, p, g, s), np.full((n, 3), np.nan), reasons, info, R, t, kinds)
