@@ -20,7 +20,6 @@ import cv2
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
-ASSETS = REPO / "src" / "markerdepth" / "assets"
 HFOV_DEG = 62.0
 IMAGE_SIZE = (640, 480)
 
@@ -53,12 +52,11 @@ def captures_config():
 
 
 def default_marker():
-    """``(template BGR uint8 (H, W, 3), MarkerSpec)`` of the bundled default marker."""
-    from markerdepth.imageio import read_image
-    from markerdepth.labels import read_marker_json
+    """``(template BGR uint8 (H, W, 3), MarkerSpec)`` of the bundled default marker (the
+    package's own loader, ``markerdepth.demo.default_marker``)."""
+    from markerdepth.demo import default_marker as packaged
 
-    return (read_image(ASSETS / "default_marker.png", gray=False),
-            read_marker_json(ASSETS / "default_marker.json"))
+    return packaged()
 
 
 # --------------------------------------------------------------------------- reference detector
