@@ -59,16 +59,24 @@ def _skew(x) -> np.ndarray:
     return K
 
 
-def exp_so3(w) -> np.ndarray:
-    """Rotation matrices ``(..., 3, 3)`` of axis-angle vectors ``w: (..., 3)`` (Rodrigues)."""
+def _skew_series(w, small_below: float, a, b, a_small, b_small) -> np.ndarray:
+    """``I + a(th) K + b(th) K^2`` ``(..., 3, 3)`` for axis-angle vectors ``w: (..., 3)``, ``K``
+    their cross-product matrices, ``th`` their angles; below ``small_below`` the coefficients
+    are the Taylor forms ``a_small``, ``b_small`` (the closed forms divide by ``th``)."""
     w = np.asarray(w, np.float64)
     th = np.linalg.norm(w, axis=-1)[..., None, None]
     K = _skew(w)
-    small = th < 1e-8
+    small = th < small_below
     ths = np.where(small, 1.0, th)
-    A = np.where(small, 1.0 - th ** 2 / 6.0, np.sin(ths) / ths)
-    B = np.where(small, 0.5 - th ** 2 / 24.0, (1.0 - np.cos(ths)) / ths ** 2)
+    A = np.where(small, a_small(th), a(ths))
+    B = np.where(small, b_small(th), b(ths))
     return np.eye(3) + A * K + B * (K @ K)
+
+
+def exp_so3(w) -> np.ndarray:
+    """Rotation matrices ``(..., 3, 3)`` of axis-angle vectors ``w: (..., 3)`` (Rodrigues)."""
+    return _skew_series(w, 1e-8, lambda t: np.sin(t) / t, lambda t: (1.0 - np.cos(t)) / t ** 2,
+                        lambda t: 1.0 - t ** 2 / 6.0, lambda t: 0.5 - t ** 2 / 24.0)
 
 
 def log_so3(R) -> np.ndarray:
@@ -84,14 +92,8 @@ def log_so3(R) -> np.ndarray:
 
 def left_jacobian_so3(w) -> np.ndarray:
     """SO(3)'s left Jacobian ``(..., 3, 3)``: ``Exp(w + d) = Exp(J_l(w) d) Exp(w)`` to first order."""
-    w = np.asarray(w, np.float64)
-    th = np.linalg.norm(w, axis=-1)[..., None, None]
-    K = _skew(w)
-    small = th < 1e-6
-    ths = np.where(small, 1.0, th)
-    A = np.where(small, 0.5 - th ** 2 / 24.0, (1.0 - np.cos(ths)) / ths ** 2)
-    B = np.where(small, 1.0 / 6.0 - th ** 2 / 120.0, (ths - np.sin(ths)) / ths ** 3)
-    return np.eye(3) + A * K + B * (K @ K)
+    return _skew_series(w, 1e-6, lambda t: (1.0 - np.cos(t)) / t ** 2, lambda t: (t - np.sin(t)) / t ** 3,
+                        lambda t: 0.5 - t ** 2 / 24.0, lambda t: 1.0 / 6.0 - t ** 2 / 120.0)
 
 
 def chi2_to_z(x: float, dof: int) -> float:
