@@ -53,8 +53,8 @@ def captures_config():
 
 def default_marker():
     """``(template BGR uint8 (H, W, 3), MarkerSpec)`` of the bundled default marker (the
-    package's own loader, ``markerdepth.demo.default_marker``)."""
-    from markerdepth.demo import default_marker as packaged
+    package's own loader, ``markerdepth.apps.demo.default_marker``)."""
+    from markerdepth.apps.demo import default_marker as packaged
 
     return packaged()
 
@@ -136,7 +136,7 @@ def summary_ms(values_ms) -> dict:
 def rel_err_summary(est, actual) -> dict:
     """Relative range errors ``|est - actual| / actual`` over ``(N,)`` arrays (NaN est skipped):
     ``{"n", "median", "p90", "max"}`` as fractions, None when there is nothing."""
-    from markerdepth.metrics import rel_error_summary
+    from markerdepth.analysis.metrics import rel_error_summary
 
     s = rel_error_summary(est, actual)
     return {"n": s["n"], "median": s["median_rel_err"], "p90": s["p90_rel_err"], "max": s["max_rel_err"]}

@@ -52,8 +52,8 @@ def corner_rms(a: np.ndarray, b: np.ndarray) -> float:
 
 
 def score(results: list[dict], labels: list[dict], absent_results: list[dict], ms: np.ndarray) -> dict:
-    from markerdepth.evaluate import is_wrong_region
-    from markerdepth.uncertainty import sigma_coverage
+    from markerdepth.analysis.evaluate import is_wrong_region
+    from markerdepth.geometry.uncertainty import sigma_coverage
 
     correct, rms, est, true, sig = [], [], [], [], []
     for r, lab in zip(results, labels):
@@ -118,8 +118,8 @@ def main(argv=None) -> int:
             ap.error(f"--{name}: expected a JSON object of settings")
     import torch
 
-    from markerdepth.model_file import decode_template
-    from markerdepth.runtime import Ranger
+    from markerdepth.runtime.model_file import decode_template
+    from markerdepth.runtime.ranger import Ranger
 
     torch.set_num_threads(1)  # the renderer's warps
     cv2.setNumThreads(1)
@@ -147,7 +147,7 @@ def main(argv=None) -> int:
     w_m, h_m = float(m["width_m"]), float(m["height_m"])
     hfov = args.hfov if args.hfov is not None else float(meta["camera"].get("hfov_deg") or
                                                          meta["camera"].get("calibrated_hfov_deg"))
-    from markerdepth.camera import Camera
+    from markerdepth.geometry.camera import Camera
 
     camera = Camera.from_hfov(hfov, 640, 480)
     if args.k1:  # the same intrinsics, a real lens: the frames rendered through it, ranged with its camera file

@@ -127,9 +127,9 @@ def main() -> None:
     args = ap.parse_args()
 
     from markerdepth.data_gen.default_marker import make_default_marker
-    from markerdepth.evaluate import is_wrong_region
-    from markerdepth.imageio import read_image
-    from markerdepth.runtime import Ranger
+    from markerdepth.analysis.evaluate import is_wrong_region
+    from markerdepth.runtime.imageio import read_image
+    from markerdepth.runtime.ranger import Ranger
 
     if args.template:
         tpl = read_image(args.template, gray=False)

@@ -212,7 +212,7 @@ def time_rotating(fns: dict, frames: list, repeats: int, desc: str) -> tuple[dic
 def score(corners: list, truths: list, labels: list, absent_found: list, ms: np.ndarray) -> dict:
     """One detector on one run. ``corners``: per present frame ``(4, 2)`` or None, in the same
     convention as ``truths`` ``(4, 2)``; ``absent_found``: bools; ``ms``: all frames' times."""
-    from markerdepth.evaluate import is_wrong_region
+    from markerdepth.analysis.evaluate import is_wrong_region
 
     n = len(labels)
     found = np.array([c is not None for c in corners])
@@ -316,7 +316,7 @@ def _ranger_for(template_bgr, name, w_m, h_m, out_dir: Path, notes: list):
     """A Ranger on an untrained physics model of this marker, or None (reason in ``notes``)."""
     from markerdepth.errors import TrainingError
     from markerdepth.export.onnx_export import export_physics_model
-    from markerdepth.runtime import Ranger
+    from markerdepth.runtime.ranger import Ranger
 
     try:
         path = export_physics_model(template_bgr, name, w_m, h_m, out_dir / f"{name}.onnx", hfov_deg=HFOV_DEG)
@@ -332,7 +332,7 @@ def _outer(lab: dict) -> np.ndarray:
 
 def _trained_rangers(path: str | None) -> dict:
     """A trained model's learned detector and, from the same file, its keypoint detector."""
-    from markerdepth.runtime import Ranger
+    from markerdepth.runtime.ranger import Ranger
 
     if not path:
         return {}
@@ -394,7 +394,7 @@ def main(argv=None) -> int:
         ap.error("--tag-size-m must be in (0, 10), --cell-px >= 4, --apriltag-decimate values >= 1")
     import torch
 
-    from markerdepth.camera import intrinsics_from_hfov
+    from markerdepth.geometry.camera import intrinsics_from_hfov
 
     torch.set_num_threads(1)  # the renderer's kornia warps
     t_start, notes = time.perf_counter(), []

@@ -10,7 +10,7 @@ blur, noise, JPEG 60-95; decoded before timing, so image decode is excluded):
   at 3 px, accepted with >= 10 inliers (template features computed once, outside the timing);
 
 and per call (batch 1) the ONNX range model (``Ranger.regress``) beside ``cv2.solvePnP`` IPPE
-(``markerdepth.geometry.pose_ippe``) on the same corners. Both sides of each pair are timed
+(``markerdepth.geometry.planar.pose_ippe``) on the same corners. Both sides of each pair are timed
 alternately, frame by frame, so a load change on the shared machine hits both; reported are
 the median, p90 and p99 over frames (each frame's time = the median of ``--repeats`` runs) and
 ratios against the reference. Detection rates are on the same frames ("correct": the corners'
@@ -87,7 +87,7 @@ def time_pair(fn_a, fn_b, items: list, repeats: int) -> tuple[np.ndarray, np.nda
 
 
 def _correct(corners, label: dict) -> bool:
-    from markerdepth.evaluate import is_wrong_region
+    from markerdepth.analysis.evaluate import is_wrong_region
 
     return corners is not None and not is_wrong_region(np.asarray(corners, np.float64),
                                                         np.asarray(label["corners_px"], np.float64))
@@ -110,8 +110,8 @@ def main(argv=None) -> int:
     if args.frames < 1 or args.repeats < 1 or args.calls < 1:
         ap.error("--frames, --repeats and --calls must be at least 1")
 
-    from markerdepth.geometry import pose_ippe
-    from markerdepth.runtime import Ranger
+    from markerdepth.geometry.planar import pose_ippe
+    from markerdepth.runtime.ranger import Ranger
 
     notes = []
     tmp = None

@@ -35,7 +35,7 @@ def main() -> None:
 
     import cv2
 
-    from markerdepth.runtime import Ranger
+    from markerdepth.runtime.ranger import Ranger
 
     r = Ranger(args.model, hfov_deg=args.hfov, threads=1)
     rec = node_ort.Recorder(r.session)

@@ -33,10 +33,10 @@ def main() -> None:
     ap.add_argument("--json")
     args = ap.parse_args()
 
-    from markerdepth.evaluate import is_wrong_region
+    from markerdepth.analysis.evaluate import is_wrong_region
     from markerdepth.export.onnx_export import export_checkpoint
     from markerdepth.contract import PRECISIONS
-    from markerdepth.runtime import Ranger
+    from markerdepth.runtime.ranger import Ranger
 
     tpl, marker = default_marker()
     frames, labels = render_set(tpl, marker.width_m, marker.height_m, heldout_config(), args.frames, 913_100_001,

@@ -35,7 +35,7 @@ def child(args) -> None:
     import cv2
     import numpy as np
 
-    import markerdepth.runtime as rt
+    import markerdepth.runtime.ranger as rt
 
     if args.mode == "blas-unbounded":  # as before issue 13: OpenCV's pool only
         rt.limit_threads = lambda n: (cv2.setNumThreads(max(1, int(n))), {"opencv": n})[1]

@@ -29,7 +29,7 @@ def main(argv=None) -> int:
     ap.add_argument("--detector", default="auto", choices=("auto", "learned", "classical"),
                     help="the Ranger's detector (default: the model's)")
     args = ap.parse_args(argv)
-    from markerdepth.runtime import Ranger
+    from markerdepth.runtime.ranger import Ranger
 
     r = Ranger(args.model, threads=1, detector=args.detector)
     tpl, m = r.info.template, r.marker

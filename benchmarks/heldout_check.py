@@ -112,11 +112,11 @@ def _present_truth(recs) -> tuple[np.ndarray, np.ndarray, np.ndarray, list]:
 
 def evaluate_model(name: str, model: Path, hfov, test_recs, absent_recs, cap_recs) -> dict:
     """Range every scene with ``model`` (``hfov`` None = the model's own camera)."""
-    from markerdepth.baselines import FitError, fit_power, marker_area, pnp_range
-    from markerdepth.camera import focal_from_hfov
-    from markerdepth.evaluate import is_wrong_region
-    from markerdepth.imageio import read_image
-    from markerdepth.runtime import Ranger
+    from markerdepth.analysis.baselines import FitError, fit_power, marker_area, pnp_range
+    from markerdepth.geometry.camera import focal_from_hfov
+    from markerdepth.analysis.evaluate import is_wrong_region
+    from markerdepth.runtime.imageio import read_image
+    from markerdepth.runtime.ranger import Ranger
 
     ranger = Ranger(model, hfov_deg=hfov, threads=1)
     actual, side, angle, true_c = _present_truth(test_recs)
@@ -202,8 +202,8 @@ def evaluate_model(name: str, model: Path, hfov, test_recs, absent_recs, cap_rec
 
 def evaluate_reference(test_recs, absent_recs, template_gray) -> dict:
     """The classical reference detector on the same scenes."""
-    from markerdepth.evaluate import is_wrong_region
-    from markerdepth.imageio import read_image
+    from markerdepth.analysis.evaluate import is_wrong_region
+    from markerdepth.runtime.imageio import read_image
 
     ref = ClassicalReference(template_gray)
     _, side, angle, true_c = _present_truth(test_recs)
@@ -323,7 +323,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args.n_test < 1 or args.n_absent < 0 or args.n_captures < 3:
         ap.error("--n-test >= 1, --n-absent >= 0 and --n-captures >= 3 are needed")
-    from markerdepth.labels import read_labels
+    from markerdepth.analysis.labels import read_labels
 
     t0 = time.perf_counter()
     host = host_info()
@@ -354,7 +354,7 @@ def main(argv=None) -> int:
                       "captured": evaluate_model("b", models["captured"], None, test_recs, absent_recs, cap_recs)},
            "host": host}
     if not args.no_reference:
-        from markerdepth.runtime import Ranger
+        from markerdepth.runtime.ranger import Ranger
 
         tpl = Ranger(models["hfov"]).detector.template
         res["reference"] = evaluate_reference(test_recs, absent_recs, tpl)

@@ -1,7 +1,7 @@
 """Issue 5 must-show, end to end: the camera's position from four markers on the walls of a
 room. Four different pictures hang on two walls (heights 1.0-2.1 m); views from cameras
 inside the room are rendered (``data_gen.sequences.room_view``), each marker is ranged by its
-own model, ``markerdepth.locate`` gives the position. Reports the median error over the views
+own model, ``markerdepth.apps.locate`` gives the position. Reports the median error over the views
 as a share of the mean range, beside the ranges-only variant.
 
     python benchmarks/locate_room.py [--views 30] [--models DIR]
@@ -51,11 +51,11 @@ def main() -> int:
     args = ap.parse_args()
 
     from markerdepth import Ranger
-    from markerdepth.camera import intrinsics_from_hfov
+    from markerdepth.geometry.camera import intrinsics_from_hfov
     from markerdepth.data_gen.render import SceneConfig, SceneRenderer
     from markerdepth.data_gen.sequences import WallMarker, camera_in_room, room_view
     from markerdepth.errors import InputError
-    from markerdepth.locate import locate_camera, observation_from_result, parse_room_map
+    from markerdepth.apps.locate import locate_camera, observation_from_result, parse_room_map
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

@@ -116,7 +116,7 @@ The ``_undistorted`` folders hold the same photos remapped by ``cv2.undistort`` 
 K without distortion (PNG), their corners projected without distortion and camera files with
 zero distortion: the comparison of a lens-aware run with one on ideal images.
 
-``evaluate`` runs, per photo, ``markerdepth.runtime.Ranger(model, camera=CAMERA_FILE,
+``evaluate`` runs, per photo, ``markerdepth.runtime.ranger.Ranger(model, camera=CAMERA_FILE,
 threads=1).range(path)`` (the camera's file) and reports found rate, false alarms on the 28 absent photos, corner RMS against
 ``corners_px``, range relative error median / p90 / max, and "wrong corners" (found with corner
 RMS above min(10 px, 5 % of the marker's size): counted as false alarms, not as detections),
@@ -171,9 +171,9 @@ def dataset_dirs(root, markers=tuple(rpd.MARKERS)) -> dict:
 def check_labels(folder) -> float:
     """Self-check: IPPE on each line's own (undistorted) corners must give back its range_m
     (the labels' corners and range are one pose). Returns the largest relative difference."""
-    from markerdepth.baselines import pnp_range
-    from markerdepth.camera import Camera
-    from markerdepth.labels import read_labels, read_marker_json
+    from markerdepth.analysis.baselines import pnp_range
+    from markerdepth.geometry.camera import Camera
+    from markerdepth.analysis.labels import read_labels, read_marker_json
 
     folder = Path(folder)
     spec = read_marker_json(folder / "marker.json")
@@ -195,9 +195,9 @@ def check_template(folder) -> tuple[float, float]:
     and with the template turned by a half-turn. Returns (min correlation, max half-turn one)."""
     import cv2
 
-    from markerdepth.camera import load_camera_file
-    from markerdepth.geometry import picture_outline
-    from markerdepth.labels import read_labels
+    from markerdepth.geometry.camera import load_camera_file
+    from markerdepth.geometry.planar import picture_outline
+    from markerdepth.analysis.labels import read_labels
 
     folder = Path(folder)
     tpl = cv2.imread(str(folder / "template.png"), cv2.IMREAD_GRAYSCALE).astype(np.float64)
@@ -322,7 +322,7 @@ def cmd_build(a) -> int:
 # --------------------------------------------------------------------------- evaluate
 def make_ranger(model, camera_file, camera, detector: str, log=print):
     """``(Ranger(model, camera=CAMERA_FILE, threads=1), "camera_file")``."""
-    from markerdepth.runtime import Ranger
+    from markerdepth.runtime.ranger import Ranger
 
     return Ranger(model, camera=str(camera_file), threads=1, detector=detector), "camera_file"
 
@@ -332,7 +332,7 @@ def _corner_rms(found, truth) -> float:
 
 
 def _quad_size(c) -> float:
-    from markerdepth.geometry import shoelace_area
+    from markerdepth.geometry.planar import shoelace_area
 
     return math.sqrt(max(float(shoelace_area(np.asarray(c))), 1e-9))
 
@@ -341,7 +341,7 @@ def pinhole_edges_range(ideal, intr, spec) -> float:
     """The thesis' pinhole formula on the quad's edge lengths instead of its axis-aligned box
     (so that it survives roll): mean of ``W fx / mean(top, bottom edge)`` and ``H fy /
     mean(left, right edge)``, ideal pixels. No pose, no view-angle correction."""
-    from markerdepth.geometry import edge_lengths
+    from markerdepth.geometry.planar import edge_lengths
 
     e = edge_lengths(np.asarray(ideal)[None])[0]  # TL-TR, TR-BR, BR-BL, BL-TL
     fx, fy = float(intr[0]), float(intr[1])
@@ -376,11 +376,11 @@ def summarize(rows: list[dict], n_absent: int, fa: int) -> dict:
 def cmd_evaluate(a) -> int:
     import cv2
 
-    from markerdepth.baselines import formula_range, pnp_range
-    from markerdepth.camera import load_camera_file
+    from markerdepth.analysis.baselines import formula_range, pnp_range
+    from markerdepth.geometry.camera import load_camera_file
     from markerdepth.errors import MarkerDepthError
-    from markerdepth.imageio import read_image
-    from markerdepth.labels import read_labels, read_marker_json
+    from markerdepth.runtime.imageio import read_image
+    from markerdepth.analysis.labels import read_labels, read_marker_json
 
     cv2.setNumThreads(1)
     ds = Path(a.dataset)

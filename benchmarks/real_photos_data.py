@@ -101,7 +101,7 @@ def inner_object_points(square_m: float = SQUARE_M) -> np.ndarray:
 
 def outer_object_points(marker: str = DEFAULT_MARKER, square_m: float = SQUARE_M) -> np.ndarray:
     """A marker's outline TL, TR, BR, BL in the board frame, ``(4, 3)`` metres."""
-    from markerdepth.geometry import marker_object_points
+    from markerdepth.geometry.planar import marker_object_points
 
     return marker_object_points(*marker_size_m(marker, square_m))
 
@@ -382,7 +382,7 @@ def _inside(corners, size) -> bool:
 def ground_truth(files_dir, square_m: float = SQUARE_M, log=print) -> dict:
     """Calibrate each camera, pose each photo, project each marker's outline, and measure the
     ground truth's own error (see the module docstring and ``real_photos.py``)."""
-    from markerdepth.geometry import angles_from_pose
+    from markerdepth.geometry.planar import angles_from_pose
 
     files_dir = Path(files_dir)
     obj = inner_object_points(square_m)
@@ -635,8 +635,8 @@ def write_dataset(gt: dict, manifest: dict, files_dir, out_dir, marker: str = DE
     """Write one dataset folder for ``marker``: the raw photos, or with ``undistorted`` the
     photos remapped by ``cv2.undistort`` onto the same ``K`` without distortion (PNG)."""
     from markerdepth.atomic import atomic_write_text
-    from markerdepth.camera import Camera, load_camera_file, save_camera_file
-    from markerdepth.labels import write_jsonl
+    from markerdepth.geometry.camera import Camera, load_camera_file, save_camera_file
+    from markerdepth.analysis.labels import write_jsonl
 
     files_dir, out = Path(files_dir), Path(out_dir)
     for sub in ("images", "absent"):

@@ -31,7 +31,7 @@ def main() -> int:
     ap.add_argument("--out", default="/tmp/markerdepth_bench_memory")
     args = ap.parse_args()
 
-    from markerdepth.camera import intrinsics_from_hfov
+    from markerdepth.geometry.camera import intrinsics_from_hfov
     from markerdepth.data_gen.render import SceneConfig, SceneRenderer
     from markerdepth.data_gen.sequences import look_at_poses, render_sequence, trolley_path, write_sequence
 

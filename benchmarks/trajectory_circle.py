@@ -36,7 +36,7 @@ def main() -> int:
     ap.add_argument("--out", default="/tmp/markerdepth_bench_circle")
     args = ap.parse_args()
 
-    from markerdepth.camera import intrinsics_from_hfov
+    from markerdepth.geometry.camera import intrinsics_from_hfov
     from markerdepth.cli import main as cli
     from markerdepth.data_gen.render import SceneConfig, SceneRenderer
     from markerdepth.data_gen.sequences import circle_path, corrupt_mask, look_at_poses, render_sequence, write_sequence

@@ -5,7 +5,7 @@ object-moving mode).
 Each sequence (300 frames, 5 % decoy frames: the real marker hidden and a smaller copy
 elsewhere) is rendered by the scene renderer, ranged once by ``markerdepth track`` with its
 defaults (the row "default"), and its ``frames.jsonl`` replayed through
-``markerdepth.tracking.track_path`` for the other settings (the same per-frame measurements).
+``markerdepth.apps.tracking.track_path`` for the other settings (the same per-frame measurements).
 
 Columns: decoys rejected (or missed), good frames lost, per-frame position error of the kept
 good frames (median / p90, mm) before fusion (each frame's own pose) and after, the Cramer-Rao
@@ -32,7 +32,7 @@ OBJECT_SETS = [(1.5, 0.3), (2.5, 0.5)]  # (depth of the path's centre, radius) i
 
 
 def load_log(frames_jsonl: Path, cam):
-    from markerdepth.tracking import FrameLog
+    from markerdepth.apps.tracking import FrameLog
 
     log, raw = FrameLog(), []
     for line in frames_jsonl.read_text().splitlines():
@@ -80,15 +80,15 @@ def main() -> int:
     ap.add_argument("--json", help="also write the table as JSON here")
     args = ap.parse_args()
 
-    from markerdepth.camera import Camera, intrinsics_from_hfov
+    from markerdepth.geometry.camera import Camera, intrinsics_from_hfov
     from markerdepth.cli import main as cli
-    from markerdepth.tracking import DEFAULT_SMOOTH as SMOOTH_DEFAULT
+    from markerdepth.apps.tracking import DEFAULT_SMOOTH as SMOOTH_DEFAULT
     from markerdepth.data_gen.render import SceneConfig, SceneRenderer
     from markerdepth.data_gen.sequences import (circle_path, corrupt_mask, look_at_poses, object_poses,
                                                 render_sequence, write_sequence)
-    from markerdepth.pose_fusion import error_quantiles, position_bound
-    from markerdepth.tracking import track_path
-    from markerdepth.trajectory import DEFAULT_GATES
+    from markerdepth.apps.pose_fusion import error_quantiles, position_bound
+    from markerdepth.apps.tracking import track_path
+    from markerdepth.apps.trajectory import DEFAULT_GATES
 
     out = Path(args.out)
     tpl = cv2.imread(str(REPO / "src/markerdepth/assets/default_marker.png"), cv2.IMREAD_COLOR)

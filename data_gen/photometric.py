@@ -18,7 +18,7 @@ import cv2
 import numpy as np
 import torch
 
-from markerdepth.kernels import motion_kernel
+from markerdepth.detect.kernels import motion_kernel
 
 
 @dataclass

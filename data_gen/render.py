@@ -20,10 +20,10 @@ import numpy as np
 import contextlib
 from dataclasses import replace
 
-from markerdepth.camera import (Camera, check_hfov, check_image_size, check_positive, focal_from_hfov,
+from markerdepth.geometry.camera import (Camera, check_hfov, check_image_size, check_positive, focal_from_hfov,
                                 hfov_from_focal, intrinsics_from_hfov)
 from markerdepth.errors import InputError
-from markerdepth.geometry import (angles_from_pose, edge_lengths, is_convex, marker_object_points,
+from markerdepth.geometry.planar import (angles_from_pose, edge_lengths, is_convex, marker_object_points,
                                   project_points, rotation_from_angles, shoelace_area)
 
 from . import backgrounds as bg
@@ -67,7 +67,7 @@ class SceneConfig:
     max_vignette: float = 0.35
     max_illumination: float = 0.35   # smooth light gradient strength
     max_template_side: int = 1280    # larger templates are shrunk once at start
-    camera: dict | None = None       # a real camera (markerdepth.camera.Camera.to_dict() at image_size): its
+    camera: dict | None = None       # a real camera (markerdepth.geometry.camera.Camera.to_dict() at image_size): its
     # intrinsics and lens; the scene is drawn for the ideal camera and seen through the lens (corners_px raw).
     # hfov_deg then scales its focal lengths (a spread around the camera's own angle of view)
 

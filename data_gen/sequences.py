@@ -2,7 +2,7 @@
 
 * Camera paths (marker fixed): ``line_path``, ``circle_path``, ``trolley_path`` give camera
   centres in the issue-facing marker frame (x right, y down, z OUT of the face, as in
-  ``markerdepth.trajectory``); ``look_at_poses`` turns them into marker -> camera poses
+  ``markerdepth.apps.trajectory``); ``look_at_poses`` turns them into marker -> camera poses
   ``{"R", "t"}`` of a camera looking at the marker (pan-only for a camera at the marker's
   height, as on the GFV paper's trolley).
 * Object paths (camera fixed): ``object_poses`` moves the marker along a path given in the
@@ -28,8 +28,8 @@ import numpy as np
 
 from markerdepth.atomic import atomic_write, atomic_write_bytes
 from markerdepth.errors import InputError
-from markerdepth.geometry import edge_lengths, is_convex, marker_object_points, project_points, rotation_from_angles
-from markerdepth.trajectory import camera_in_marker
+from markerdepth.geometry.planar import edge_lengths, is_convex, marker_object_points, project_points, rotation_from_angles
+from markerdepth.apps.trajectory import camera_in_marker
 
 from .compose import outline
 from .photometric import apply_photometric, sample_photometric
@@ -199,7 +199,7 @@ def write_sequence(out_dir, frames: Iterator, video: str | None = None, fps: flo
 @dataclass
 class WallMarker:
     """A marker in a room: centre ``position`` (room frame, z up), ``rotation`` internal marker
-    frame -> room (see ``markerdepth.locate.rotation_from_normal``)."""
+    frame -> room (see ``markerdepth.apps.locate.rotation_from_normal``)."""
 
     name: str
     position: np.ndarray

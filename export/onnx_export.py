@@ -1,7 +1,7 @@
 """Export a trained ``RangeRegressor`` to one self-contained ONNX file and verify it.
 
 The file holds the differentiable geometry and the MLP (opset 17, no external data) and a
-``markerdepth`` metadata entry (JSON, see ``markerdepth.model_file``). With a learned
+``markerdepth`` metadata entry (JSON, see ``markerdepth.runtime.model_file``). With a learned
 detector it also holds the proposer and the patch network: each part is exported alone and
 the three become branches of one graph, selected by the ``part`` input
 (``export/onnx_compose.py``), so that a call runs only the part it needs. After export the
@@ -23,7 +23,7 @@ from markerdepth.atomic import atomic_write_bytes
 from markerdepth.contract import (IDLE_INPUTS, IMAGE_INPUT, LEGACY_PROPOSER_GEOMETRY, METADATA_KEY, OPSETS, PART_INPUT,
                                   PART_INPUTS, PARTS, PATCH_INPUT, PATCH_OUTPUT, PROPOSAL_OUTPUT, RANGE_INPUTS,
                                   WORK_PIXELS, NetworkGeometry)
-from markerdepth.model_file import part_feeds, validate_metadata
+from markerdepth.runtime.model_file import part_feeds, validate_metadata
 from markerdepth.models.regressor import OUTPUT_NAMES, RangeRegressor
 
 from .onnx_compose import compose_parts
@@ -76,8 +76,8 @@ def random_valid_inputs(n: int, width_m: float, height_m: float, image_size=(640
     """Corners of ``n`` random in-view marker poses and their intrinsics (float32)."""
     import math
 
-    from markerdepth.camera import intrinsics_from_hfov
-    from markerdepth.geometry import marker_object_points, project_points, rotation_from_angles
+    from markerdepth.geometry.camera import intrinsics_from_hfov
+    from markerdepth.geometry.planar import marker_object_points, project_points, rotation_from_angles
 
     rng = np.random.default_rng(seed)
     K = intrinsics_from_hfov(hfov_deg, *image_size)
@@ -173,7 +173,7 @@ def _with_metadata(proto, metadata: dict) -> bytes:
     (``onnx.checker``, full); the file's bytes."""
     import onnx
 
-    from markerdepth.model_file import graph_digest
+    from markerdepth.runtime.model_file import graph_digest
 
     metadata["graph_sha256"] = graph_digest(proto.SerializeToString())
     entry = proto.metadata_props.add()
@@ -270,14 +270,14 @@ def build_metadata(template_gray: np.ndarray, marker: dict, camera: dict, detect
                    power_fit: dict | None = None, training: dict | None = None,
                    proposer_config: dict | None = None, refine_config: dict | None = None,
                    work_pixels: int = WORK_PIXELS) -> dict:
-    """The metadata dict of a model file (schema in ``markerdepth.model_file``); ``work_pixels``:
+    """The metadata dict of a model file (schema in ``markerdepth.runtime.model_file``); ``work_pixels``:
     the proposer's working frame in training (the rest of ``detector.networks`` is written at
     export, from the networks)."""
     from datetime import datetime, timezone
 
     from markerdepth import __version__
     from markerdepth.contract import FORMAT, SCHEMA_VERSION
-    from markerdepth.model_file import encode_template
+    from markerdepth.runtime.model_file import encode_template
 
     return {
         "schema_version": SCHEMA_VERSION, "format": FORMAT, "package_version": __version__,
@@ -300,7 +300,7 @@ def export_physics_model(template_bgr: np.ndarray, name: str, width_m: float, he
     No rendering or training (a second or two): for tests, benchmarks of the runtime path,
     and as the physics reference a trained model must beat.
     """
-    from markerdepth.camera import intrinsics_from_hfov
+    from markerdepth.geometry.camera import intrinsics_from_hfov
     from markerdepth.detect import DetectorConfig, TemplateDetector
 
     det = TemplateDetector(template_bgr, DetectorConfig(), name=name)

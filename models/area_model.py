@@ -343,11 +343,11 @@ def fit_area_model(area, distance, lam: float | None = None, max_iter: int = 200
 
 def _start(a: np.ndarray, d: np.ndarray, prior: Prior) -> dict:
     """``solve_numpy``'s solution; for ``POWER_FIT`` the baseline's own converged fit
-    (``markerdepth.baselines.fit_power``) where it is at least as good, so that the two agree."""
+    (``markerdepth.analysis.baselines.fit_power``) where it is at least as good, so that the two agree."""
     sol = solve_numpy(a, d, prior)
     if prior != POWER_FIT:
         return sol
-    from markerdepth.baselines import fit_power
+    from markerdepth.analysis.baselines import fit_power
     from markerdepth.errors import InputError
 
     try:

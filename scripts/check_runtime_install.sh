@@ -29,7 +29,7 @@ fi
     "$tmp"/scenes/scene_*.jpg > "$tmp/full.log" 2>&1 || { cat "$tmp/full.log" >&2; exit 1; }
 "$tmp/rt/bin/python" - "$tmp/results.jsonl" "$tmp/scenes/labels.jsonl" "$tmp/run/marker.onnx" "$tmp/results_full.jsonl" <<'PY'
 import json, sys
-from markerdepth.runtime import Ranger
+from markerdepth.runtime.ranger import Ranger
 kind = Ranger(sys.argv[3]).detector_kind
 print(f"runtime-only install: detector {kind}")
 if kind != "learned":

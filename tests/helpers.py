@@ -7,8 +7,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from markerdepth.camera import intrinsics_from_hfov
-from markerdepth.geometry import marker_object_points, project_points, rotation_from_angles
+from markerdepth.geometry.camera import intrinsics_from_hfov
+from markerdepth.geometry.planar import marker_object_points, project_points, rotation_from_angles
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared"

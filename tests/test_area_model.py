@@ -7,7 +7,7 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from markerdepth.baselines import fit_power  # noqa: E402
+from markerdepth.analysis.baselines import fit_power  # noqa: E402
 from markerdepth.models.area_model import (POWER_FIT, Prior, candidate_priors, cv_errors, describe,  # noqa: E402
                                            fit_area_model, interior_folds, predict_area_model, select_prior,
                                            solve_numpy)

@@ -7,13 +7,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from markerdepth.baselines import (CurveFit, FitError, fit_curve, fit_power, fit_quadratic, fit_rational,
+from markerdepth.analysis.baselines import (CurveFit, FitError, fit_curve, fit_power, fit_quadratic, fit_rational,
                                    formula_range, formula_range_fov, marker_area, pnp_range, thin_lens_range)
-from markerdepth.camera import intrinsics_from_hfov
+from markerdepth.geometry.camera import intrinsics_from_hfov
 from markerdepth.cli import baseline as cli_baseline
 from markerdepth.errors import InputError
-from markerdepth.geometry import marker_object_points, project_points, rotation_from_angles
-from markerdepth.lsq import student_t_cdf, student_t_ppf
+from markerdepth.geometry.planar import marker_object_points, project_points, rotation_from_angles
+from markerdepth.geometry.lsq import student_t_cdf, student_t_ppf
 
 SHARED = Path(__file__).resolve().parents[2] / "shared"
 CLOCK = SHARED / "data" / "thesis_tables" / "clock.csv"
@@ -48,7 +48,7 @@ def test_clock_table_reproduces_thesis_power_fit(capsys):
         assert lo < out[k] < hi
     # The minimum is the global least-squares one: no exponent on a fine grid (with the
     # best (a, c) for each) reaches a lower SSR.
-    from markerdepth.labels import read_area_table
+    from markerdepth.analysis.labels import read_area_table
 
     t = read_area_table(CLOCK)
     x, y = np.array(t.area_px), np.array(t.distance)

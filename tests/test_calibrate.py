@@ -9,13 +9,13 @@ import cv2
 import numpy as np
 import pytest
 
-from markerdepth.calibration import (Board, BoardLimits, BoardView, CaptureOptions, board_problems, calibrate_board,
+from markerdepth.geometry.calibration import (Board, BoardLimits, BoardView, CaptureOptions, board_problems, calibrate_board,
                                      calibrate_from_captures, calibrate_views, charuco_board, lens_fold_radius,
                                      tilt_spread_deg)
-from markerdepth.camera import Camera, load_camera_file, save_camera_file
+from markerdepth.geometry.camera import Camera, load_camera_file, save_camera_file
 from markerdepth.cli import main
 from markerdepth.errors import InputError
-from markerdepth.geometry import marker_object_points, rotation_from_angles
+from markerdepth.geometry.planar import marker_object_points, rotation_from_angles
 
 # the camera the photos are taken with: strong barrel distortion, principal point off-centre
 TRUE = Camera(640, 480, 520.0, 521.0, 331.5, 236.0, [-0.28, 0.07, 0.0, 0.0, 0.0], source="truth")
@@ -380,9 +380,9 @@ def test_cli_captures_end_to_end(tmp_path, capsys):
 def test_cli_captures_with_a_model_detect_the_corners(tmp_path, capsys, monkeypatch):
     """--model: corners from Ranger.detect (a stand-in here: training a model takes 30 s); a
     frame where it finds nothing is skipped with the reason."""
-    import markerdepth.runtime as runtime
+    import markerdepth.runtime.ranger as runtime
     from markerdepth.detect import Detection
-    from markerdepth.labels import MarkerSpec
+    from markerdepth.analysis.labels import MarkerSpec
 
     c, r = captures(CAP_CAM, 8, seed=4)
 

@@ -31,7 +31,7 @@ def test_the_contract_imports_no_torch():
     import subprocess
     import sys
 
-    code = "import sys, markerdepth.contract, markerdepth.model_file; print('torch' in sys.modules)"
+    code = "import sys, markerdepth.contract, markerdepth.runtime.model_file; print('torch' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
 
@@ -62,7 +62,7 @@ def test_network_geometry_round_trip_and_strictness():
 def test_training_photometric_jitter_is_the_reference_formula():
     """The training crops' jitter (computed on one grey channel, then copied) equals the plain
     formula: grey by the crop's channel weights, times gain, plus bias, clipped."""
-    from markerdepth.training.proposer import _photometric
+    from markerdepth.training.detector_nets import _photometric
 
     rng = np.random.default_rng(0)
     imgs = rng.integers(0, 256, (16, 24, 32, 3), dtype=np.uint8)

@@ -11,9 +11,9 @@ import pytest
 
 from markerdepth.cli import evaluate as cli_evaluate
 from markerdepth.errors import InputError
-from markerdepth.evaluate import binned_errors, failed_method, method_metrics
-from markerdepth.geometry import rotation_from_angles
-from markerdepth.report import format_comparison_table
+from markerdepth.analysis.evaluate import binned_errors, failed_method, method_metrics
+from markerdepth.geometry.planar import rotation_from_angles
+from markerdepth.analysis.report import format_comparison_table
 
 from helpers import H_M, W_M, camera, default_template, warp_scene
 
@@ -125,7 +125,7 @@ def test_image_mode_end_to_end(tmp_path, tiny_model, capsys):
 @pytest.mark.slow  # several seconds of real work: not in the fast tier
 def test_image_mode_without_power_fit_marks_it_failed(tmp_path):
     pytest.importorskip("matplotlib")
-    from markerdepth.evaluate import evaluate_images
+    from markerdepth.analysis.evaluate import evaluate_images
     from markerdepth.export.onnx_export import export_physics_model
 
     # an untrained model file carries no power fit; without --fit-baseline there is none

@@ -7,7 +7,7 @@ import pytest
 from helpers import camera, default_template, random_pose, warp_scene
 from markerdepth.cli import main
 from markerdepth.errors import ModelFileError
-from markerdepth.runtime import Ranger
+from markerdepth.runtime.ranger import Ranger
 
 
 def _frames(n=4):

@@ -10,7 +10,7 @@ from helpers import default_template
 from markerdepth.contract import SCHEMA_VERSION, WORK_PIXELS, NetworkGeometry
 from markerdepth.errors import InputError
 from markerdepth.models.proposer import MarkerProposer, PatchRefiner
-from markerdepth.runtime import Ranger
+from markerdepth.runtime.ranger import Ranger
 
 
 def _scenes(n, seed, absent=False):
@@ -170,7 +170,7 @@ def test_a_camera_file_ranges_distorted_frames_as_well_as_undistorted_ones(tiny_
     """Frames through a k1 = -0.3 lens, ranged with the camera's file, against the same poses
     seen by its ideal twin: the same accuracy (the lens costs nothing); ranged as if the lens
     were ideal (the camera matrix alone), they are biased."""
-    from markerdepth.camera import Camera, save_camera_file
+    from markerdepth.geometry.camera import Camera, save_camera_file
 
     cam = Camera(640, 480, 520.0, 520.0, 331.0, 236.0, [-0.3, 0.08, 0.0, 0.0, 0.0])
     save_camera_file(cam, tmp_path / "cam.yaml")

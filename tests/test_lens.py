@@ -7,7 +7,7 @@ import cv2
 import numpy as np
 import pytest
 
-from markerdepth.camera import Camera, camera_from_metadata, load_camera_file, save_camera_file
+from markerdepth.geometry.camera import Camera, camera_from_metadata, load_camera_file, save_camera_file
 from markerdepth.data_gen.render import SceneConfig, SceneRenderer, _through_lens
 from markerdepth.detect import DetectorConfig, TemplateDetector
 from markerdepth.detect.learned import LearnedDetector, ProposerConfig, self_similar_moves

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from markerdepth.errors import InputError
-from markerdepth.geometry import rotation_from_angles
-from markerdepth.locate import (Observation, chi2_ppf, linear_starts, locate_camera, observation_from_result,
+from markerdepth.geometry.planar import rotation_from_angles
+from markerdepth.apps.locate import (Observation, chi2_ppf, linear_starts, locate_camera, observation_from_result,
                                 parse_room_map, pose_from_marker, read_room_map, rotation_from_normal)
 
 # A 5 x 4 x 2.6 m room (z up); four markers on the walls at different heights.
@@ -218,7 +218,7 @@ def test_locate_cli_end_to_end_on_a_rendered_room(tmp_path, capsys):
     import cv2
 
     from helpers import default_template
-    from markerdepth.camera import intrinsics_from_hfov
+    from markerdepth.geometry.camera import intrinsics_from_hfov
     from markerdepth.cli import main
     from markerdepth.data_gen.render import SceneConfig, SceneRenderer
     from markerdepth.data_gen.sequences import WallMarker, camera_in_room, room_view

@@ -1,8 +1,8 @@
-"""One relative-error summary (``markerdepth.metrics``) behind every results file's keys."""
+"""One relative-error summary (``markerdepth.analysis.metrics``) behind every results file's keys."""
 import numpy as np
 import pytest
 
-from markerdepth.metrics import rel_error_summary
+from markerdepth.analysis.metrics import rel_error_summary
 
 
 def test_known_values_and_failed_estimates():
@@ -27,8 +27,8 @@ def test_each_results_file_keeps_its_keys():
     import sys
     from pathlib import Path
 
-    from markerdepth.evaluate import method_metrics
-    from markerdepth.evaluate_tables import loo_metrics
+    from markerdepth.analysis.evaluate import method_metrics
+    from markerdepth.analysis.evaluate_tables import loo_metrics
     from markerdepth.training.trainer import rel_errors
 
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))

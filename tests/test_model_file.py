@@ -6,7 +6,7 @@ import pytest
 
 from markerdepth.errors import ModelFileError
 from markerdepth.contract import FORMAT, METADATA_KEY, SCHEMA_VERSION
-from markerdepth.model_file import (decode_template, encode_template,
+from markerdepth.runtime.model_file import (decode_template, encode_template,
                                     load_session_and_metadata, validate_metadata)
 
 
@@ -111,7 +111,7 @@ def test_a_model_whose_weights_changed_is_refused(tmp_path):
 
     from helpers import default_template
     from markerdepth.export.onnx_export import export_physics_model
-    from markerdepth.model_file import graph_digest, load_session_and_metadata
+    from markerdepth.runtime.model_file import graph_digest, load_session_and_metadata
 
     path = export_physics_model(default_template(), "m", 0.4, 0.3, tmp_path / "m.onnx")
     data = path.read_bytes()
@@ -170,7 +170,7 @@ def test_version_4_geometry_moves_from_the_proposer_settings_to_networks():
     """A version-4 file kept stride, size unit and working pixels among the proposer's settings
     (which are now strict): on load they become ``detector.networks`` (patch defaults: the only
     values then), and the settings no longer hold them."""
-    from markerdepth.model_file import network_geometry
+    from markerdepth.runtime.model_file import network_geometry
 
     meta = _learned_io()
     meta["schema_version"] = 4
@@ -197,7 +197,7 @@ def test_version_4_learned_io_is_checked(over, msg):
 
 
 def test_part_feeds_give_every_other_input_its_idle_tensor():
-    from markerdepth.model_file import part_feeds
+    from markerdepth.runtime.model_file import part_feeds
 
     io = validate_metadata(_learned_io())["io"]
     feeds = part_feeds(io)
@@ -217,7 +217,7 @@ def test_model_info_reads_the_metadata_once_into_typed_settings(tmp_path):
     from helpers import default_template
     from markerdepth.detect.classical import DetectorConfig
     from markerdepth.export.onnx_export import export_physics_model
-    from markerdepth.model_file import load_model
+    from markerdepth.runtime.model_file import load_model
 
     path = export_physics_model(default_template(), "m", 0.4, 0.3, tmp_path / "m.onnx")
     sess, info = load_model(path)

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from helpers import camera, default_template, random_pose, warp_scene
-from markerdepth.runtime import Ranger
+from markerdepth.runtime.ranger import Ranger
 
 import node_ort
 

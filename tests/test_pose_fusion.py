@@ -1,5 +1,5 @@
-"""Temporal pose fusion (``markerdepth.pose_fusion``) and the path built on it
-(``markerdepth.tracking``): rotations, the analytic Jacobian, ground-truth round trips on
+"""Temporal pose fusion (``markerdepth.apps.pose_fusion``) and the path built on it
+(``markerdepth.apps.tracking``): rotations, the analytic Jacobian, ground-truth round trips on
 noisy corners of known camera paths, the Cramer-Rao bound, decoys, pose flips, bad input."""
 from __future__ import annotations
 
@@ -8,14 +8,14 @@ import math
 import numpy as np
 import pytest
 
-from markerdepth.camera import intrinsics_from_hfov
+from markerdepth.geometry.camera import intrinsics_from_hfov
 from markerdepth.data_gen.sequences import circle_path, look_at_poses, object_poses
 from markerdepth.errors import InputError
-from markerdepth.geometry import marker_object_points, project_points
-from markerdepth.pose_fusion import (_residuals_and_jacobian, error_quantiles, exp_so3, fuse_poses, ippe_candidates,
+from markerdepth.geometry.planar import marker_object_points, project_points
+from markerdepth.apps.pose_fusion import (_residuals_and_jacobian, error_quantiles, exp_so3, fuse_poses, ippe_candidates,
                                      left_jacobian_so3, log_so3, position_bound, shift_polynomial)
-from markerdepth.tracking import FrameLog, track_path
-from markerdepth.trajectory import camera_in_marker
+from markerdepth.apps.tracking import FrameLog, track_path
+from markerdepth.apps.trajectory import camera_in_marker
 
 W, H = 0.4, 0.3
 INTR = intrinsics_from_hfov(62.0, 640, 480)
@@ -188,10 +188,10 @@ def test_range_sequence_logs_every_frame_and_keeps_one_camera():
     """``tracking.range_sequence`` with a stand-in ranger: found frames logged with their ideal
     corners and pose, the next frame hinted with them; an unreadable frame and a frame of another
     size are errors of their own frame (the others ranged), each reported through ``on_frame``."""
-    from markerdepth.camera import Camera
-    from markerdepth.runtime import RangeResult
-    from markerdepth.tracking import range_sequence
-    from markerdepth.video import Frame
+    from markerdepth.geometry.camera import Camera
+    from markerdepth.runtime.ranger import RangeResult
+    from markerdepth.apps.tracking import range_sequence
+    from markerdepth.runtime.video import Frame
 
     quad = [[100.0, 100.0], [200.0, 100.0], [200.0, 180.0], [100.0, 180.0]]
 

@@ -308,7 +308,7 @@ def test_refused_refinements_carry_no_covariance(refiner):
 def test_corner_jacobian_matches_finite_differences(refiner):
     """The analytic d corners / d warp parameters of the inverse-compositional update against
     central differences through ``_compose`` itself, on a foreshortened homography (float64)."""
-    from markerdepth.geometry import picture_outline
+    from markerdepth.geometry.planar import picture_outline
 
     lvl = refiner.levels[1]
     corners_l = picture_outline(lvl.w, lvl.h)

@@ -12,7 +12,7 @@ from markerdepth.data_gen.compose import outline, warp_to_quad
 from markerdepth.data_gen.photometric import jpeg_round_trip, motion_kernel
 from markerdepth.data_gen.render import SceneConfig, SceneRenderer
 from markerdepth.errors import InputError
-from markerdepth.geometry import angles_from_pose, marker_object_points, project_points, rotation_from_angles
+from markerdepth.geometry.planar import angles_from_pose, marker_object_points, project_points, rotation_from_angles
 
 torch.set_num_threads(1)
 W_M, H_M = 0.40, 0.30

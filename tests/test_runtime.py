@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from helpers import camera, default_template, random_pose, warp_scene
-from markerdepth.runtime import Ranger
+from markerdepth.runtime.ranger import Ranger
 
 BLOCK_TORCH = textwrap.dedent("""
     import sys
@@ -53,7 +53,7 @@ def test_runtime_never_imports_torch(tiny_model, tmp_path):
 
 
 def test_result_fields_and_accuracy(tiny_model):
-    from markerdepth.runtime import Ranger
+    from markerdepth.runtime.ranger import Ranger
 
     r = Ranger(tiny_model, hfov_deg=62)
     rng = np.random.default_rng(4)
@@ -71,7 +71,7 @@ def test_result_fields_and_accuracy(tiny_model):
 
 
 def test_not_found_gives_nulls(tiny_model):
-    from markerdepth.runtime import Ranger
+    from markerdepth.runtime.ranger import Ranger
 
     r = Ranger(tiny_model, hfov_deg=62)
     res = r.range(np.full((480, 640), 90, np.uint8), name="blank")
@@ -83,7 +83,7 @@ def test_not_found_gives_nulls(tiny_model):
 def test_range_many_reports_bad_files_and_goes_on(tiny_model, tmp_path):
     import cv2
 
-    from markerdepth.runtime import Ranger
+    from markerdepth.runtime.ranger import Ranger
 
     rng = np.random.default_rng(8)
     R, t = random_pose(rng, 0.8, 1.5, 20)
@@ -106,7 +106,7 @@ def test_model_camera_and_scaled_frames(tiny_model):
     """Without --hfov the model's own camera is used; a half-size frame scales it."""
     import cv2
 
-    from markerdepth.runtime import Ranger
+    from markerdepth.runtime.ranger import Ranger
 
     r = Ranger(tiny_model)
     assert np.allclose(r.intrinsics(640, 480), camera())
@@ -122,7 +122,7 @@ def test_model_camera_and_scaled_frames(tiny_model):
 
 def test_bad_hfov_is_refused(tiny_model):
     from markerdepth.errors import InputError
-    from markerdepth.runtime import Ranger
+    from markerdepth.runtime.ranger import Ranger
 
     for bad in (0.5, 180, float("nan")):
         with pytest.raises(InputError, match="hfov"):
@@ -132,14 +132,14 @@ def test_bad_hfov_is_refused(tiny_model):
 def test_torch_agrees_with_onnx_on_the_trained_model(tiny_model):
     """The exported graph reproduces the torch model on detector-like inputs."""
     from markerdepth.export.onnx_export import random_valid_inputs
-    from markerdepth.runtime import Ranger
+    from markerdepth.runtime.ranger import Ranger
 
     r = Ranger(tiny_model)
     c, k = random_valid_inputs(32, 0.40, 0.30, seed=9)
     out = r.regress(c, k)
     assert out["range_m"].shape == (32,) and out["position_m"].shape == (32, 3) and out["rotation"].shape == (32, 3, 3)
     assert np.all(out["range_sigma_m"] > 0)
-    from markerdepth.geometry import pose_ippe
+    from markerdepth.geometry.planar import pose_ippe
 
     ref = np.array([np.linalg.norm(pose_ippe(ci, ki, 0.40, 0.30)[1]) for ci, ki in zip(c, k)])
     # the learned correction is bounded and small on clean corners
@@ -150,7 +150,7 @@ def test_threads_bound_opencv_and_blas(tiny_model):
     """``threads=1`` bounds OpenCV's pool and the OpenBLAS NumPy loaded (read back from the
     library itself), not only ONNX Runtime's."""
     import cv2
-    from markerdepth.threads import _blas_libraries, blas_thread_counts
+    from markerdepth.runtime.threads import _blas_libraries, blas_thread_counts
 
     r = Ranger(tiny_model, hfov_deg=62, threads=1)
     assert r.thread_pools["opencv"] == 1 and cv2.getNumThreads() == 1
@@ -169,7 +169,7 @@ def test_ranger_builds_the_keypoint_index_only_when_needed(tiny_learned_model):
 
 
 def test_rigid_shape_residual_tells_views_from_squashed_fits():
-    from markerdepth.geometry import marker_object_points, project_points, rigid_shape_residual, rotation_from_angles
+    from markerdepth.geometry.planar import marker_object_points, project_points, rigid_shape_residual, rotation_from_angles
 
     K = camera()
     rng = np.random.default_rng(3)
@@ -189,7 +189,7 @@ def test_a_found_quad_that_is_no_view_of_the_marker_is_refused(tiny_model):
     """The runtime's last gate: a detection whose quad no pose of the marker explains (here a
     squashed rectangle) is reported not found, with the reason; a true view passes."""
     from markerdepth.detect import Detection
-    from markerdepth.geometry import marker_object_points, project_points, rotation_from_angles
+    from markerdepth.geometry.planar import marker_object_points, project_points, rotation_from_angles
 
     r = Ranger(tiny_model, hfov_deg=62)
     img = np.full((480, 640, 3), 128, np.uint8)
@@ -208,7 +208,7 @@ def test_range_result_is_typed_and_its_dict_is_the_results_line(tiny_model):
     """``Ranger.range`` returns a ``RangeResult``: typed fields, ``to_dict()`` the results
     file's line (the conventions' fields in their order; ``ms``/``reason``/``error`` only when
     set), and read access as that dict for older callers."""
-    from markerdepth.runtime import NUMERIC_FIELDS, RangeResult, empty_result
+    from markerdepth.runtime.ranger import NUMERIC_FIELDS, RangeResult, empty_result
 
     rng = np.random.default_rng(5)
     R, t = random_pose(rng, 0.8, 1.5, 20)

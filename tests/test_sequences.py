@@ -1,4 +1,4 @@
-"""Synthetic sequences and room views (data_gen.sequences) and frame sources (markerdepth.video)."""
+"""Synthetic sequences and room views (data_gen.sequences) and frame sources (markerdepth.runtime.video)."""
 from __future__ import annotations
 
 import json
@@ -7,16 +7,16 @@ import cv2
 import numpy as np
 import pytest
 
-from markerdepth.camera import intrinsics_from_hfov
+from markerdepth.geometry.camera import intrinsics_from_hfov
 from markerdepth.data_gen.render import SceneConfig, SceneRenderer
 from markerdepth.data_gen.sequences import (WallMarker, camera_in_room, circle_path, corrupt_mask, decoy_pose,
                                             line_path, look_at_poses, marker_pose_in_camera, object_poses,
                                             render_sequence, room_view, trolley_path, visible, write_sequence)
 from markerdepth.errors import InputError
-from markerdepth.geometry import marker_object_points, project_points
-from markerdepth.locate import rotation_from_normal
-from markerdepth.trajectory import camera_in_marker
-from markerdepth.video import open_frames
+from markerdepth.geometry.planar import marker_object_points, project_points
+from markerdepth.apps.locate import rotation_from_normal
+from markerdepth.apps.trajectory import camera_in_marker
+from markerdepth.runtime.video import open_frames
 
 from helpers import default_template
 

@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from markerdepth.errors import InputError
-from markerdepth.geometry import marker_object_points, project_points, rotation_from_angles
+from markerdepth.geometry.planar import marker_object_points, project_points, rotation_from_angles
 from markerdepth.training.data import CapturedSet, DetectionSet, calibrate_focal
 from markerdepth.training.trainer import keep_correction_if_better, predict
 
@@ -93,7 +93,7 @@ def test_training_report(tiny_report, tiny_model):
 
 def test_pipeline_refuses_unknown_camera(tmp_path):
     from helpers import default_template
-    from markerdepth.labels import MarkerSpec
+    from markerdepth.analysis.labels import MarkerSpec
     from markerdepth.training.pipeline import TrainOptions, run_training
 
     with pytest.raises(InputError, match="--hfov"):

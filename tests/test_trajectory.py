@@ -4,10 +4,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from markerdepth.camera import intrinsics_from_hfov
+from markerdepth.geometry.camera import intrinsics_from_hfov
 from markerdepth.errors import InputError
-from markerdepth.geometry import marker_object_points, pose_ippe, project_points
-from markerdepth.trajectory import (adaptive_gate, camera_in_marker, clean_trajectory, gfv_camera_path,
+from markerdepth.geometry.planar import marker_object_points, pose_ippe, project_points
+from markerdepth.apps.trajectory import (adaptive_gate, camera_in_marker, clean_trajectory, gfv_camera_path,
                                     gfv_object_points, gfv_pan_angle, moving_average, parse_gates,
                                     parse_smooth, polynomial_smooth, positions_from_poses, running_fit)
 
@@ -168,7 +168,7 @@ def test_sigma_floor_keeps_deviations_below_the_ranging_precision():
 def test_pose_branch_kept_only_when_it_reprojects_as_well():
     """Near face-on both IPPE branches fit; the one consistent with the last frame is kept
     only while its reprojection error is within 2x + 0.2 px of the best."""
-    from markerdepth.geometry import choose_consistent_rotation
+    from markerdepth.geometry.planar import choose_consistent_rotation
 
     Ra, Rb = np.eye(3), np.diag([1.0, -1.0, -1.0])
     t = np.zeros(3)
@@ -316,8 +316,8 @@ def test_track_cli_end_to_end_on_rendered_frames(tmp_path, capsys):
 
 
 def test_smooth_rotations_removes_noise_and_a_flipped_frame():
-    from markerdepth.geometry import rotation_from_angles
-    from markerdepth.trajectory import smooth_rotations
+    from markerdepth.geometry.planar import rotation_from_angles
+    from markerdepth.apps.trajectory import smooth_rotations
 
     rng = np.random.default_rng(3)
     n = 40
@@ -346,8 +346,8 @@ def test_track_command_defaults_are_the_librarys():
     import argparse
 
     from markerdepth.cli import track
-    from markerdepth.pose_fusion import DEFAULT_DEGREE, DEFAULT_WINDOW
-    from markerdepth.tracking import DEFAULT_SMOOTH
+    from markerdepth.apps.pose_fusion import DEFAULT_DEGREE, DEFAULT_WINDOW
+    from markerdepth.apps.tracking import DEFAULT_SMOOTH
 
     sub = argparse.ArgumentParser().add_subparsers()
     track.register(sub)

@@ -1,10 +1,10 @@
-"""The corners' share of the range sigma (``markerdepth.uncertainty``): exact on linear
+"""The corners' share of the range sigma (``markerdepth.geometry.uncertainty``): exact on linear
 functions, shapes checked, and the training side agrees with the formula."""
 import numpy as np
 import pytest
 
 from markerdepth.errors import InputError
-from markerdepth.uncertainty import N_PERTURBED, corner_sigmas, perturbed_corners, propagated_variance
+from markerdepth.geometry.uncertainty import N_PERTURBED, corner_sigmas, perturbed_corners, propagated_variance
 
 
 def _quads(n, seed):
@@ -110,7 +110,7 @@ def test_calibration_accounts_for_the_corners_share():
 def test_sigma_coverage_counts_against_known_z():
     """Errors of 0.5, 1.5, 2.5 and 6 sigma: a quarter within each of 1, 2, 3 sigma cumulatively,
     one beyond 5; the median sigma relative to the estimate."""
-    from markerdepth.uncertainty import sigma_coverage
+    from markerdepth.geometry.uncertainty import sigma_coverage
 
     est = np.full(4, 10.0)
     s = sigma_coverage(est, est - np.array([0.5, 1.5, 2.5, 6.0]) * 0.1, np.full(4, 0.1))

@@ -13,8 +13,8 @@ import numpy as np
 
 from markerdepth.detect import DetectorConfig, TemplateDetector
 from markerdepth.errors import InputError, MarkerDepthError
-from markerdepth.imageio import read_image
-from markerdepth.labels import read_labels
+from markerdepth.runtime.imageio import read_image
+from markerdepth.analysis.labels import read_labels
 
 
 @dataclass
@@ -65,7 +65,7 @@ def make_detect(template_bgr: np.ndarray, det: DetectorConfig | str | Path, came
     if isinstance(det, DetectorConfig):
         import cv2
 
-        from markerdepth.camera import Camera
+        from markerdepth.geometry.camera import Camera
 
         td = TemplateDetector(template_bgr, det)
         lens = Camera.from_dict(camera) if camera is not None else None
@@ -78,7 +78,7 @@ def make_detect(template_bgr: np.ndarray, det: DetectorConfig | str | Path, came
             return d
 
         return detect
-    from markerdepth.runtime import Ranger
+    from markerdepth.runtime.ranger import Ranger
 
     ranger = Ranger(det, threads=1)
     return ranger.detect
@@ -202,7 +202,7 @@ def calibrate_focal(captured: CapturedSet, width_m: float, height_m: float) -> f
 
     Needs three or more frames of one image size.
     """
-    from markerdepth.geometry import pose_ippe
+    from markerdepth.geometry.planar import pose_ippe
 
     if captured.corners.shape[0] < 3:
         raise InputError(f"need at least 3 captured frames with the marker found to fix the camera's scale, "

@@ -15,17 +15,17 @@ from pathlib import Path
 import numpy as np
 
 from markerdepth.atomic import atomic_write_text
-from markerdepth.camera import check_hfov, hfov_from_focal, intrinsics_from_hfov
+from markerdepth.geometry.camera import check_hfov, hfov_from_focal, intrinsics_from_hfov
 from markerdepth.detect import DetectorConfig, TemplateDetector
 from markerdepth.detect.learned import ProposerConfig
 from markerdepth.detect.refine import RefineConfig
 from markerdepth.errors import InputError, TrainingError
-from markerdepth.labels import MarkerSpec
+from markerdepth.analysis.labels import MarkerSpec
 from markerdepth.progress import silent
 
 from .data import (DetectionSet, calibrate_focal, captured_detections, check_captured_files, make_detect,
                    synthetic_detections)
-from .proposer import ProposerOptions
+from .detector_nets import ProposerOptions
 from .trainer import FitConfig, calibrate_sigma, fit, keep_correction_if_better, predict, rel_errors, sigma_coverage
 
 
@@ -35,7 +35,7 @@ class TrainOptions:
     marker: MarkerSpec
     out_dir: Path
     hfov_deg: float | None = None
-    camera: object | None = None  # markerdepth.camera.Camera: a real camera (intrinsics, lens); its size wins
+    camera: object | None = None  # markerdepth.geometry.camera.Camera: a real camera (intrinsics, lens); its size wins
     image_size: tuple[int, int] = (640, 480)
     captured: list = field(default_factory=list)  # labels.jsonl files of real photos
     seed: int = 0
@@ -279,7 +279,7 @@ def range_stage(opt: TrainOptions, sets: dict, captured, camera: dict, progress_
 def power_stage(caps, val) -> tuple[dict | None, dict | None]:
     """Stage 5: the thesis' baseline ``a * area^b + c`` fitted on the face-on captures (box
     area) and its errors on the validation scenes: ``(power-fit entry, validation errors)``."""
-    from markerdepth.baselines import FitError, fit_power, marker_area
+    from markerdepth.analysis.baselines import FitError, fit_power, marker_area
 
     if caps.n < 3:
         return None, None
@@ -334,7 +334,7 @@ def train_proposer_stage(opt: TrainOptions, base, hfov: float, progress_factory)
 
     from markerdepth.detect.proposals import working_size
 
-    from .proposer import evaluate_proposer, proposer_scene_config, render_scenes, train_patch_net, train_proposer
+    from .detector_nets import evaluate_proposer, proposer_scene_config, render_scenes, train_patch_net, train_proposer
 
     popt = opt.proposer_options
     w, h, _, _ = working_size(*base.image_size)

@@ -9,10 +9,10 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from markerdepth.metrics import rel_error_summary
+from markerdepth.analysis.metrics import rel_error_summary
 from markerdepth.models.regressor import RangeRegressor, gaussian_nll_log_range
-from markerdepth.uncertainty import N_PERTURBED, perturbed_corners, propagated_variance
-from markerdepth.uncertainty import sigma_coverage as _coverage
+from markerdepth.geometry.uncertainty import N_PERTURBED, perturbed_corners, propagated_variance
+from markerdepth.geometry.uncertainty import sigma_coverage as _coverage
 
 
 @dataclass
@@ -27,7 +27,7 @@ class FitConfig:
 
 def rel_errors(pred: np.ndarray, true: np.ndarray) -> dict:
     """Relative-error summary of range predictions (N,) against truth (N,) metres: the training
-    report's keys of ``markerdepth.metrics.rel_error_summary``."""
+    report's keys of ``markerdepth.analysis.metrics.rel_error_summary``."""
     s = rel_error_summary(pred, true)
     return {"n": s["n"], "median_rel_err": s["median_rel_err"], "p90_rel_err": s["p90_rel_err"],
             "max_rel_err": s["max_rel_err"], "mae_m": s["mae"]}
@@ -42,7 +42,7 @@ def _tensors(corners, intr, rng):
 def predict(model: RangeRegressor, corners, intr, corner_cov=None) -> dict:
     """Range, sigma and analytic range of (N, 4, 2) corners, as NumPy arrays. With the corners'
     covariance ``corner_cov (N, 8, 8)`` px^2 the sigma also holds the corners' share, as the
-    runtime computes it (``markerdepth.uncertainty``)."""
+    runtime computes it (``markerdepth.geometry.uncertainty``)."""
     model.eval()
     c, k, _ = _tensors(corners, intr, np.ones(len(corners)))
     pose, _, corr, log_sigma = model.raw(c, k)  # one geometry pass for both answers
@@ -57,7 +57,7 @@ def predict(model: RangeRegressor, corners, intr, corner_cov=None) -> dict:
 @torch.no_grad()
 def corner_range_sigma(model: RangeRegressor, corners, intr, corner_cov) -> np.ndarray:
     """The corners' share ``(N,)`` m of the range's sigma: ``corner_cov (N, 8, 8)`` px^2
-    propagated through the model (``markerdepth.uncertainty``, as the runtime does)."""
+    propagated through the model (``markerdepth.geometry.uncertainty``, as the runtime does)."""
     n = len(corners)
     if n == 0:
         return np.zeros(0)
@@ -139,7 +139,7 @@ def keep_correction_if_better(model: RangeRegressor, val) -> dict:
 
 def sigma_coverage(model: RangeRegressor, val) -> dict:
     """Share of validation estimates within 1, 2 and 3 sigma of the truth (ideal 0.683, 0.954,
-    0.997; ``markerdepth.uncertainty.sigma_coverage``), the corners' share of the sigma included
+    0.997; ``markerdepth.geometry.uncertainty.sigma_coverage``), the corners' share of the sigma included
     where ``val`` has their covariance."""
     pred = predict(model, val.corners, val.intrinsics, getattr(val, "corner_cov", None))
     return _coverage(pred["range_m"], val.range_m, pred["range_sigma_m"])

@@ -16,7 +16,7 @@ from .errors import MarkerDepthError
 def __getattr__(name: str):
     # Lazy so that ``import markerdepth`` stays cheap and torch-free.
     if name == "Ranger":
-        from .runtime import Ranger
+        from .runtime.ranger import Ranger
 
         return Ranger
     raise AttributeError(f"module 'markerdepth' has no attribute {name!r}")

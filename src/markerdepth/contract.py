@@ -4,7 +4,7 @@ Everything both sides of a model file must agree on is defined here once and imp
 ``models/`` (the networks), ``training/``, ``export/`` (which writes it into the file) and the
 runtime (which reads it back from the file): the networks' geometry, the graph's input and
 output names, and the metadata schema's version and fixed names. The metadata schema itself
-(fields, validation) is documented and checked in ``markerdepth.model_file``.
+(fields, validation) is documented and checked in ``markerdepth.runtime.model_file``.
 
 Network geometry (:class:`NetworkGeometry`): the proposer sees the frame resized to about
 ``work_pixels`` pixels and answers on cells of ``stride`` input px, sizes in units of

@@ -21,6 +21,6 @@ def camera_from_args(args):
         return None
     if getattr(args, "hfov", None) is not None and args.hfov != getattr(args, "_hfov_default", None):
         raise InputError("give --camera FILE or --hfov DEG, not both")
-    from ..camera import load_camera_file
+    from ..geometry.camera import load_camera_file
 
     return load_camera_file(args.camera)

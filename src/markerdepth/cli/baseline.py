@@ -54,8 +54,8 @@ def register(sub) -> None:
 
 def load_pairs(path, area: str = "box") -> tuple[np.ndarray, np.ndarray, str]:
     """``(areas, distances, unit)`` from an area table (.csv) or a labels.jsonl."""
-    from ..baselines import marker_area
-    from ..labels import read_area_table, read_labels
+    from ..analysis.baselines import marker_area
+    from ..analysis.labels import read_area_table, read_labels
 
     p = Path(path)
     if p.suffix.lower() == ".jsonl":
@@ -93,7 +93,7 @@ def format_fit(fit) -> str:
 
 
 def run_fit(args) -> int:
-    from ..baselines import FitError, fit_curve
+    from ..analysis.baselines import FitError, fit_curve
 
     areas, dists, unit = load_pairs(args.data, args.area)
     fit = fit_curve(args.curve, areas, dists, unit)
@@ -104,7 +104,7 @@ def run_fit(args) -> int:
 
 
 def run_predict(args) -> int:
-    from ..baselines import CurveFit
+    from ..analysis.baselines import CurveFit
 
     p = Path(args.coeffs)
     try:

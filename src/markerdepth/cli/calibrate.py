@@ -84,7 +84,7 @@ def check_writable(path) -> Path:
 
 
 def board_from_args(args):
-    from ..calibration import Board
+    from ..geometry.calibration import Board
 
     missing = [n for n, v in (("--cols", args.cols), ("--rows", args.rows), ("--square-m", args.square_m)) if v is None]
     if missing:
@@ -115,7 +115,7 @@ def run(args) -> int:
     if args.max_rms is not None and not args.max_rms > 0:
         raise InputError(f"--max-rms: {args.max_rms} must be a positive number of pixels")
     result = run_board(args) if args.board else run_captures(args)
-    from ..camera import save_camera_file
+    from ..geometry.camera import save_camera_file
 
     save_camera_file(result.camera, out, result.rms_px, _file_extras(result))
     print(json.dumps(result.to_json(), allow_nan=False) if args.json else format_result(result))
@@ -124,8 +124,8 @@ def run(args) -> int:
 
 
 def run_board(args):
-    from ..calibration import BoardLimits, calibrate_board
-    from ..labels import expand_image_inputs
+    from ..geometry.calibration import BoardLimits, calibrate_board
+    from ..analysis.labels import expand_image_inputs
 
     if not args.inputs:
         raise InputError("--board: give the photos of the board (files and/or folders)")
@@ -138,13 +138,13 @@ def run_board(args):
 
 
 def run_captures(args):
-    from ..calibration import CaptureOptions, calibrate_from_captures
+    from ..geometry.calibration import CaptureOptions, calibrate_from_captures
 
     if args.inputs:
         raise InputError("--captures takes its images from the labels file; drop the image arguments")
     ranger = None
     if args.model:
-        from ..runtime import Ranger
+        from ..runtime.ranger import Ranger
 
         ranger = Ranger(args.model)
     width_m, height_m = marker_size(args, ranger)
@@ -173,7 +173,7 @@ def _why(rejected: dict) -> str:
 
 def marker_size(args, ranger) -> tuple[float, float]:
     """``--width-m/--height-m``, else marker.json beside the labels, else the model's marker."""
-    from ..labels import make_marker_spec, read_marker_json
+    from ..analysis.labels import make_marker_spec, read_marker_json
 
     if (args.width_m is None) != (args.height_m is None):
         raise InputError("give both --width-m and --height-m")
@@ -194,7 +194,7 @@ def load_captures(labels, ranger) -> tuple[list, dict]:
     size than the most common one are rejected (one calibration, one image size)."""
     from collections import Counter
 
-    from ..labels import read_labels, relpath
+    from ..analysis.labels import read_labels, relpath
 
     frames, rejected = [], {}
     base = Path(labels).parent
@@ -222,7 +222,7 @@ def _frame(rec, ranger):
     """``(corners (4, 2), (W, H))`` of one label line."""
     import numpy as np
 
-    from ..imageio import read_image
+    from ..runtime.imageio import read_image
 
     if ranger is not None:
         img = read_image(rec.image, gray=not ranger.wants_colour)

@@ -33,9 +33,9 @@ def register(sub) -> None:
 
 def run(args) -> int:
     from ..atomic import check_output_dir
-    from ..demo import HFOV_DEG, MAX_VIEW_ANGLE_DEG, RANGE_M, run_demo
+    from ..apps.demo import HFOV_DEG, MAX_VIEW_ANGLE_DEG, RANGE_M, run_demo
     from ..progress import Progress
-    from ..report import format_comparison_table
+    from ..analysis.report import format_comparison_table
 
     t0 = time.perf_counter()
     out = check_output_dir(args.out)

@@ -48,7 +48,7 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    from .. import report
+    from ..analysis import report
     from ..atomic import check_output_dir
 
     check_output_dir(args.out)
@@ -56,7 +56,7 @@ def run(args) -> int:
     if args.tables:
         if args.model or args.labels:
             raise InputError("--tables (area-table mode) cannot be combined with --model/--labels")
-        from ..evaluate_tables import evaluate_tables
+        from ..analysis.evaluate_tables import evaluate_tables
 
         metrics = evaluate_tables(args.tables, args.out, args.lam)
         for name, t in metrics["tables"].items():
@@ -68,10 +68,10 @@ def run(args) -> int:
         if not args.model or not args.labels:
             raise InputError("give --model RUN/marker.onnx and --labels TEST/labels.jsonl (or --tables CSV...)")
         if args.hfov is not None:
-            from ..camera import check_hfov
+            from ..geometry.camera import check_hfov
 
             check_hfov(args.hfov)
-        from ..evaluate import evaluate_images
+        from ..analysis.evaluate import evaluate_images
         from ..progress import Progress
 
         metrics = evaluate_images(args.model, args.labels, args.out, fit_baseline=args.fit_baseline,

@@ -43,7 +43,7 @@ def annotate(image_path, results: list[dict], out_file: Path) -> None:
     import numpy as np
 
     from ..atomic import atomic_write_bytes
-    from ..imageio import read_image
+    from ..runtime.imageio import read_image
 
     img = read_image(image_path, gray=False).copy()
     texts = []
@@ -68,8 +68,8 @@ def range_with_all(rangers, path) -> list[dict]:
     """Read ``path`` once and range it with every ranger; an unreadable file gives each an
     error entry."""
     from ..errors import MarkerDepthError
-    from ..imageio import read_image
-    from ..runtime import empty_result
+    from ..runtime.imageio import read_image
+    from ..runtime.ranger import empty_result
 
     try:
         img = read_image(path, gray=not any(r.wants_colour for r in rangers))
@@ -86,8 +86,8 @@ def range_with_all(rangers, path) -> list[dict]:
 
 def run(args) -> int:
     from ..atomic import check_output_dir, check_output_file, results_writer
-    from ..labels import expand_image_inputs, unique_names
-    from ..runtime import Ranger
+    from ..analysis.labels import expand_image_inputs, unique_names
+    from ..runtime.ranger import Ranger
     from ..progress import Progress
 
     if args.out:

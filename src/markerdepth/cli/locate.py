@@ -51,11 +51,11 @@ def model_paths(room, models: list) -> list[Path]:
 
 def run(args) -> int:
     from ..atomic import atomic_write_text
-    from ..camera import check_positive
+    from ..geometry.camera import check_positive
     from ..errors import InputError
-    from ..imageio import read_image
-    from ..locate import locate_camera, observation_from_result, read_room_map
-    from ..runtime import Ranger
+    from ..runtime.imageio import read_image
+    from ..apps.locate import locate_camera, observation_from_result, read_room_map
+    from ..runtime.ranger import Ranger
 
     from ..atomic import check_output_file
 

@@ -7,7 +7,7 @@ import math
 import sys
 from pathlib import Path
 
-from ..camera import check_hfov, parse_image_size
+from ..geometry.camera import check_hfov, parse_image_size
 from ..errors import InputError
 
 ASSETS = Path(__file__).resolve().parent.parent / "assets"
@@ -63,7 +63,7 @@ def register(subparsers) -> None:
 
 def _marker_inputs(args):
     """Template path and (name, width, height), falling back to the bundled default marker."""
-    from ..labels import make_marker_spec
+    from ..analysis.labels import make_marker_spec
 
     if args.template is None:
         meta = json.loads((ASSETS / "default_marker.json").read_text(encoding="utf-8"))
@@ -88,7 +88,7 @@ def build_config(args):
     if args.camera is not None:
         if args.hfov is not None:
             raise InputError("give --camera FILE or --hfov DEG, not both")
-        from ..camera import load_camera_file
+        from ..geometry.camera import load_camera_file
 
         camera = load_camera_file(args.camera)
         if args.image_size is not None:
@@ -121,7 +121,7 @@ def run(args) -> int:
         raise InputError(f"--n: {args.n} must be at least 1")
     path, marker = _marker_inputs(args)
     from ..atomic import check_output_dir
-    from ..imageio import read_image
+    from ..runtime.imageio import read_image
 
     try:  # the train extra; imported here so the CLI itself stays torch-free
         import torch

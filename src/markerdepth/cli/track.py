@@ -153,7 +153,7 @@ def _plot(path, traj, mode: str) -> None:
 def _checked_options(args):
     """Every numeric option's range checked before any work; returns the parsed gates."""
     from ..errors import InputError
-    from ..trajectory import parse_gates, parse_smooth
+    from ..apps.trajectory import parse_gates, parse_smooth
 
     gates = parse_gates(args.gates)
     parse_smooth(args.smooth)
@@ -177,9 +177,9 @@ def run(args) -> int:
 
     from ..atomic import atomic_write_text, check_output_dir, json_safe, results_writer
     from ..errors import InputError
-    from ..runtime import Ranger
-    from ..tracking import gfv_path, range_sequence, track_path
-    from ..video import open_frames
+    from ..runtime.ranger import Ranger
+    from ..apps.tracking import gfv_path, range_sequence, track_path
+    from ..runtime.video import open_frames
     from ..progress import Progress
 
     gates = _checked_options(args)

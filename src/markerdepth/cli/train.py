@@ -65,9 +65,9 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    from ..camera import check_hfov, parse_image_size
-    from ..imageio import read_image
-    from ..labels import make_marker_spec
+    from ..geometry.camera import check_hfov, parse_image_size
+    from ..runtime.imageio import read_image
+    from ..analysis.labels import make_marker_spec
     from ..progress import Progress
 
     from ..atomic import check_output_dir
@@ -99,7 +99,7 @@ def run(args) -> int:
         raise InputError(f"--range-m: need 0 < MIN < MAX, got {lo} {hi}")
     try:
         from markerdepth.training.pipeline import TrainOptions, run_training
-        from markerdepth.training.proposer import ProposerOptions
+        from markerdepth.training.detector_nets import ProposerOptions
     except ImportError as e:
         raise InputError(f"training needs the 'train' extra (pip install 'markerdepth[train]'): {e}") from None
     opt = TrainOptions(template_bgr=template, marker=marker, out_dir=Path(args.out), hfov_deg=args.hfov,

@@ -6,7 +6,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from ..kernels import motion_kernel
+from .kernels import motion_kernel
 
 _CACHE_PER_LEVEL = 40  # prepared (smoothing, kernel) versions kept per pyramid level
 

@@ -15,10 +15,10 @@ import cv2
 import numpy as np
 
 from ..errors import InputError, TrainingError
-from ..geometry import apply_homography as _apply_h
-from ..geometry import picture_outline as _outline
-from ..geometry import edge_lengths, turn_crosses
-from ..imageio import to_gray_u8
+from ..geometry.planar import apply_homography as _apply_h
+from ..geometry.planar import picture_outline as _outline
+from ..geometry.planar import edge_lengths, turn_crosses
+from ..runtime.imageio import to_gray_u8
 from .proposals import to_frame_px
 
 

@@ -28,7 +28,7 @@ from ..contract import NetworkGeometry
 from ..errors import InputError
 from .classical import Detection, TemplateDetector, quad_ok
 from .proposals import apply_patch_correction, decode_proposals, extract_patches, to_frame_px, working_size
-from ..geometry import apply_homography, edge_lengths, homography_4pt
+from ..geometry.planar import apply_homography, edge_lengths, homography_4pt
 from .refine import QuadRefiner
 
 
@@ -124,7 +124,7 @@ class LearnedDetector:
     must be explained whole (its unweighted correlation near the robust one), not by the part the
     robust weights keep.
 
-    With a ``lens`` (a :class:`~markerdepth.camera.Camera` with distortion) the networks run
+    With a ``lens`` (a :class:`~markerdepth.geometry.camera.Camera` with distortion) the networks run
     on the raw frame and the refiner in the ideal camera's pixels, sampling the frame through
     the lens; results carry both (``Fit``).
     """

@@ -44,10 +44,10 @@ import cv2
 import numpy as np
 
 from ..errors import InputError
-from ..geometry import apply_homography as apply_h
-from ..geometry import homography_4pt
-from ..geometry import picture_outline as outline
-from ..geometry import edge_lengths, turn_crosses
+from ..geometry.planar import apply_homography as apply_h
+from ..geometry.planar import homography_4pt
+from ..geometry.planar import picture_outline as outline
+from ..geometry.planar import edge_lengths, turn_crosses
 from ._refine_core import Level, blur_bank, edge_distance, lsq, lsq_normal, scale_px
 
 
@@ -230,7 +230,7 @@ class QuadRefiner:
     def refine(self, gray: np.ndarray, corners: np.ndarray, lens=None) -> RefineResult:
         """Refine ``corners`` ``(4, 2)`` px (TL, TR, BR, BL) in the grey ``(H, W)`` uint8 frame.
 
-        ``lens``: the frame's :class:`~markerdepth.camera.Camera` when it has distortion; then
+        ``lens``: the frame's :class:`~markerdepth.geometry.camera.Camera` when it has distortion; then
         ``corners`` (in and out) are *ideal* pixels (the same camera without distortion) and the
         frame is sampled through the lens (``Camera.distort_points``), so the homography model
         stays exact for a real lens. Raises ``InputError`` for a frame that is not 2-D uint8 or corners that are not a

@@ -27,7 +27,7 @@ Each frame's ``score`` is the chi-square of its eight corner residuals against i
 fit (in units of ``s`` times each corner's sigma) expressed as the Gaussian z of the same tail
 probability: a sigma-like number (for Gaussian corners 0.13 % of good frames exceed 3, as for
 one Gaussian value) on which the GFV paper's gate can be chosen
-(``markerdepth.trajectory.choose_gate``).
+(``markerdepth.apps.trajectory.choose_gate``).
 """
 from __future__ import annotations
 
@@ -37,8 +37,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from .errors import InputError
-from .geometry import marker_object_points, project_so3, rotation_angle
+from ..errors import InputError
+from ..geometry.planar import marker_object_points, project_so3, rotation_angle
 
 FLIP_Z = np.array([1.0, 1.0, -1.0])
 DEFAULT_WINDOW = 31
@@ -253,7 +253,7 @@ def fit_window(tau, corners, sigma, intr, width_m: float, height_m: float, R0, t
 def ippe_candidates(corners, intr, width_m: float, height_m: float) -> list[list[tuple[np.ndarray, np.ndarray]]]:
     """Both IPPE poses ``(R, t)`` (marker to camera) of every frame's ``corners: (N, 4, 2)``,
     best first; an empty list where no pose has the marker in front of the camera."""
-    from .camera import K_matrix
+    from ..geometry.camera import K_matrix
 
     obj = marker_object_points(width_m, height_m).reshape(4, 1, 3)
     K = K_matrix(intr)

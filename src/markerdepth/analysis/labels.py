@@ -13,7 +13,7 @@ import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from .errors import InputError
+from ..errors import InputError
 
 UNIT_TO_M = {"m": 1.0, "cm": 0.01, "ft": 0.3048, "in": 0.0254, "mm": 0.001}
 # Units the conventions name for area tables.
@@ -84,7 +84,7 @@ def read_labels(path, require_range: bool = True) -> list[LabelRecord]:
 
 def write_jsonl(path, rows) -> None:
     """Write rows as JSON lines atomically."""
-    from .atomic import atomic_write
+    from ..atomic import atomic_write
 
     with atomic_write(path, "w") as fh:
         for r in rows:
@@ -102,7 +102,7 @@ class MarkerSpec:
 
 
 def make_marker_spec(name: str, width_m, height_m) -> MarkerSpec:
-    from .camera import check_positive
+    from ..geometry.camera import check_positive
 
     return MarkerSpec(str(name), check_positive(width_m, "--width-m"), check_positive(height_m, "--height-m"))
 

@@ -1,4 +1,4 @@
-"""Differentiable geometry of a planar rectangular marker (torch twin of ``markerdepth.geometry``).
+"""Differentiable geometry of a planar rectangular marker (torch twin of ``markerdepth.geometry.planar``).
 
 Same frames and angle conventions as the NumPy module (read its docstring):
 

@@ -36,9 +36,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .atomic import atomic_write_text
+from ..atomic import atomic_write_text
 from .baselines import fit_power
-from .errors import InputError
+from ..errors import InputError
 from .labels import read_area_table
 from .metrics import finite_or_none, rel_error_summary
 
@@ -78,7 +78,7 @@ def _power_fp(a, d, x):
 def _area_loo(a: np.ndarray, d: np.ndarray, lam) -> tuple[np.ndarray, list]:
     """Leave-one-out of the area model, its prior chosen inside each fold; ``(N,)`` predictions
     (NaN where the fold's fit failed) and the prior's name per fold (None where it failed)."""
-    from .models.area_model import fit_area_model, predict_area_model
+    from ..models.area_model import fit_area_model, predict_area_model
 
     out, names = np.full(a.size, np.nan), [None] * a.size
     for i in range(a.size):
@@ -93,7 +93,7 @@ def _area_loo(a: np.ndarray, d: np.ndarray, lam) -> tuple[np.ndarray, list]:
 
 
 def _table_entry(p, t, a, d, lam, preds, fold_priors) -> dict:
-    from .models.area_model import POWER_FIT, describe, fit_area_model, interior_folds
+    from ..models.area_model import POWER_FIT, describe, fit_area_model, interior_folds
 
     full = fit_power(a, d, t.unit)
     interior = interior_folds(a)
@@ -127,7 +127,7 @@ def evaluate_tables(paths, out_dir=None, lam: float | None = None) -> dict:
     try:
         import torch
 
-        from .models import area_model  # noqa: F401
+        from ..models import area_model  # noqa: F401
     except ImportError as e:
         raise InputError(f"area-table mode needs the 'train' extra (torch): {e}") from None
     torch.set_num_threads(1)

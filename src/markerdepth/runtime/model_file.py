@@ -58,9 +58,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .contract import (DETECTOR_KINDS, FORMAT, IDLE_INPUTS, LEGACY_PROPOSER_GEOMETRY, METADATA_KEY, PART_INPUTS,
+from ..contract import (DETECTOR_KINDS, FORMAT, IDLE_INPUTS, LEGACY_PROPOSER_GEOMETRY, METADATA_KEY, PART_INPUTS,
                        PARTS, PATCH, PRECISIONS, SCHEMA_VERSION, NetworkGeometry)
-from .errors import ModelFileError
+from ..errors import ModelFileError
 
 REQUIRED = ("marker", "template", "detector", "camera", "io")
 
@@ -109,8 +109,8 @@ def _check_camera(cam, source: str) -> None:
         for name, v in zip(("fx", "fy", "cx", "cy"), intr):
             _number(v, f"camera intrinsics {name}", source, 1e-6 if name in ("fx", "fy") else -math.inf)
     if cam.get("lens") is not None or cam["mode"] == "file":
-        from .camera import Camera
-        from .errors import InputError
+        from ..geometry.camera import Camera
+        from ..errors import InputError
 
         try:
             Camera.from_dict(cam.get("lens"), f"{source}: camera.lens")
@@ -345,14 +345,14 @@ class ModelInfo:
 
     source: str
     metadata: dict
-    marker: object  # markerdepth.labels.MarkerSpec
+    marker: object  # markerdepth.analysis.labels.MarkerSpec
     template: np.ndarray
     detector_kind: str
     detector_config: object  # DetectorConfig
     proposer_config: object | None  # ProposerConfig (learned)
     refine_config: object | None  # RefineConfig (learned)
     networks: NetworkGeometry | None
-    camera: object | None  # markerdepth.camera.Camera
+    camera: object | None  # markerdepth.geometry.camera.Camera
     outputs: tuple
     proposal_output: str | None
     patch_output: str | None
@@ -365,7 +365,7 @@ class ModelInfo:
 
 def _settings(cls, det: dict, key: str, source: str, default=None):
     """``det[key]`` as the typed config ``cls``, strictly (``ModelFileError`` naming the field)."""
-    from .errors import InputError
+    from ..errors import InputError
 
     try:
         return cls.from_dict(det.get(key) or default, f"{source}: detector.{key}")
@@ -375,11 +375,11 @@ def _settings(cls, det: dict, key: str, source: str, default=None):
 
 def model_info(meta: dict, source: str = "model", validated: bool = False) -> ModelInfo:
     """:class:`ModelInfo` of a metadata dict (validated here first unless ``validated``)."""
-    from .camera import camera_from_metadata
-    from .detect.classical import DetectorConfig
-    from .detect.learned import ProposerConfig
-    from .detect.refine import RefineConfig
-    from .labels import MarkerSpec
+    from ..geometry.camera import camera_from_metadata
+    from ..detect.classical import DetectorConfig
+    from ..detect.learned import ProposerConfig
+    from ..detect.refine import RefineConfig
+    from ..analysis.labels import MarkerSpec
 
     if not validated:
         validate_metadata(meta, source)

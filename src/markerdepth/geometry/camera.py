@@ -10,7 +10,7 @@ import cv2
 
 import numpy as np
 
-from .errors import InputError
+from ..errors import InputError
 
 
 def check_hfov(hfov_deg: float, name: str = "--hfov") -> float:
@@ -435,7 +435,7 @@ def save_camera_file(camera: Camera, path, rms_px: float | None = None, extra: d
     Written atomically."""
     from pathlib import Path
 
-    from .atomic import atomic_write_bytes
+    from ..atomic import atomic_write_bytes
 
     p = Path(path)
     ext = p.suffix.lower()

@@ -7,7 +7,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .errors import ImageReadError
+from ..errors import ImageReadError
 
 MAX_PIXELS = 100_000_000  # refuse images above 100 megapixels
 MIN_SIDE = 16

@@ -14,9 +14,9 @@ from typing import Iterator
 
 import numpy as np
 
-from .errors import InputError, MarkerDepthError
+from ..errors import InputError, MarkerDepthError
 from .imageio import read_image
-from .labels import IMAGE_EXTS
+from ..analysis.labels import IMAGE_EXTS
 
 VIDEO_EXTS = {".mp4", ".avi", ".mov", ".mkv", ".m4v", ".webm", ".mpg", ".mpeg", ".wmv", ".mjpeg", ".mjpg"}
 

@@ -1,4 +1,4 @@
-"""Tests of the differentiable marker geometry (markerdepth.models.geometry)."""
+"""Tests of the differentiable marker geometry (markerdepth.models.torch_geometry)."""
 from __future__ import annotations
 
 import io
@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 import torch
 
-from markerdepth import geometry as ng
-from markerdepth.camera import intrinsics_from_hfov
-from markerdepth.models import geometry as g
+from markerdepth.geometry import planar as ng
+from markerdepth.geometry.camera import intrinsics_from_hfov
+from markerdepth.models import torch_geometry as g
 
 torch.set_num_threads(1)
 
@@ -25,7 +25,7 @@ def sample_poses(n: int, seed: int, max_view_deg: float = 70.0, size: tuple[floa
 
     Range 0.3-10 m (log-uniform), marker 0.05-0.5 m wide, aspect 0.5-1.5, any roll, view
     angle up to ``max_view_deg`` (``size`` = (W, H) fixes the marker); ground truth from
-    ``markerdepth.geometry``."""
+    ``markerdepth.geometry.planar``."""
     rng = np.random.default_rng(seed)
     rows: list = []
     while len(rows) < n:

@@ -14,17 +14,17 @@ from typing import Iterable, Iterator
 
 import numpy as np
 
-from .camera import Camera, check_hfov, load_camera_file
-from .contract import IMAGE_INPUT, PATCH_INPUT, RANGE_INPUTS
-from .detect import Detection, DetectorConfig, TemplateDetector
-from .detect.learned import LearnedDetector, ProposerConfig
-from .detect.refine import QuadRefiner, RefineConfig
-from .errors import InputError, MarkerDepthError
-from .geometry import edge_lengths, rigid_shape_residual
+from ..geometry.camera import Camera, check_hfov, load_camera_file
+from ..contract import IMAGE_INPUT, PATCH_INPUT, RANGE_INPUTS
+from ..detect import Detection, DetectorConfig, TemplateDetector
+from ..detect.learned import LearnedDetector, ProposerConfig
+from ..detect.refine import QuadRefiner, RefineConfig
+from ..errors import InputError, MarkerDepthError
+from ..geometry.planar import edge_lengths, rigid_shape_residual
 from .imageio import read_image, to_bgr_u8, to_gray_u8
 from .model_file import load_model
 from .threads import limit_threads
-from .uncertainty import N_PERTURBED, corner_sigmas, perturbed_corners, propagated_variance
+from ..geometry.uncertainty import N_PERTURBED, corner_sigmas, perturbed_corners, propagated_variance
 
 # A found quad must be a view of the marker for this camera: the best rigid pose of the marker's
 # rectangle may miss its corners by at most this share of its shortest side (or SHAPE_MIN_PX,
@@ -101,7 +101,7 @@ def empty_result(name: str | None, **extra) -> RangeResult:
 class Ranger:
     """Range one marker in images with a markerdepth ONNX file.
 
-    The camera: ``camera`` (a :class:`~markerdepth.camera.Camera` or a camera file: ROS
+    The camera: ``camera`` (a :class:`~markerdepth.geometry.camera.Camera` or a camera file: ROS
     ``camera_info`` YAML, OpenCV FileStorage YAML / JSON / XML), else ``hfov_deg`` (horizontal
     angle of view of the whole image, no distortion, principal point at the centre), else the
     model's own camera. With lens distortion the detector refines the marker in the ideal
@@ -109,7 +109,7 @@ class Ranger:
     them). Frames of another size than the camera's are handled by scaling its intrinsics (the
     same aspect only). ``threads`` bounds every thread pool a frame touches: ONNX Runtime's (per
     session), OpenCV's and the BLAS library NumPy uses (both process-wide; see
-    :mod:`markerdepth.threads`). 1 suits small CPUs. The keypoint fallback's template index is
+    :mod:`markerdepth.runtime.threads`). 1 suits small CPUs. The keypoint fallback's template index is
     built on first use.
     ``detector``: ``"auto"`` (the model's: the learned proposer when the file has one),
     ``"learned"`` or ``"classical"`` (keypoints over the whole frame). The detection settings

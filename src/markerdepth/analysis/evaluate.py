@@ -48,11 +48,11 @@ import numpy as np
 
 from .baselines import (CurveFit, fit_curve, formula_range, marker_area, pnp_range,
                         thin_lens_range)
-from .errors import InputError, MarkerDepthError
-from .imageio import read_image
+from ..errors import InputError, MarkerDepthError
+from ..runtime.imageio import read_image
 from .labels import UNIT_TO_M, LabelRecord, read_labels, relpath
 from .metrics import finite_or_none, rel_error_summary
-from .progress import silent
+from ..progress import silent
 
 SCHEMA = "markerdepth-evaluate/1"
 METHODS = ("learned", "power_fit", "power_fit_quad", "quadratic", "rational", "formula", "thin_lens", "pnp_ippe")
@@ -308,7 +308,7 @@ def evaluate_images(model, labels, out_dir, fit_baseline=None, hfov_deg=None, ca
     Returns the metrics dict (also written as ``metrics.json``); progress through
     ``progress_factory(desc, total)`` (``markerdepth.progress``).
     """
-    from .runtime import Ranger
+    from ..runtime.ranger import Ranger
     from . import report
 
     if area not in ("box", "quad"):

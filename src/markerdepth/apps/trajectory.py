@@ -5,7 +5,7 @@ Pure NumPy. Conventions
 * ``mode="camera"`` (marker fixed, camera moving): the camera centre in the *issue-facing*
   marker frame: origin at the marker centre, x along its width to the right, y down along its
   height, z OUT of its face towards the camera. Our internal marker frame
-  (``markerdepth.geometry``) has z INTO the face, so ``C = -R^T t`` and then ``z -> -z``
+  (``markerdepth.geometry.planar``) has z INTO the face, so ``C = -R^T t`` and then ``z -> -z``
   (the output frame is therefore left-handed; a camera in front of the marker has z > 0).
 * ``mode="object"`` (camera fixed, marker moving): the marker centre in the camera frame, ``t``.
 
@@ -23,8 +23,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .errors import InputError
-from .geometry import project_so3, rotation_angle
+from ..errors import InputError
+from ..geometry.planar import project_so3, rotation_angle
 
 DEFAULT_GATES = (3.0, 4.0, 5.0, 6.0)
 DEFAULT_MAX_REJECT = 0.07

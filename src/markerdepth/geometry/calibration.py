@@ -1,4 +1,4 @@
-"""Camera calibration (``markerdepth calibrate``): a :class:`~markerdepth.camera.Camera` from
+"""Camera calibration (``markerdepth calibrate``): a :class:`~markerdepth.geometry.camera.Camera` from
 
 * photos of a calibration board (:func:`calibrate_board`): a chessboard or a ChArUco board,
   OpenCV's ``calibrateCameraExtended`` (or ``cv2.fisheye.calibrate``) on the detected corners,
@@ -21,7 +21,7 @@ import cv2
 import numpy as np
 
 from .camera import FISHEYE, PINHOLE, Camera, check_image_size, check_positive
-from .errors import InputError, MarkerDepthError
+from ..errors import InputError, MarkerDepthError
 
 CHESSBOARD, CHARUCO = "chessboard", "charuco"
 BOARDS = (CHESSBOARD, CHARUCO)
@@ -183,7 +183,7 @@ def _item_name(item, index: int) -> str:
 
 def _load_gray(item, name: str) -> np.ndarray:
     """The grey uint8 image of a path, an array or a ``(name, array)`` pair."""
-    from .imageio import read_image, to_gray_u8
+    from ..runtime.imageio import read_image, to_gray_u8
 
     if isinstance(item, tuple) and len(item) == 2:
         return to_gray_u8(np.asarray(item[1]), name)
@@ -654,7 +654,7 @@ def _lm(c, poses, data: _Frames, free: np.ndarray, max_iter: int = 100):
 
 
 def _check_captures(corners_list, ranges_m, image_size, width_m, height_m, names, opts) -> tuple[_Frames, list]:
-    from .geometry import check_corners, marker_object_points
+    from .planar import check_corners, marker_object_points
 
     c = check_corners(np.asarray(corners_list, np.float64) if len(corners_list) else np.zeros((0, 4, 2)),
                       "captured corners")

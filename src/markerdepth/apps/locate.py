@@ -11,7 +11,7 @@ Room map (JSON, see docs/trajectories.md)::
      "camera_height_sigma_m": 0.05}              # ... known to this sigma (default 0.05)
 
 ``rotation`` maps our internal marker frame (x right, y down, z INTO the face, as in
-``markerdepth.geometry``) to the room frame. With only ``normal``, a marker is taken to hang
+``markerdepth.geometry.planar``) to the room frame. With only ``normal``, a marker is taken to hang
 upright (its y axis points down, room z up) to build the rotation.
 
 Methods
@@ -40,8 +40,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import InputError
-from .lsq import levenberg_marquardt
+from ..errors import InputError
+from ..geometry.lsq import levenberg_marquardt
 
 DEFAULT_ANGLE_SIGMA_RAD = 0.003  # 1-sigma of the angle between two markers' directions
 DEFAULT_ROT_SIGMA_RAD = 0.03  # 1-sigma of a single marker's orientation (homography pose)

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .errors import InputError
+from ..errors import InputError
 
 STEP_PX = 0.5  # central-difference step of the corners, px
 N_PERTURBED = 17  # rows per quad: the quad, then each of its 8 coordinates moved by +step, then by -step

@@ -27,9 +27,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .errors import InputError
-from .geometry import check_corners, edge_lengths, pose_ippe, shoelace_area, thesis_box_area
-from .lsq import confidence_intervals, covariance, levenberg_marquardt
+from ..errors import InputError
+from ..geometry.planar import check_corners, edge_lengths, pose_ippe, shoelace_area, thesis_box_area
+from ..geometry.lsq import confidence_intervals, covariance, levenberg_marquardt
 
 CURVES = ("power", "quadratic", "rational")
 PARAM_NAMES = {"power": ("a", "b", "c"), "quadratic": ("p1", "p2", "p3"),
@@ -407,7 +407,7 @@ def pnp_range(corners, intr, width_m: float, height_m: float) -> dict:
     ``corners: (N, 4, 2)``, ``intr: (4,)`` or ``(N, 4)``; returns ``{"range_m", "depth_m",
     "view_angle_deg"}`` of ``(N,)`` arrays, NaN where no pose exists.
     """
-    from .geometry import angles_from_pose
+    from ..geometry.planar import angles_from_pose
 
     c = check_corners(corners).reshape(-1, 4, 2)
     k = _check_intr(intr, c.shape[0])

@@ -8,7 +8,7 @@ import json
 from dataclasses import dataclass
 from pathlib import Path
 
-from .progress import silent
+from ..progress import silent
 
 HFOV_DEG = 62.0          # the demo's camera: 640 x 480, 62 deg horizontal angle of view, no distortion
 RANGE_M = (0.6, 6.0)     # the held-out scenes and captures
@@ -33,8 +33,8 @@ def default_marker():
     """``(template BGR uint8, MarkerSpec)`` of the bundled default marker."""
     from importlib import resources
 
-    from .imageio import read_image
-    from .labels import read_marker_json
+    from ..runtime.imageio import read_image
+    from ..analysis.labels import read_marker_json
 
     assets = resources.files("markerdepth") / "assets"
     return (read_image(Path(str(assets / "default_marker.png")), gray=False),
@@ -45,7 +45,7 @@ def run_demo(out: Path, n_train: int = 2000, n_test: int = 200, n_absent: int = 
              progress_factory=silent, say=lambda msg: None) -> DemoResult:
     """Run the four steps into the folder ``out`` (checked by the caller) and return where
     everything went with the metrics. Without the ``train`` extra: ``InputError``."""
-    from .errors import InputError
+    from ..errors import InputError
 
     try:
         from markerdepth.data_gen.dataset import write_synth_dataset
@@ -55,9 +55,9 @@ def run_demo(out: Path, n_train: int = 2000, n_test: int = 200, n_absent: int = 
         raise InputError(f"the demo trains a model and needs the 'train' extra (pip install 'markerdepth[train]'): "
                          f"{e}") from None
 
-    from .evaluate import evaluate_images
-    from .labels import expand_image_inputs
-    from .runtime import Ranger
+    from ..analysis.evaluate import evaluate_images
+    from ..analysis.labels import expand_image_inputs
+    from ..runtime.ranger import Ranger
 
     template, marker = default_marker()
     model = out / "model" / "marker.onnx"

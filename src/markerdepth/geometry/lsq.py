@@ -1,7 +1,7 @@
 """Small nonlinear least-squares toolkit in pure NumPy (no scipy): Levenberg-Marquardt,
 parameter covariance from the Jacobian, and the Student-t quantile for confidence intervals.
 
-Used by ``markerdepth.baselines`` to fit the thesis' curves the way a curve-fitting tool
+Used by ``markerdepth.analysis.baselines`` to fit the thesis' curves the way a curve-fitting tool
 does: least squares on the residuals ``f(x; p) - y``, 95 % intervals
 ``p_i +- t_{0.975, n - k} * sqrt(C_ii)`` with ``C = s^2 (J^T J)^-1`` and
 ``s^2 = SSR / (n - k)``.

@@ -15,7 +15,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from markerdepth.detect.proposals import decode_proposals
-from markerdepth.geometry import shoelace_area
+from markerdepth.geometry.planar import shoelace_area
 
 _STATE: dict = {}
 
@@ -98,7 +98,7 @@ def proposer_scene_config(base, work_size: tuple[int, int], hfov_deg: float, opt
     scale = work_size[0] / base.image_size[0]
     camera = None
     if base.camera is not None:  # the same lens at the working size (its intrinsics scaled)
-        from markerdepth.camera import scale_intrinsics
+        from markerdepth.geometry.camera import scale_intrinsics
 
         fx, fy, cx, cy = scale_intrinsics([base.camera[k] for k in ("fx", "fy", "cx", "cy")], base.image_size,
                                           tuple(work_size))

@@ -1,5 +1,5 @@
 """NumPy geometry of a planar rectangular marker (torch-free; the differentiable twin is
-``markerdepth.models.geometry``).
+``markerdepth.models.torch_geometry``).
 
 Frames
 ------
@@ -21,7 +21,7 @@ import math
 import cv2
 import numpy as np
 
-from .errors import InputError
+from ..errors import InputError
 
 
 def check_corners(corners, name: str = "corners") -> np.ndarray:

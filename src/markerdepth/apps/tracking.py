@@ -4,7 +4,7 @@ Pure NumPy (+ OpenCV's IPPE). ``FrameLog`` collects, frame by frame, what the ru
 measured (ideal-camera corners, their sigmas, the pose); ``track_path`` turns it into a
 trajectory by one of two methods:
 
-* ``fusion="window"`` (default): temporal pose fusion (``markerdepth.pose_fusion``): each
+* ``fusion="window"`` (default): temporal pose fusion (``markerdepth.apps.pose_fusion``): each
   frame's pose from the corners of the frames about it, under a smooth-motion model; the
   planar ambiguity is resolved over time. The gate is chosen on each frame's corner residual
   against the fused motion (in sigma units), the GFV paper's way (the tightest of 3-6 sigma
@@ -15,7 +15,7 @@ trajectory by one of two methods:
   the positions against a robust running fit (``trajectory.adaptive_gate``).
 
 Either is then smoothed (``trajectory.moving_average`` / ``polynomial_smooth``) over the kept
-frames. Positions follow ``markerdepth.trajectory``'s output frames.
+frames. Positions follow ``markerdepth.apps.trajectory``'s output frames.
 """
 from __future__ import annotations
 
@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .errors import InputError
+from ..errors import InputError
 from .pose_fusion import DEFAULT_DEGREE, DEFAULT_WINDOW, fuse_poses
 from .trajectory import (DEFAULT_GATES, DEFAULT_MAX_REJECT, GateResult, TrajectoryResult, adaptive_gate,
                          camera_in_marker, choose_gate, moving_average, parse_smooth, polynomial_smooth,
@@ -94,8 +94,8 @@ def range_sequence(ranger, frames, on_frame=None) -> RangedSequence:
     reported and skipped. ``on_frame(result, error)``, when given, gets each frame's results
     line as it is made (the ``RangeResult`` dict with ``frame``) and the error text of a frame
     that could not be read or ranged (else None)."""
-    from .errors import MarkerDepthError
-    from .runtime import empty_result
+    from ..errors import MarkerDepthError
+    from ..runtime.ranger import empty_result
 
     log, raw, ranges, n_err = FrameLog(), [], [], 0
     size = cam = None
@@ -196,7 +196,7 @@ def _smooth(f, p, inlier, smooth: str, sigma):
 
 def _per_frame_poses(f, corners, R, t, found, intr, width_m, height_m):
     """Each frame's own pose, the IPPE branch kept consistent with the previous frame's."""
-    from .geometry import choose_consistent_rotation, pose_ippe_candidates
+    from ..geometry.planar import choose_consistent_rotation, pose_ippe_candidates
 
     R = R.copy()
     flips = 0
