@@ -128,7 +128,7 @@ def main() -> None:
 
     from markerdepth.data_gen.default_marker import make_default_marker
     from markerdepth.analysis.evaluate import is_wrong_region
-    from markerdepth.runtime.imageio import read_image
+    from markerdepth.formats.imageio import read_image
     from markerdepth.runtime.ranger import Ranger
 
     if args.template:

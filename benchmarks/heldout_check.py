@@ -115,7 +115,7 @@ def evaluate_model(name: str, model: Path, hfov, test_recs, absent_recs, cap_rec
     from markerdepth.analysis.baselines import FitError, fit_power, marker_area, pnp_range
     from markerdepth.geometry.camera import focal_from_hfov
     from markerdepth.analysis.evaluate import is_wrong_region
-    from markerdepth.runtime.imageio import read_image
+    from markerdepth.formats.imageio import read_image
     from markerdepth.runtime.ranger import Ranger
 
     ranger = Ranger(model, hfov_deg=hfov, threads=1)
@@ -203,7 +203,7 @@ def evaluate_model(name: str, model: Path, hfov, test_recs, absent_recs, cap_rec
 def evaluate_reference(test_recs, absent_recs, template_gray) -> dict:
     """The classical reference detector on the same scenes."""
     from markerdepth.analysis.evaluate import is_wrong_region
-    from markerdepth.runtime.imageio import read_image
+    from markerdepth.formats.imageio import read_image
 
     ref = ClassicalReference(template_gray)
     _, side, angle, true_c = _present_truth(test_recs)
@@ -323,7 +323,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args.n_test < 1 or args.n_absent < 0 or args.n_captures < 3:
         ap.error("--n-test >= 1, --n-absent >= 0 and --n-captures >= 3 are needed")
-    from markerdepth.analysis.labels import read_labels
+    from markerdepth.formats.labels import read_labels
 
     t0 = time.perf_counter()
     host = host_info()

@@ -173,7 +173,7 @@ def check_labels(folder) -> float:
     (the labels' corners and range are one pose). Returns the largest relative difference."""
     from markerdepth.analysis.baselines import pnp_range
     from markerdepth.geometry.camera import Camera
-    from markerdepth.analysis.labels import read_labels, read_marker_json
+    from markerdepth.formats.labels import read_labels, read_marker_json
 
     folder = Path(folder)
     spec = read_marker_json(folder / "marker.json")
@@ -197,7 +197,7 @@ def check_template(folder) -> tuple[float, float]:
 
     from markerdepth.geometry.camera import load_camera_file
     from markerdepth.geometry.planar import picture_outline
-    from markerdepth.analysis.labels import read_labels
+    from markerdepth.formats.labels import read_labels
 
     folder = Path(folder)
     tpl = cv2.imread(str(folder / "template.png"), cv2.IMREAD_GRAYSCALE).astype(np.float64)
@@ -379,8 +379,8 @@ def cmd_evaluate(a) -> int:
     from markerdepth.analysis.baselines import formula_range, pnp_range
     from markerdepth.geometry.camera import load_camera_file
     from markerdepth.errors import MarkerDepthError
-    from markerdepth.runtime.imageio import read_image
-    from markerdepth.analysis.labels import read_labels, read_marker_json
+    from markerdepth.formats.imageio import read_image
+    from markerdepth.formats.labels import read_labels, read_marker_json
 
     cv2.setNumThreads(1)
     ds = Path(a.dataset)

@@ -636,7 +636,7 @@ def write_dataset(gt: dict, manifest: dict, files_dir, out_dir, marker: str = DE
     photos remapped by ``cv2.undistort`` onto the same ``K`` without distortion (PNG)."""
     from markerdepth.atomic import atomic_write_text
     from markerdepth.geometry.camera import Camera, load_camera_file, save_camera_file
-    from markerdepth.analysis.labels import write_jsonl
+    from markerdepth.formats.labels import write_jsonl
 
     files_dir, out = Path(files_dir), Path(out_dir)
     for sub in ("images", "absent"):

@@ -13,8 +13,8 @@ import cv2
 import numpy as np
 
 from markerdepth.errors import ImageReadError, InputError
-from markerdepth.runtime.imageio import read_image
-from markerdepth.analysis.labels import IMAGE_EXTS
+from markerdepth.formats.imageio import read_image
+from markerdepth.formats.labels import IMAGE_EXTS
 
 def _grid(w: int, h: int) -> tuple[np.ndarray, np.ndarray]:
     """Broadcastable pixel coordinates ``xx (1, w)`` and ``yy (h, 1)``, float32."""

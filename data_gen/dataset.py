@@ -11,7 +11,7 @@ import numpy as np
 
 from markerdepth.atomic import atomic_write_bytes, atomic_write_text
 from markerdepth.errors import InputError
-from markerdepth.analysis.labels import MarkerSpec, write_jsonl
+from markerdepth.formats.labels import MarkerSpec, write_jsonl
 
 from .render import SceneConfig, SceneRenderer
 

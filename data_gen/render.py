@@ -20,8 +20,9 @@ import numpy as np
 import contextlib
 from dataclasses import replace
 
-from markerdepth.geometry.camera import (Camera, check_hfov, check_image_size, check_positive, focal_from_hfov,
-                                hfov_from_focal, intrinsics_from_hfov)
+from markerdepth.config import check_positive
+from markerdepth.geometry.camera import (Camera, check_hfov, check_image_size, focal_from_hfov, hfov_from_focal,
+                                         intrinsics_from_hfov)
 from markerdepth.errors import InputError
 from markerdepth.geometry.planar import (angles_from_pose, edge_lengths, is_convex, marker_object_points,
                                   project_points, rotation_from_angles, shoelace_area)

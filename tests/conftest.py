@@ -24,7 +24,7 @@ def pytest_collection_modifyitems(config, items):
 def tiny_model(tmp_path_factory):
     """Path of a markerdepth ONNX file trained in ~30 s (hfov 62, 640x480, range 0.5-4 m) with
     the classical detector only (no proposer network)."""
-    from markerdepth.analysis.labels import MarkerSpec
+    from markerdepth.formats.labels import MarkerSpec
     from markerdepth.training.pipeline import TrainOptions, run_training
 
     out = tmp_path_factory.mktemp("tiny_run")
@@ -40,7 +40,7 @@ def tiny_model(tmp_path_factory):
 def tiny_learned_model(tmp_path_factory):
     """Path of a model with the learned detector, every stage trained for real but briefly
     (~1-2 min: 900 proposer scenes, 4 epochs, 200 patch steps; near markers, 0.6-2 m)."""
-    from markerdepth.analysis.labels import MarkerSpec
+    from markerdepth.formats.labels import MarkerSpec
     from markerdepth.training.pipeline import TrainOptions, run_training
     from markerdepth.training.detector_nets import ProposerOptions
 

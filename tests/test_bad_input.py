@@ -10,8 +10,8 @@ import pytest
 from helpers import default_template, random_pose, warp_scene
 from markerdepth.geometry.camera import Camera, intrinsics_from_hfov
 from markerdepth.errors import ImageReadError, InputError
-from markerdepth.runtime.imageio import read_image, sensor_bits, to_gray_u8
-from markerdepth.analysis.labels import read_labels
+from markerdepth.formats.imageio import read_image, sensor_bits, to_gray_u8
+from markerdepth.formats.labels import read_labels
 from markerdepth.runtime.ranger import Ranger
 
 
@@ -175,7 +175,7 @@ def test_evaluate_with_every_image_missing_fails(tiny_model, tmp_path, capsys):
                                  ".pfm"])
 def test_image_size_is_read_from_the_header_for_every_common_format(tmp_path, ext):
     """The 100 MP limit is checked before decoding: the header's size must be right."""
-    from markerdepth.runtime.imageio import header_size
+    from markerdepth.formats.imageio import header_size
 
     img = np.random.default_rng(0).integers(0, 255, (37, 53), np.uint8)
     f = tmp_path / f"x{ext}"

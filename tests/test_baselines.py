@@ -48,7 +48,7 @@ def test_clock_table_reproduces_thesis_power_fit(capsys):
         assert lo < out[k] < hi
     # The minimum is the global least-squares one: no exponent on a fine grid (with the
     # best (a, c) for each) reaches a lower SSR.
-    from markerdepth.analysis.labels import read_area_table
+    from markerdepth.formats.labels import read_area_table
 
     t = read_area_table(CLOCK)
     x, y = np.array(t.area_px), np.array(t.distance)

@@ -382,7 +382,7 @@ def test_cli_captures_with_a_model_detect_the_corners(tmp_path, capsys, monkeypa
     frame where it finds nothing is skipped with the reason."""
     import markerdepth.runtime.ranger as runtime
     from markerdepth.detect import Detection
-    from markerdepth.analysis.labels import MarkerSpec
+    from markerdepth.formats.labels import MarkerSpec
 
     c, r = captures(CAP_CAM, 8, seed=4)
 

@@ -27,6 +27,55 @@ def test_every_contract_constant_is_defined_once():
     assert {k: v for k, v in found.items() if v != ["src/markerdepth/contract.py"]} == {}
 
 
+# src/markerdepth's layers, lowest first: a module may import its own layer and those below.
+LAYERS = {"": 0, "formats": 1, "geometry": 2, "detect": 3, "runtime": 4, "analysis": 5, "apps": 6, "cli": 7}
+TRAINING_SIDE = ("models", "training", "data_gen", "export")  # torch side: imported lazily by the tools
+
+
+def _layer(module: str) -> str:
+    parts = module.split(".")
+    return parts[1] if len(parts) >= 2 and parts[1] in LAYERS else ""
+
+
+def _imports(path: Path, module: str):
+    import ast
+
+    package = module if path.name == "__init__.py" else module.rsplit(".", 1)[0]
+    for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+        if isinstance(node, ast.ImportFrom):
+            if node.level:
+                base = package.split(".")[: len(package.split(".")) - node.level + 1]
+                name = ".".join(base + ([node.module] if node.module else []))
+            else:
+                name = node.module or ""
+            targets = [name] if node.module else [f"{name}.{a.name}" for a in node.names]
+        elif isinstance(node, ast.Import):
+            targets = [a.name for a in node.names]
+        else:
+            continue
+        yield from (t for t in targets if t.startswith("markerdepth."))
+
+
+def test_the_layers_import_downwards_only():
+    """``formats`` < ``geometry`` < ``detect`` < ``runtime`` < ``analysis`` < ``apps`` < ``cli``,
+    the shared top-level modules under all: no module imports a layer above its own."""
+    src = ROOT / "src"
+    upward = []
+    for path in (src / "markerdepth").rglob("*.py"):
+        module = ".".join(path.relative_to(src).with_suffix("").parts).removesuffix(".__init__")
+        if module in ("markerdepth", "markerdepth.__main__"):
+            continue  # the package's entry points: the lazy Ranger, the command line
+        own = LAYERS[_layer(module)]
+        for target in _imports(path, module):
+            if target.split(".")[1] in TRAINING_SIDE:
+                continue
+            if LAYERS[_layer(target)] > own:
+                upward.append(f"{module} imports {target}")
+    assert upward == []
+    assert {p.name for p in (src / "markerdepth").iterdir() if p.is_dir() and p.name != "__pycache__"} == \
+        set(LAYERS) - {""} | {"assets"}
+
+
 def test_the_contract_imports_no_torch():
     import subprocess
     import sys

@@ -101,7 +101,7 @@ def test_large_frames_are_searched_downscaled_and_refined(detector):
 def test_huge_image_files_are_refused_before_decoding(tmp_path):
     import cv2
 
-    from markerdepth.runtime.imageio import read_image
+    from markerdepth.formats.imageio import read_image
 
     p = tmp_path / "huge.png"
     ok, buf = cv2.imencode(".png", np.zeros((16, 16), np.uint8))

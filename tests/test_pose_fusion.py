@@ -191,7 +191,7 @@ def test_range_sequence_logs_every_frame_and_keeps_one_camera():
     from markerdepth.geometry.camera import Camera
     from markerdepth.runtime.ranger import RangeResult
     from markerdepth.apps.tracking import range_sequence
-    from markerdepth.runtime.video import Frame
+    from markerdepth.formats.video import Frame
 
     quad = [[100.0, 100.0], [200.0, 100.0], [200.0, 180.0], [100.0, 180.0]]
 

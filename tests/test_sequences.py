@@ -1,4 +1,4 @@
-"""Synthetic sequences and room views (data_gen.sequences) and frame sources (markerdepth.runtime.video)."""
+"""Synthetic sequences and room views (data_gen.sequences) and frame sources (markerdepth.formats.video)."""
 from __future__ import annotations
 
 import json
@@ -16,7 +16,7 @@ from markerdepth.errors import InputError
 from markerdepth.geometry.planar import marker_object_points, project_points
 from markerdepth.apps.locate import rotation_from_normal
 from markerdepth.apps.trajectory import camera_in_marker
-from markerdepth.runtime.video import open_frames
+from markerdepth.formats.video import open_frames
 
 from helpers import default_template
 

@@ -12,7 +12,7 @@ import pytest
 
 from markerdepth.cli import synth
 from markerdepth.errors import MarkerDepthError
-from markerdepth.analysis.labels import read_labels, read_marker_json
+from markerdepth.formats.labels import read_labels, read_marker_json
 
 
 def run_synth(argv: list[str]) -> int:

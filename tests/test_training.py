@@ -93,7 +93,7 @@ def test_training_report(tiny_report, tiny_model):
 
 def test_pipeline_refuses_unknown_camera(tmp_path):
     from helpers import default_template
-    from markerdepth.analysis.labels import MarkerSpec
+    from markerdepth.formats.labels import MarkerSpec
     from markerdepth.training.pipeline import TrainOptions, run_training
 
     with pytest.raises(InputError, match="--hfov"):

@@ -13,8 +13,8 @@ import numpy as np
 
 from markerdepth.detect import DetectorConfig, TemplateDetector
 from markerdepth.errors import InputError, MarkerDepthError
-from markerdepth.runtime.imageio import read_image
-from markerdepth.analysis.labels import read_labels
+from markerdepth.formats.imageio import read_image
+from markerdepth.formats.labels import read_labels
 
 
 @dataclass

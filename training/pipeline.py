@@ -20,7 +20,7 @@ from markerdepth.detect import DetectorConfig, TemplateDetector
 from markerdepth.detect.learned import ProposerConfig
 from markerdepth.detect.refine import RefineConfig
 from markerdepth.errors import InputError, TrainingError
-from markerdepth.analysis.labels import MarkerSpec
+from markerdepth.formats.labels import MarkerSpec
 from markerdepth.progress import silent
 
 from .data import (DetectionSet, calibrate_focal, captured_detections, check_captured_files, make_detect,

@@ -45,3 +45,13 @@ def _typed(v, kind, name: str):
             raise InputError(f"{name}: {v!r} is not text")
         return v
     return v
+
+
+def check_positive(value, name: str) -> float:
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise InputError(f"{name}: {value!r} is not a number") from None
+    if not math.isfinite(v) or v <= 0:
+        raise InputError(f"{name}: {value!r} must be a positive number")
+    return v

@@ -49,8 +49,8 @@ import numpy as np
 from .baselines import (CurveFit, fit_curve, formula_range, marker_area, pnp_range,
                         thin_lens_range)
 from ..errors import InputError, MarkerDepthError
-from ..runtime.imageio import read_image
-from .labels import UNIT_TO_M, LabelRecord, read_labels, relpath
+from ..formats.imageio import read_image
+from ..formats.labels import UNIT_TO_M, LabelRecord, read_labels, relpath
 from .metrics import finite_or_none, rel_error_summary
 from ..progress import silent
 

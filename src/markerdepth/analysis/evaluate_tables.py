@@ -39,7 +39,7 @@ import numpy as np
 from ..atomic import atomic_write_text
 from .baselines import fit_power
 from ..errors import InputError
-from .labels import read_area_table
+from ..formats.labels import read_area_table
 from .metrics import finite_or_none, rel_error_summary
 
 SCHEMA = "markerdepth-evaluate/1"

@@ -33,8 +33,8 @@ def default_marker():
     """``(template BGR uint8, MarkerSpec)`` of the bundled default marker."""
     from importlib import resources
 
-    from ..runtime.imageio import read_image
-    from ..analysis.labels import read_marker_json
+    from ..formats.imageio import read_image
+    from ..formats.labels import read_marker_json
 
     assets = resources.files("markerdepth") / "assets"
     return (read_image(Path(str(assets / "default_marker.png")), gray=False),
@@ -56,7 +56,7 @@ def run_demo(out: Path, n_train: int = 2000, n_test: int = 200, n_absent: int = 
                          f"{e}") from None
 
     from ..analysis.evaluate import evaluate_images
-    from ..analysis.labels import expand_image_inputs
+    from ..formats.labels import expand_image_inputs
     from ..runtime.ranger import Ranger
 
     template, marker = default_marker()

@@ -55,7 +55,7 @@ def register(sub) -> None:
 def load_pairs(path, area: str = "box") -> tuple[np.ndarray, np.ndarray, str]:
     """``(areas, distances, unit)`` from an area table (.csv) or a labels.jsonl."""
     from ..analysis.baselines import marker_area
-    from ..analysis.labels import read_area_table, read_labels
+    from ..formats.labels import read_area_table, read_labels
 
     p = Path(path)
     if p.suffix.lower() == ".jsonl":

@@ -125,7 +125,7 @@ def run(args) -> int:
 
 def run_board(args):
     from ..geometry.calibration import BoardLimits, calibrate_board
-    from ..analysis.labels import expand_image_inputs
+    from ..formats.labels import expand_image_inputs
 
     if not args.inputs:
         raise InputError("--board: give the photos of the board (files and/or folders)")
@@ -173,7 +173,7 @@ def _why(rejected: dict) -> str:
 
 def marker_size(args, ranger) -> tuple[float, float]:
     """``--width-m/--height-m``, else marker.json beside the labels, else the model's marker."""
-    from ..analysis.labels import make_marker_spec, read_marker_json
+    from ..formats.labels import make_marker_spec, read_marker_json
 
     if (args.width_m is None) != (args.height_m is None):
         raise InputError("give both --width-m and --height-m")
@@ -194,7 +194,7 @@ def load_captures(labels, ranger) -> tuple[list, dict]:
     size than the most common one are rejected (one calibration, one image size)."""
     from collections import Counter
 
-    from ..analysis.labels import read_labels, relpath
+    from ..formats.labels import read_labels, relpath
 
     frames, rejected = [], {}
     base = Path(labels).parent
@@ -222,7 +222,7 @@ def _frame(rec, ranger):
     """``(corners (4, 2), (W, H))`` of one label line."""
     import numpy as np
 
-    from ..runtime.imageio import read_image
+    from ..formats.imageio import read_image
 
     if ranger is not None:
         img = read_image(rec.image, gray=not ranger.wants_colour)

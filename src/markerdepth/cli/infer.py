@@ -43,7 +43,7 @@ def annotate(image_path, results: list[dict], out_file: Path) -> None:
     import numpy as np
 
     from ..atomic import atomic_write_bytes
-    from ..runtime.imageio import read_image
+    from ..formats.imageio import read_image
 
     img = read_image(image_path, gray=False).copy()
     texts = []
@@ -68,7 +68,7 @@ def range_with_all(rangers, path) -> list[dict]:
     """Read ``path`` once and range it with every ranger; an unreadable file gives each an
     error entry."""
     from ..errors import MarkerDepthError
-    from ..runtime.imageio import read_image
+    from ..formats.imageio import read_image
     from ..runtime.ranger import empty_result
 
     try:
@@ -86,7 +86,7 @@ def range_with_all(rangers, path) -> list[dict]:
 
 def run(args) -> int:
     from ..atomic import check_output_dir, check_output_file, results_writer
-    from ..analysis.labels import expand_image_inputs, unique_names
+    from ..formats.labels import expand_image_inputs, unique_names
     from ..runtime.ranger import Ranger
     from ..progress import Progress
 

@@ -51,9 +51,9 @@ def model_paths(room, models: list) -> list[Path]:
 
 def run(args) -> int:
     from ..atomic import atomic_write_text
-    from ..geometry.camera import check_positive
+    from ..config import check_positive
     from ..errors import InputError
-    from ..runtime.imageio import read_image
+    from ..formats.imageio import read_image
     from ..apps.locate import locate_camera, observation_from_result, read_room_map
     from ..runtime.ranger import Ranger
 

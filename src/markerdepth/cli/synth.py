@@ -63,7 +63,7 @@ def register(subparsers) -> None:
 
 def _marker_inputs(args):
     """Template path and (name, width, height), falling back to the bundled default marker."""
-    from ..analysis.labels import make_marker_spec
+    from ..formats.labels import make_marker_spec
 
     if args.template is None:
         meta = json.loads((ASSETS / "default_marker.json").read_text(encoding="utf-8"))
@@ -121,7 +121,7 @@ def run(args) -> int:
         raise InputError(f"--n: {args.n} must be at least 1")
     path, marker = _marker_inputs(args)
     from ..atomic import check_output_dir
-    from ..runtime.imageio import read_image
+    from ..formats.imageio import read_image
 
     try:  # the train extra; imported here so the CLI itself stays torch-free
         import torch

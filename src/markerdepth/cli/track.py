@@ -179,7 +179,7 @@ def run(args) -> int:
     from ..errors import InputError
     from ..runtime.ranger import Ranger
     from ..apps.tracking import gfv_path, range_sequence, track_path
-    from ..runtime.video import open_frames
+    from ..formats.video import open_frames
     from ..progress import Progress
 
     gates = _checked_options(args)

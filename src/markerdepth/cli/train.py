@@ -66,8 +66,8 @@ def register(sub) -> None:
 
 def run(args) -> int:
     from ..geometry.camera import check_hfov, parse_image_size
-    from ..runtime.imageio import read_image
-    from ..analysis.labels import make_marker_spec
+    from ..formats.imageio import read_image
+    from ..formats.labels import make_marker_spec
     from ..progress import Progress
 
     from ..atomic import check_output_dir

@@ -18,7 +18,7 @@ from ..errors import InputError, TrainingError
 from ..geometry.planar import apply_homography as _apply_h
 from ..geometry.planar import picture_outline as _outline
 from ..geometry.planar import edge_lengths, turn_crosses
-from ..runtime.imageio import to_gray_u8
+from ..formats.imageio import to_gray_u8
 from .proposals import to_frame_px
 
 

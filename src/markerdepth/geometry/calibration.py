@@ -20,7 +20,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .camera import FISHEYE, PINHOLE, Camera, check_image_size, check_positive
+from ..config import check_positive
+from .camera import FISHEYE, PINHOLE, Camera, check_image_size
 from ..errors import InputError, MarkerDepthError
 
 CHESSBOARD, CHARUCO = "chessboard", "charuco"
@@ -183,7 +184,7 @@ def _item_name(item, index: int) -> str:
 
 def _load_gray(item, name: str) -> np.ndarray:
     """The grey uint8 image of a path, an array or a ``(name, array)`` pair."""
-    from ..runtime.imageio import read_image, to_gray_u8
+    from ..formats.imageio import read_image, to_gray_u8
 
     if isinstance(item, tuple) and len(item) == 2:
         return to_gray_u8(np.asarray(item[1]), name)

@@ -78,14 +78,6 @@ def parse_image_size(text: str) -> tuple[int, int]:
     return w, h
 
 
-def check_positive(value, name: str) -> float:
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise InputError(f"{name}: {value!r} is not a number") from None
-    if not math.isfinite(v) or v <= 0:
-        raise InputError(f"{name}: {value!r} must be a positive number")
-    return v
 
 
 # ------------------------------------------------------------------ real lenses

@@ -1,6 +1,5 @@
 """The device runtime: NumPy, OpenCV and ONNX Runtime only.
 
 ``ranger`` (the ``Ranger``: frame in, ``RangeResult`` out), ``model_file`` (the one ONNX file
-and its validated metadata), ``imageio`` and ``video`` (frames from files, folders, videos and
-cameras, with their limits), ``threads`` (the runtime's thread settings).
+and its validated metadata), ``threads`` (the runtime's thread settings).
 """

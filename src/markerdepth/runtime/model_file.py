@@ -345,7 +345,7 @@ class ModelInfo:
 
     source: str
     metadata: dict
-    marker: object  # markerdepth.analysis.labels.MarkerSpec
+    marker: object  # markerdepth.formats.labels.MarkerSpec
     template: np.ndarray
     detector_kind: str
     detector_config: object  # DetectorConfig
@@ -379,7 +379,7 @@ def model_info(meta: dict, source: str = "model", validated: bool = False) -> Mo
     from ..detect.classical import DetectorConfig
     from ..detect.learned import ProposerConfig
     from ..detect.refine import RefineConfig
-    from ..analysis.labels import MarkerSpec
+    from ..formats.labels import MarkerSpec
 
     if not validated:
         validate_metadata(meta, source)

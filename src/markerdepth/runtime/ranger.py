@@ -21,7 +21,7 @@ from ..detect.learned import LearnedDetector, ProposerConfig
 from ..detect.refine import QuadRefiner, RefineConfig
 from ..errors import InputError, MarkerDepthError
 from ..geometry.planar import edge_lengths, rigid_shape_residual
-from .imageio import read_image, to_bgr_u8, to_gray_u8
+from ..formats.imageio import read_image, to_bgr_u8, to_gray_u8
 from .model_file import load_model
 from .threads import limit_threads
 from ..geometry.uncertainty import N_PERTURBED, corner_sigmas, perturbed_corners, propagated_variance

@@ -16,7 +16,7 @@ import numpy as np
 
 from ..errors import InputError, MarkerDepthError
 from .imageio import read_image
-from ..analysis.labels import IMAGE_EXTS
+from .labels import IMAGE_EXTS
 
 VIDEO_EXTS = {".mp4", ".avi", ".mov", ".mkv", ".m4v", ".webm", ".mpg", ".mpeg", ".wmv", ".mjpeg", ".mjpg"}
 

@@ -102,7 +102,7 @@ class MarkerSpec:
 
 
 def make_marker_spec(name: str, width_m, height_m) -> MarkerSpec:
-    from ..geometry.camera import check_positive
+    from ..config import check_positive
 
     return MarkerSpec(str(name), check_positive(width_m, "--width-m"), check_positive(height_m, "--height-m"))
 
