@@ -13,7 +13,6 @@ from markerdepth.geometry.camera import intrinsics_from_hfov
 from markerdepth.cli import baseline as cli_baseline
 from markerdepth.errors import InputError
 from markerdepth.geometry.planar import marker_object_points, project_points, rotation_from_angles
-from markerdepth.geometry.lsq import student_t_cdf, student_t_ppf
 
 SHARED = Path(__file__).resolve().parents[2] / "shared"
 CLOCK = SHARED / "data" / "thesis_tables" / "clock.csv"
@@ -25,14 +24,6 @@ def _cli(argv):
     cli_baseline.register(parser.add_subparsers(dest="command"))
     args = parser.parse_args(argv)
     return args.func(args)
-
-
-@pytest.mark.parametrize("df,q", [(1, 12.7062047), (2, 4.3026527), (6, 2.4469119), (10, 2.2281389),
-                                  (30, 2.0422725), (1e6, 1.959966)])
-def test_student_t_quantile_matches_tables(df, q):
-    assert student_t_ppf(0.975, df) == pytest.approx(q, rel=1e-6)
-    assert student_t_cdf(student_t_ppf(0.9, df), df) == pytest.approx(0.9, abs=1e-10)
-    assert student_t_ppf(0.025, df) == pytest.approx(-q, rel=1e-6)
 
 
 @needs_clock

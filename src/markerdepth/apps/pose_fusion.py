@@ -38,6 +38,7 @@ import cv2
 import numpy as np
 
 from ..errors import InputError
+from ..geometry.lsq import reweighted_levenberg_marquardt
 from ..geometry.planar import marker_object_points, project_so3, rotation_angle
 
 FLIP_Z = np.array([1.0, 1.0, -1.0])
@@ -200,46 +201,25 @@ def fit_window(tau, corners, sigma, intr, width_m: float, height_m: float, R0, t
     V = np.vander(np.asarray(tau, np.float64), theta0.shape[0], increasing=True)
     meas = np.asarray(corners, np.float64)
     sig = np.repeat(np.maximum(np.asarray(sigma, np.float64), MIN_CORNER_SIGMA_PX)[..., None], 2, axis=-1)
-    theta = np.asarray(theta0, np.float64).copy()
-    n_par = theta.size
-    lam = 1e-3
-    r, J = _residuals_and_jacobian(theta, V, R0, obj, intr, meas, sig, mode)
-    if not np.all(np.isfinite(r)):
-        raise InputError("fit_window: the starting pose puts the marker behind the camera")
-    scale = _robust_scale(r, np.ones(len(V)), n_par)
-    w = _frame_weights(r, scale)
-    cost = float(np.sum(w[:, None] * r ** 2))
-    for _ in range(int(iterations)):
-        Jm = J.reshape(len(V) * 8, n_par)
-        wm = np.repeat(w, 8)
-        A = Jm.T @ (Jm * wm[:, None])
-        g = Jm.T @ (wm * r.ravel())
-        improved = False
-        for _ in range(8):
-            try:
-                delta = np.linalg.solve(A + lam * np.diag(np.diag(A) + 1e-12), -g)
-            except np.linalg.LinAlgError:
-                lam *= 10.0
-                continue
-            th_new = theta + delta.reshape(theta.shape)
-            r_new, J_new = _residuals_and_jacobian(th_new, V, R0, obj, intr, meas, sig, mode)
-            c_new = float(np.sum(w[:, None] * r_new ** 2)) if np.all(np.isfinite(r_new)) else math.inf
-            if c_new < cost:
-                theta, r, J = th_new, r_new, J_new
-                lam = max(lam / 10.0, 1e-9)
-                rel = (cost - c_new) / max(cost, 1e-300)
-                cost = c_new
-                improved = True
-                break
-            lam *= 10.0
-        scale = _robust_scale(r, w, n_par)
-        w = _frame_weights(r, scale)
-        cost = float(np.sum(w[:, None] * r ** 2))
-        if not improved or rel < 1e-10:
-            break
+    shape = np.shape(theta0)
+    n_par, n_rows = int(np.prod(shape)), len(V) * 8
+
+    def evaluate(p):
+        r, J = _residuals_and_jacobian(p.reshape(shape), V, R0, obj, intr, meas, sig, mode)
+        return r.ravel(), (None if J is None else J.reshape(n_rows, n_par))
+
+    def reweight(r, w):
+        frames = r.reshape(len(V), 8)
+        scale = _robust_scale(frames, np.ones(len(V)) if w is None else w[::8], n_par)
+        return np.repeat(_frame_weights(frames, scale), 8)
+
+    try:
+        fit = reweighted_levenberg_marquardt(evaluate, reweight, np.ravel(theta0), iterations=iterations)
+    except ValueError:
+        raise InputError("fit_window: the starting pose puts the marker behind the camera") from None
+    theta, r, w = fit.params.reshape(shape), fit.residuals.reshape(len(V), 8), fit.weights[::8]
     scale = _robust_scale(r, w, n_par)
-    Jm = J.reshape(len(V) * 8, n_par)
-    A = Jm.T @ (Jm * np.repeat(w, 8)[:, None])
+    A = fit.jacobian.T @ (fit.jacobian * fit.weights[:, None])
     try:
         cov = scale ** 2 * np.linalg.inv(A)
     except np.linalg.LinAlgError:

@@ -22,6 +22,7 @@ import numpy as np
 
 from ..config import check_positive
 from .camera import FISHEYE, PINHOLE, Camera, check_image_size
+from .lsq import levenberg_marquardt, normal_inverse
 from ..errors import InputError, MarkerDepthError
 
 CHESSBOARD, CHARUCO = "chessboard", "charuco"
@@ -581,77 +582,57 @@ def _view_terms(c: np.ndarray, pose: np.ndarray, obj, corners, rng: float, opts:
     return r, Jc, Jp
 
 
-def _normal_equations(c, poses, data: _Frames, free: np.ndarray):
-    """Gauss-Newton blocks over all frames: cost, ``U (k, k)``, ``V (N, 6, 6)``, ``W (N, k, 6)``,
-    ``gc (k,)``, ``gp (N, 6)`` and the residuals ``(N, 9)``."""
+@dataclass(frozen=True)
+class _Solution:
+    """The fit's state: cost (sum of squared weighted residuals), residuals ``(N, 9)`` and the
+    Jacobian ``(9 N, k + 6 N)`` (the free intrinsics' columns first, then each pose's six)."""
+
+    cost: float
+    residuals: np.ndarray
+    jacobian: np.ndarray
+
+
+def _stacked(c, poses, data: _Frames, free: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """All frames' weighted residuals ``(N, 9)`` and the Jacobian ``(9 N, k + 6 N)``."""
     n, k = len(poses), int(free.sum())
-    U, gc = np.zeros((k, k)), np.zeros(k)
-    V, W, gp, R = np.zeros((n, 6, 6)), np.zeros((n, k, 6)), np.zeros((n, 6)), np.zeros((n, 9))
+    R, J = np.zeros((n, 9)), np.zeros((9 * n, k + 6 * n))
     for i in range(n):
-        r, Jc, Jp = _view_terms(c, poses[i], data.obj, data.corners[i], data.ranges[i], data.opts)
-        Jc = Jc[:, free]
-        U += Jc.T @ Jc
-        gc += Jc.T @ r
-        V[i], W[i], gp[i], R[i] = Jp.T @ Jp, Jc.T @ Jp, Jp.T @ r, r
-    return float((R ** 2).sum()), U, V, W, gc, gp, R
-
-
-def _schur_step(U, V, W, gc, gp, lam: float):
-    """Damped step ``(dc (k,), dp (N, 6))`` of the intrinsics and poses, the poses eliminated
-    by the Schur complement; also returns the undamped-free reduced matrix ``S``."""
-    eye6 = np.eye(6)
-    Vd = V + lam * (np.einsum("nii->ni", V)[:, :, None] * eye6 + 1e-12 * eye6)
-    Vinv = np.linalg.inv(Vd)
-    WVi = W @ Vinv
-    S = U + lam * np.diag(np.diag(U)) - np.einsum("nkj,nlj->kl", WVi, W)
-    rhs = -gc + np.einsum("nkj,nj->k", WVi, gp)
-    dc = np.linalg.solve(S, rhs)
-    dp = -np.einsum("nij,nj->ni", Vinv, gp + np.einsum("nkj,k->nj", W, dc))
-    return dc, dp
-
-
-def _marginal_cov(U, V, W) -> np.ndarray | None:
-    """``(J^T J)^-1`` of the intrinsics with the poses marginalised (the inverse Schur
-    complement), or None when the frames leave a combination of them unconstrained."""
-    S = U - np.einsum("nkj,njl,nml->km", W, np.linalg.inv(V + 1e-12 * np.eye(6)), W)
-    d = np.sqrt(np.maximum(np.diag(S), 1e-300))
-    Sn = S / np.outer(d, d)
-    ev = np.linalg.eigvalsh(Sn)
-    if not ev[0] > 1e-10 * ev[-1]:
-        return None
-    return np.linalg.inv(Sn) / np.outer(d, d)
+        R[i], Jc, Jp = _view_terms(c, poses[i], data.obj, data.corners[i], data.ranges[i], data.opts)
+        J[9 * i:9 * i + 9, :k] = Jc[:, free]
+        J[9 * i:9 * i + 9, k + 6 * i:k + 6 * i + 6] = Jp
+    return R, J
 
 
 def _lm(c, poses, data: _Frames, free: np.ndarray, max_iter: int = 100):
-    """Levenberg-Marquardt over the free intrinsics and all poses. Returns ``(c, poses, blocks)``,
-    ``blocks`` the normal equations at the solution."""
-    c, poses = c.copy(), poses.copy()
-    blocks = _normal_equations(c, poses, data, free)
-    lam = 1e-3
-    for _ in range(max_iter):
-        cost, U, V, W, gc, gp, _ = blocks
-        try:
-            dc, dp = _schur_step(U, V, W, gc, gp, lam)
-        except np.linalg.LinAlgError:
-            lam *= 10.0
-            continue
-        c_new = c.copy()
-        c_new[free] += dc
-        p_new = poses + dp
-        if c_new[0] <= 0 or np.any(p_new[:, 5] <= 0):
-            lam *= 10.0
-            continue
-        new = _normal_equations(c_new, p_new, data, free)
-        if new[0] < cost:
-            done = cost - new[0] <= 1e-12 * cost
-            c, poses, blocks, lam = c_new, p_new, new, max(lam / 3.0, 1e-9)
-            if done:
-                break
-        else:
-            lam *= 4.0
-            if lam > 1e10:
-                break
-    return c, poses, blocks
+    """Levenberg-Marquardt (``lsq``) over the free intrinsics and all poses together. Returns
+    ``(c, poses, solution)``; a step to f <= 0 or a marker behind the camera is rejected."""
+    k, n = int(free.sum()), len(poses)
+
+    def unpack(p):
+        c_p = c.copy()
+        c_p[free] = p[:k]
+        return c_p, p[k:].reshape(n, 6)
+
+    cache = {}
+
+    def residual(p):
+        c_p, poses_p = unpack(p)
+        if c_p[0] <= 0 or np.any(poses_p[:, 5] <= 0):
+            return np.full(9 * n, np.inf)
+        cache["R"], cache["J"] = _stacked(c_p, poses_p, data, free)
+        cache["p"] = p.copy()
+        return cache["R"].ravel()
+
+    def jacobian(p):
+        if not np.array_equal(cache.get("p"), p):
+            residual(p)
+        return cache["J"]
+
+    fit = levenberg_marquardt(residual, jacobian, np.concatenate([c[free], poses.ravel()]), max_iter=max_iter,
+                              ftol=1e-12, xtol=1e-10)
+    c_fit, poses_fit = unpack(fit.params)
+    R, J = _stacked(c_fit, poses_fit, data, free)
+    return c_fit, poses_fit, _Solution(float((R ** 2).sum()), R, J)
 
 
 def _check_captures(corners_list, ranges_m, image_size, width_m, height_m, names, opts) -> tuple[_Frames, list]:
@@ -744,17 +725,17 @@ def _gate(group: str, data: _Frames, poses: np.ndarray) -> str:
     return ""
 
 
-def _stds(blocks, free: np.ndarray, n_views: int) -> dict:
-    """1-sigma of the free intrinsics: the marginal ``(J^T J)^-1`` under the assumed noise,
-    scaled by the reduced chi-square where that is above 1; ``inf`` for all when the frames
-    leave them unconstrained."""
-    cost, U, V, W = blocks[:4]
-    dof = max(3 * n_views - int(free.sum()), 1)
-    cov = _marginal_cov(U, V, W)
+def _stds(solution: _Solution, free: np.ndarray, n_views: int) -> dict:
+    """1-sigma of the free intrinsics: their block of ``(J^T J)^-1`` (the poses marginalised)
+    under the assumed noise, scaled by the reduced chi-square where that is above 1; ``inf``
+    for all when the frames leave a combination of the parameters unconstrained."""
+    k = int(free.sum())
+    dof = max(3 * n_views - k, 1)
+    inv = normal_inverse(solution.jacobian, rcond=1e-5)
     names = [n for n, f in zip(_CAP_NAMES, free) if f]
-    if cov is None:
+    if inv is None:
         return {n: math.inf for n in names}
-    cov = cov * max(1.0, cost / dof)
+    cov = inv[:k, :k] * max(1.0, solution.cost / dof)
     return {n: float(math.sqrt(max(cov[i, i], 0.0))) for i, n in enumerate(names)}
 
 
@@ -808,7 +789,7 @@ def calibrate_from_captures(corners_list, ranges_m, image_size, width_m: float, 
     poses = _ippe_poses(c, data)
     c, poses, blocks, free, fixed = _fit_groups(c, poses, data, {"pp": fit_principal_point, "k1": fit_k1})
     std = _stds(blocks, free, len(poses))
-    R = blocks[6]
+    R = blocks.residuals
     err_px = np.sqrt((R[:, :8] ** 2).reshape(-1, 4, 2).sum(2).mean(1)) * options.corner_sigma_px
     err_rng = R[:, 8] * options.range_sigma_rel
     rms_px = float(np.sqrt(np.mean(err_px ** 2)))

@@ -1,8 +1,11 @@
-"""Small nonlinear least-squares toolkit in pure NumPy (no scipy): Levenberg-Marquardt,
-parameter covariance from the Jacobian, and the Student-t quantile for confidence intervals.
+"""The project's one nonlinear least-squares toolkit, pure NumPy (no scipy): Levenberg-Marquardt
+(plain, and iteratively reweighted for robust losses), parameter covariance from the Jacobian,
+and the Student-t quantile for confidence intervals.
 
-Used by ``markerdepth.analysis.baselines`` to fit the thesis' curves the way a curve-fitting tool
-does: least squares on the residuals ``f(x; p) - y``, 95 % intervals
+Its users: the thesis' curves (``analysis.baselines``), the room position (``apps.locate``),
+calibration from captures (``geometry.calibration``, intrinsics and every pose together) and
+temporal pose fusion (``apps.pose_fusion``, Cauchy-weighted). The curves are fitted the way a
+curve-fitting tool does: least squares on the residuals ``f(x; p) - y``, 95 % intervals
 ``p_i +- t_{0.975, n - k} * sqrt(C_ii)`` with ``C = s^2 (J^T J)^-1`` and
 ``s^2 = SSR / (n - k)``.
 """
@@ -100,6 +103,13 @@ class LMResult:
     message: str
 
 
+def damped_step(A: np.ndarray, g: np.ndarray, lam: float) -> np.ndarray:
+    """Marquardt's step ``(k,)``: solves ``(A + lam diag(A)) x = -g`` for the normal matrix
+    ``A = J^T W J (k, k)`` and gradient ``g = J^T W r (k,)`` (diagonal floored at 1e-300, so a
+    column of zeros stays solvable). Raises ``numpy.linalg.LinAlgError`` when singular."""
+    return np.linalg.solve(A + lam * np.diag(np.maximum(np.diag(A), 1e-300)), -g)
+
+
 def levenberg_marquardt(residual: Callable[[np.ndarray], np.ndarray],
                         jacobian: Callable[[np.ndarray], np.ndarray],
                         p0, max_iter: int = 2000, gtol: float = 1e-10,
@@ -126,11 +136,10 @@ def levenberg_marquardt(residual: Callable[[np.ndarray], np.ndarray],
         if ssr == 0.0 or np.max(np.abs(g) / np.maximum(colnorm * math.sqrt(ssr), 1e-300)) < gtol:
             return LMResult(p, ssr, True, it, "gradient below tolerance")
         A = J.T @ J
-        diag = np.maximum(np.diag(A), 1e-300)
         improved = False
         while lam < 1e16:
             try:
-                step = np.linalg.solve(A + lam * np.diag(diag), -g)
+                step = damped_step(A, g, lam)
             except np.linalg.LinAlgError:
                 lam *= 10.0
                 continue
@@ -153,22 +162,82 @@ def levenberg_marquardt(residual: Callable[[np.ndarray], np.ndarray],
     return LMResult(p, ssr, False, max_iter, f"no convergence in {max_iter} iterations")
 
 
+@dataclass
+class IRLSResult:
+    params: np.ndarray  # (k,)
+    residuals: np.ndarray  # (n,) at params
+    jacobian: np.ndarray  # (n, k) at params
+    weights: np.ndarray  # (n,) the last weights (from the residuals at params)
+
+
+def reweighted_levenberg_marquardt(evaluate: Callable[[np.ndarray], tuple],
+                                   reweight: Callable[[np.ndarray, np.ndarray | None], np.ndarray],
+                                   p0, iterations: int = 20, tries: int = 8, rtol: float = 1e-10) -> IRLSResult:
+    """Minimise ``sum(w * r**2)`` where the row weights ``w`` follow the residuals (a robust loss
+    whose scale is re-estimated from the data, e.g. Cauchy weights of each frame).
+
+    ``evaluate(p) -> (r (n,), J (n, k))``; a non-finite ``r`` marks ``p`` outside the domain
+    (the step is rejected). ``reweight(r, w_before) -> w (n,)``, called with ``None`` first.
+    Each iteration takes one Marquardt step on the current weights (up to ``tries`` dampings,
+    x10 each), then re-weights; it stops after ``iterations``, when no damping reduces the
+    weighted cost, or when the relative decrease is below ``rtol``. Raises ``ValueError`` when
+    the residuals at ``p0`` are not finite.
+    """
+    p = np.asarray(p0, dtype=np.float64).copy()
+    r, J = evaluate(p)
+    if not np.all(np.isfinite(r)):
+        raise ValueError("reweighted_levenberg_marquardt: residuals not finite at the starting point")
+    w = reweight(r, None)
+    cost = float(np.sum(w * r ** 2))
+    lam = 1e-3
+    for _ in range(int(iterations)):
+        A = J.T @ (J * w[:, None])
+        g = J.T @ (w * r)
+        improved = False
+        for _ in range(int(tries)):
+            try:
+                step = damped_step(A, g, lam)
+            except np.linalg.LinAlgError:
+                lam *= 10.0
+                continue
+            r_new, J_new = evaluate(p + step)
+            c_new = float(np.sum(w * r_new ** 2)) if np.all(np.isfinite(r_new)) else math.inf
+            if c_new < cost:
+                p, r, J = p + step, r_new, J_new
+                lam = max(lam / 10.0, 1e-9)
+                rel = (cost - c_new) / max(cost, 1e-300)
+                improved = True
+                break
+            lam *= 10.0
+        w = reweight(r, w)
+        cost = float(np.sum(w * r ** 2))
+        if not improved or rel < rtol:
+            break
+    return IRLSResult(p, r, J, w)
+
+
+def normal_inverse(J: np.ndarray, rcond: float = 1e-13) -> np.ndarray | None:
+    """``(J^T J)^-1 (k, k)`` of ``J (n, k)``, columns scaled first so that very different
+    parameter magnitudes do not ruin the conditioning; ``None`` when a column is zero or not
+    finite, or the smallest scaled singular value is at most ``rcond`` times the largest."""
+    J = np.asarray(J, dtype=np.float64)
+    scale = np.linalg.norm(J, axis=0)
+    if np.any(scale == 0) or not np.all(np.isfinite(J)):
+        return None
+    _, sv, vt = np.linalg.svd(J / scale, full_matrices=False)
+    if sv[-1] <= rcond * sv[0]:
+        return None
+    return ((vt.T / sv**2) @ vt) / np.outer(scale, scale)
+
+
 def covariance(J: np.ndarray, ssr: float, dof: int, rcond: float = 1e-13) -> np.ndarray | None:
     """``s^2 (J^T J)^-1`` with ``s^2 = ssr / dof``, ``(k, k)``; ``None`` when ``dof < 1`` or
     ``J`` is rank-deficient. Columns are scaled first so that very different parameter
     magnitudes (e.g. ``x^2`` against ``1``) do not ruin the conditioning."""
     if dof < 1:
         return None
-    J = np.asarray(J, dtype=np.float64)
-    scale = np.linalg.norm(J, axis=0)
-    if np.any(scale == 0) or not np.all(np.isfinite(J)):
-        return None
-    Js = J / scale
-    _, sv, vt = np.linalg.svd(Js, full_matrices=False)
-    if sv[-1] <= rcond * sv[0]:
-        return None
-    inv = (vt.T / sv**2) @ vt
-    return (ssr / dof) * inv / np.outer(scale, scale)
+    inv = normal_inverse(J, rcond)
+    return None if inv is None else (ssr / dof) * inv
 
 
 def confidence_intervals(params: np.ndarray, cov: np.ndarray | None, dof: int,

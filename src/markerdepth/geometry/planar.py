@@ -47,7 +47,12 @@ def picture_outline(w: float, h: float) -> np.ndarray:
 
 
 def homography_4pt(src, dst) -> np.ndarray:
-    """Exact float64 homography ``(3, 3)`` mapping four points ``src (4, 2)`` onto ``dst (4, 2)``."""
+    """Exact float64 homography ``(3, 3)`` mapping four points ``src (4, 2)`` onto ``dst (4, 2)``.
+
+    Beside ``cv2.getPerspectiveTransform`` on purpose: OpenCV's accepts float32 points only
+    (about 3e-5 px of rounding at 1000 px), enough for warping a patch but not for the sub-pixel
+    refiner, whose fitted corners and covariances are composed through this homography. Use
+    OpenCV's for warps, this one where the result feeds a fit."""
     src = np.asarray(src, np.float64).reshape(4, 2)
     dst = np.asarray(dst, np.float64).reshape(4, 2)
     a = np.zeros((8, 8))
