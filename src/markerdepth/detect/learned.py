@@ -41,14 +41,19 @@ class ProposerConfig:
     max_candidates: int = 3      # peaks refined per frame, at most
     copy_min_score: float = 0.5  # after a marker is found, further peaks this strong are checked as copies
     patch_iters: int = 2         # passes of the patch network over each proposal
-    min_ecc: float = 0.6         # refined correlation needed for a keypoint-confirmed proposal
-    min_ecc_direct: float = 0.7  # correlation needed when the proposal is refined without keypoints
+    # Refined correlation a fit needs: keypoint-confirmed (min_ecc) and refined directly from the
+    # proposal (min_ecc_direct). Measured (issue 12, default marker, hfov 62): right fits on 600
+    # held-out scenes 0.80-1.00 (none below 0.80; occluded ones fail at 0.42-0.69 either way);
+    # every false alarm on 5000 hard absent scenes (shuffled tiles of the marker, colour-matched
+    # photos) 0.71-0.79. At 0.6 / 0.7: 8 false alarms; at 0.8: none, detection unchanged.
+    min_ecc: float = 0.8
+    min_ecc_direct: float = 0.8
     region_keypoints: bool = True  # try keypoints near a proposal the direct refinement did not confirm
     region_pad: float = 0.5      # keypoint region: the proposal's box grown by this times its size
     region_marker_px: float = 96.0  # the region is shrunk so the marker spans at most this
     region_level_match: bool = True  # match only the template scales near the proposal's (measured: faster, and finds as many)
     small_side_px: float = 30.0  # quads with a shorter side need more correlation (few pixels fit by chance) ...
-    small_min_ecc: float = 0.9   # ... rising linearly to this at min_side_px (0.7 -> 0.9 over 30 -> 8 px)
+    small_min_ecc: float = 0.9   # ... rising linearly to this at min_side_px (0.8 -> 0.9 over 30 -> 8 px)
     min_side_px: float = 8.0
     track_min_ecc: float = 0.6   # a tracked quad (previous frame's) is kept at this correlation
     max_corner_sigma_px: float = 3.0  # a fit whose corners are this uncertain (1 sigma, the refiner's covariance) ...
