@@ -174,7 +174,7 @@ def main() -> None:
                 found += 1
     print(f"{args.model}: {args.absent} hard absent scenes ({t_absent:.0f} s), {args.present} present scenes\n")
     rows = [[k, n, a, pct(a / n if n else None, 2)] for k, (n, a) in by_kind.items()]
-    rows.append(["all", args.absent, len(alarms), pct(len(alarms) / args.absent, 3)])
+    rows.append(["all", args.absent, len(alarms), pct(len(alarms) / args.absent if args.absent else None, 3)])
     print(md_table(["decoy", "scenes", "false alarms", "rate"], rows))
     print(f"\npresent scenes: {pct(found / args.present)} detected with correct corners, {wrong} wrong regions")
     for a in alarms[:20]:
