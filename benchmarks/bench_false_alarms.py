@@ -176,14 +176,16 @@ def main() -> None:
     rows = [[k, n, a, pct(a / n if n else None, 2)] for k, (n, a) in by_kind.items()]
     rows.append(["all", args.absent, len(alarms), pct(len(alarms) / args.absent if args.absent else None, 3)])
     print(md_table(["decoy", "scenes", "false alarms", "rate"], rows))
-    print(f"\npresent scenes: {pct(found / args.present)} detected with correct corners, {wrong} wrong regions")
+    print(f"\npresent scenes: {pct(found / args.present if args.present else None)} detected with correct corners, "
+          f"{wrong} wrong regions")
     for a in alarms[:20]:
         print(f"  false alarm: scene {a['scene']} ({'+'.join(a['kinds'])}) score {a['score']:.3f} "
               f"corner sigma {a['corner_sigma_px']} range {a['range_m']:.2f} m")
     if args.json:
         Path(args.json).write_text(json.dumps({"model": args.model, "absent": args.absent, "by_kind": by_kind,
                                                "false_alarms": alarms, "present": args.present,
-                                               "detected": found / args.present, "wrong": wrong}, indent=1))
+                                               "detected": found / args.present if args.present else None,
+                                               "wrong": wrong}, indent=1))
 
 
 if __name__ == "__main__":
