@@ -16,6 +16,7 @@ from markerdepth.errors import ImageReadError, InputError
 from markerdepth.formats.imageio import read_image
 from markerdepth.formats.labels import IMAGE_EXTS
 
+
 def _grid(w: int, h: int) -> tuple[np.ndarray, np.ndarray]:
     """Broadcastable pixel coordinates ``xx (1, w)`` and ``yy (h, 1)``, float32."""
     return np.arange(w, dtype=np.float32)[None, :], np.arange(h, dtype=np.float32)[:, None]

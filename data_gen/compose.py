@@ -21,8 +21,7 @@ import numpy as np
 import torch
 from kornia.geometry.transform import warp_perspective
 
-from markerdepth.geometry.planar import homography_4pt as homography_from_points
-from markerdepth.geometry.planar import picture_outline as outline
+from markerdepth.geometry.planar import homography_4pt as homography_from_points, picture_outline as outline
 
 
 def to_tensor(img_u8: np.ndarray) -> torch.Tensor:

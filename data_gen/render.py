@@ -11,21 +11,19 @@ convention: the marker's physical outline is the template's outer boundary, temp
 """
 from __future__ import annotations
 
+import contextlib
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
 
-import contextlib
-from dataclasses import replace
-
 from markerdepth.config import check_positive
+from markerdepth.errors import InputError
 from markerdepth.geometry.camera import (Camera, check_hfov, check_image_size, focal_from_hfov, hfov_from_focal,
                                          intrinsics_from_hfov)
-from markerdepth.errors import InputError
 from markerdepth.geometry.planar import (angles_from_pose, edge_lengths, is_convex, marker_object_points,
-                                  project_points, rotation_from_angles, shoelace_area)
+                                         project_points, rotation_from_angles, shoelace_area)
 
 from . import backgrounds as bg
 from .compose import (Patch, blend, drop_shadow, jitter_quad, polygon_patch, scale_quad, to_tensor, warp_to_quad,

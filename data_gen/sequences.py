@@ -26,10 +26,11 @@ from typing import Iterator
 import cv2
 import numpy as np
 
+from markerdepth.apps.trajectory import camera_in_marker
 from markerdepth.atomic import atomic_write, atomic_write_bytes
 from markerdepth.errors import InputError
-from markerdepth.geometry.planar import edge_lengths, is_convex, marker_object_points, project_points, rotation_from_angles
-from markerdepth.apps.trajectory import camera_in_marker
+from markerdepth.geometry.planar import (edge_lengths, is_convex, marker_object_points, project_points,
+                                         rotation_from_angles)
 
 from .compose import outline
 from .photometric import apply_photometric, sample_photometric

@@ -23,8 +23,8 @@ from markerdepth.atomic import atomic_write_bytes
 from markerdepth.contract import (IDLE_INPUTS, IMAGE_INPUT, LEGACY_PROPOSER_GEOMETRY, METADATA_KEY, OPSETS, PART_INPUT,
                                   PART_INPUTS, PARTS, PATCH_INPUT, PATCH_OUTPUT, PROPOSAL_OUTPUT, RANGE_INPUTS,
                                   WORK_PIXELS, NetworkGeometry)
-from markerdepth.runtime.model_file import part_feeds, validate_metadata
 from markerdepth.models.regressor import OUTPUT_NAMES, RangeRegressor
+from markerdepth.runtime.model_file import part_feeds, validate_metadata
 
 from .onnx_compose import compose_parts
 
@@ -300,8 +300,8 @@ def export_physics_model(template_bgr: np.ndarray, name: str, width_m: float, he
     No rendering or training (a second or two): for tests, benchmarks of the runtime path,
     and as the physics reference a trained model must beat.
     """
-    from markerdepth.geometry.camera import intrinsics_from_hfov
     from markerdepth.detect import DetectorConfig, TemplateDetector
+    from markerdepth.geometry.camera import intrinsics_from_hfov
 
     det = TemplateDetector(template_bgr, DetectorConfig(), name=name)
     camera = {"mode": "hfov", "hfov_deg": float(hfov_deg), "image_size": list(image_size),

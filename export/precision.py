@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from markerdepth.contract import PRECISIONS
+
 # parts whose weights a precision changes (the range part stays float32)
 NETWORK_PARTS = ("proposal", "patch")
 MIN_ELEMENTS = 64  # smaller float tensors (biases, batch-norm leftovers) stay float32 in fp16

@@ -19,7 +19,7 @@ from torch import nn
 
 from markerdepth.contract import RANGE_OUTPUTS as OUTPUT_NAMES  # noqa: F401 (the range model's output names)
 
-from .torch_geometry import check_corners_intrinsics, edge_lengths, pose_from_corners, area_range
+from .torch_geometry import area_range, check_corners_intrinsics, edge_lengths, pose_from_corners
 
 N_FEATURES = 12
 

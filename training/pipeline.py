@@ -15,12 +15,12 @@ from pathlib import Path
 import numpy as np
 
 from markerdepth.atomic import atomic_write_text
-from markerdepth.geometry.camera import check_hfov, hfov_from_focal, intrinsics_from_hfov
 from markerdepth.detect import DetectorConfig, TemplateDetector
 from markerdepth.detect.learned import ProposerConfig
 from markerdepth.detect.refine import RefineConfig
 from markerdepth.errors import InputError, TrainingError
 from markerdepth.formats.labels import MarkerSpec
+from markerdepth.geometry.camera import check_hfov, hfov_from_focal, intrinsics_from_hfov
 from markerdepth.progress import silent
 
 from .data import (DetectionSet, calibrate_focal, captured_detections, check_captured_files, make_detect,
@@ -296,8 +296,7 @@ def write_stage(opt: TrainOptions, report: dict, cam: CameraStage, det: Detector
     """Stage 6: the checkpoint (the weights: ``markerdepth export`` rebuilds the model file
     from them), then the model file (exported and verified against torch), then the reports;
     each written atomically. Returns the report."""
-    from markerdepth.export.checkpoint import FILE_NAME as CHECKPOINT_NAME
-    from markerdepth.export.checkpoint import save_checkpoint
+    from markerdepth.export.checkpoint import FILE_NAME as CHECKPOINT_NAME, save_checkpoint
     from markerdepth.export.onnx_export import build_metadata, export_onnx
 
     metadata = build_metadata(_template_for_file(opt.template_bgr, detector), opt.marker.to_json(), cam.camera,

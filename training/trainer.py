@@ -10,9 +10,9 @@ import numpy as np
 import torch
 
 from markerdepth.analysis.metrics import rel_error_summary
+from markerdepth.geometry.uncertainty import (N_PERTURBED, perturbed_corners, propagated_variance,
+                                              sigma_coverage as _coverage)
 from markerdepth.models.regressor import RangeRegressor, gaussian_nll_log_range
-from markerdepth.geometry.uncertainty import N_PERTURBED, perturbed_corners, propagated_variance
-from markerdepth.geometry.uncertainty import sigma_coverage as _coverage
 
 
 @dataclass

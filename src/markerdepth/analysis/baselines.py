@@ -28,8 +28,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..errors import InputError
-from ..geometry.planar import check_corners, edge_lengths, pose_ippe, shoelace_area, thesis_box_area
 from ..geometry.lsq import confidence_intervals, covariance, levenberg_marquardt
+from ..geometry.planar import check_corners, edge_lengths, pose_ippe, shoelace_area, thesis_box_area
 
 CURVES = ("power", "quadratic", "rational")
 PARAM_NAMES = {"power": ("a", "b", "c"), "quadratic": ("p1", "p2", "p3"),

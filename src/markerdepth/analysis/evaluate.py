@@ -46,13 +46,12 @@ from pathlib import Path
 
 import numpy as np
 
-from .baselines import (CurveFit, fit_curve, formula_range, marker_area, pnp_range,
-                        thin_lens_range)
 from ..errors import InputError, MarkerDepthError
 from ..formats.imageio import read_image
 from ..formats.labels import UNIT_TO_M, LabelRecord, read_labels, relpath
-from .metrics import finite_or_none, rel_error_summary
 from ..progress import silent
+from .baselines import CurveFit, fit_curve, formula_range, marker_area, pnp_range, thin_lens_range
+from .metrics import finite_or_none, rel_error_summary
 
 SCHEMA = "markerdepth-evaluate/1"
 METHODS = ("learned", "power_fit", "power_fit_quad", "quadratic", "rational", "formula", "thin_lens", "pnp_ippe")

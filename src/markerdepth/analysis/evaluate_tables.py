@@ -37,9 +37,9 @@ from pathlib import Path
 import numpy as np
 
 from ..atomic import atomic_write_text
-from .baselines import fit_power
 from ..errors import InputError
 from ..formats.labels import read_area_table
+from .baselines import fit_power
 from .metrics import finite_or_none, rel_error_summary
 
 SCHEMA = "markerdepth-evaluate/1"

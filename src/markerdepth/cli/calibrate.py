@@ -124,8 +124,8 @@ def run(args) -> int:
 
 
 def run_board(args):
-    from ..geometry.calibration import BoardLimits, calibrate_board
     from ..formats.labels import expand_image_inputs
+    from ..geometry.calibration import BoardLimits, calibrate_board
 
     if not args.inputs:
         raise InputError("--board: give the photos of the board (files and/or folders)")

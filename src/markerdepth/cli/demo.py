@@ -32,10 +32,10 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    from ..atomic import check_output_dir
-    from ..apps.demo import HFOV_DEG, MAX_VIEW_ANGLE_DEG, RANGE_M, run_demo
-    from ..progress import Progress
     from ..analysis.report import format_comparison_table
+    from ..apps.demo import HFOV_DEG, MAX_VIEW_ANGLE_DEG, RANGE_M, run_demo
+    from ..atomic import check_output_dir
+    from ..progress import Progress
 
     t0 = time.perf_counter()
     out = check_output_dir(args.out)

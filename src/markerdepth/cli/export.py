@@ -6,8 +6,8 @@ import json
 import sys
 from pathlib import Path
 
-from ..errors import InputError
 from ..contract import OPSETS, PRECISIONS
+from ..errors import InputError
 
 HELP = """\
 Rebuild a model file from the weights `markerdepth train` saved (RUN/checkpoint.pt), without

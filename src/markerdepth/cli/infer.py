@@ -87,8 +87,8 @@ def range_with_all(rangers, path) -> list[dict]:
 def run(args) -> int:
     from ..atomic import check_output_dir, check_output_file, results_writer
     from ..formats.labels import expand_image_inputs, unique_names
-    from ..runtime.ranger import Ranger
     from ..progress import Progress
+    from ..runtime.ranger import Ranger
 
     if args.out:
         check_output_file(args.out)

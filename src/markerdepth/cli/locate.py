@@ -50,14 +50,12 @@ def model_paths(room, models: list) -> list[Path]:
 
 
 def run(args) -> int:
-    from ..atomic import atomic_write_text
+    from ..apps.locate import locate_camera, observation_from_result, read_room_map
+    from ..atomic import atomic_write_text, check_output_file
     from ..config import check_positive
     from ..errors import InputError
     from ..formats.imageio import read_image
-    from ..apps.locate import locate_camera, observation_from_result, read_room_map
     from ..runtime.ranger import Ranger
-
-    from ..atomic import check_output_file
 
     if args.out:
         check_output_file(args.out)

@@ -7,8 +7,8 @@ import math
 import sys
 from pathlib import Path
 
-from ..geometry.camera import check_hfov, parse_image_size
 from ..errors import InputError
+from ..geometry.camera import check_hfov, parse_image_size
 
 ASSETS = Path(__file__).resolve().parent.parent / "assets"
 

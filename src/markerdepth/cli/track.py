@@ -152,8 +152,8 @@ def _plot(path, traj, mode: str) -> None:
 
 def _checked_options(args):
     """Every numeric option's range checked before any work; returns the parsed gates."""
-    from ..errors import InputError
     from ..apps.trajectory import parse_gates, parse_smooth
+    from ..errors import InputError
 
     gates = parse_gates(args.gates)
     parse_smooth(args.smooth)
@@ -175,12 +175,12 @@ def _checked_options(args):
 def run(args) -> int:
     import numpy as np
 
+    from ..apps.tracking import gfv_path, range_sequence, track_path
     from ..atomic import atomic_write_text, check_output_dir, json_safe, results_writer
     from ..errors import InputError
-    from ..runtime.ranger import Ranger
-    from ..apps.tracking import gfv_path, range_sequence, track_path
     from ..formats.video import open_frames
     from ..progress import Progress
+    from ..runtime.ranger import Ranger
 
     gates = _checked_options(args)
     out = check_output_dir(args.out)

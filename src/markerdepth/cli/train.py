@@ -65,12 +65,11 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    from ..geometry.camera import check_hfov, parse_image_size
+    from ..atomic import check_output_dir
     from ..formats.imageio import read_image
     from ..formats.labels import make_marker_spec
+    from ..geometry.camera import check_hfov, parse_image_size
     from ..progress import Progress
-
-    from ..atomic import check_output_dir
 
     check_output_dir(args.out)  # before 6-10 minutes of training, not after
     template = read_image(args.template, gray=False)
@@ -98,8 +97,8 @@ def run(args) -> int:
     if not (0 < lo < hi):
         raise InputError(f"--range-m: need 0 < MIN < MAX, got {lo} {hi}")
     try:
-        from markerdepth.training.pipeline import TrainOptions, run_training
         from markerdepth.training.detector_nets import ProposerOptions
+        from markerdepth.training.pipeline import TrainOptions, run_training
     except ImportError as e:
         raise InputError(f"training needs the 'train' extra (pip install 'markerdepth[train]'): {e}") from None
     opt = TrainOptions(template_bgr=template, marker=marker, out_dir=Path(args.out), hfov_deg=args.hfov,

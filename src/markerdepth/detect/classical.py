@@ -15,10 +15,8 @@ import cv2
 import numpy as np
 
 from ..errors import InputError, TrainingError
-from ..geometry.planar import apply_homography as _apply_h
-from ..geometry.planar import picture_outline as _outline
-from ..geometry.planar import edge_lengths, turn_crosses
 from ..formats.imageio import to_gray_u8
+from ..geometry.planar import apply_homography as _apply_h, edge_lengths, picture_outline as _outline, turn_crosses
 from .proposals import to_frame_px
 
 

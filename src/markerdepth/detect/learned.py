@@ -26,9 +26,9 @@ import numpy as np
 
 from ..contract import NetworkGeometry
 from ..errors import InputError
+from ..geometry.planar import apply_homography, edge_lengths, homography_4pt
 from .classical import Detection, TemplateDetector, quad_ok
 from .proposals import apply_patch_correction, decode_proposals, extract_patches, to_frame_px, working_size
-from ..geometry.planar import apply_homography, edge_lengths, homography_4pt
 from .refine import QuadRefiner
 
 

@@ -44,10 +44,8 @@ import cv2
 import numpy as np
 
 from ..errors import InputError
-from ..geometry.planar import apply_homography as apply_h
-from ..geometry.planar import homography_4pt
-from ..geometry.planar import picture_outline as outline
-from ..geometry.planar import edge_lengths, turn_crosses
+from ..geometry.planar import (apply_homography as apply_h, edge_lengths, homography_4pt, picture_outline as outline,
+                               turn_crosses)
 from ._refine_core import Level, blur_bank, edge_distance, lsq, lsq_normal, scale_px
 
 

@@ -21,9 +21,9 @@ import cv2
 import numpy as np
 
 from ..config import check_positive
+from ..errors import InputError, MarkerDepthError
 from .camera import FISHEYE, PINHOLE, Camera, check_image_size
 from .lsq import levenberg_marquardt, normal_inverse
-from ..errors import InputError, MarkerDepthError
 
 CHESSBOARD, CHARUCO = "chessboard", "charuco"
 BOARDS = (CHESSBOARD, CHARUCO)

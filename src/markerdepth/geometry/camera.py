@@ -7,7 +7,6 @@ from __future__ import annotations
 import math
 
 import cv2
-
 import numpy as np
 
 from ..errors import InputError

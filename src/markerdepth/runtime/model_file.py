@@ -58,8 +58,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ..contract import (DETECTOR_KINDS, FORMAT, IDLE_INPUTS, LEGACY_PROPOSER_GEOMETRY, METADATA_KEY, PART_INPUTS,
-                       PARTS, PATCH, PRECISIONS, SCHEMA_VERSION, NetworkGeometry)
+from ..contract import (DETECTOR_KINDS, FORMAT, IDLE_INPUTS, LEGACY_PROPOSER_GEOMETRY, METADATA_KEY, PART_INPUTS, PARTS,
+                        PATCH, PRECISIONS, SCHEMA_VERSION, NetworkGeometry)
 from ..errors import ModelFileError
 
 REQUIRED = ("marker", "template", "detector", "camera", "io")
@@ -109,8 +109,8 @@ def _check_camera(cam, source: str) -> None:
         for name, v in zip(("fx", "fy", "cx", "cy"), intr):
             _number(v, f"camera intrinsics {name}", source, 1e-6 if name in ("fx", "fy") else -math.inf)
     if cam.get("lens") is not None or cam["mode"] == "file":
-        from ..geometry.camera import Camera
         from ..errors import InputError
+        from ..geometry.camera import Camera
 
         try:
             Camera.from_dict(cam.get("lens"), f"{source}: camera.lens")
@@ -375,11 +375,11 @@ def _settings(cls, det: dict, key: str, source: str, default=None):
 
 def model_info(meta: dict, source: str = "model", validated: bool = False) -> ModelInfo:
     """:class:`ModelInfo` of a metadata dict (validated here first unless ``validated``)."""
-    from ..geometry.camera import camera_from_metadata
     from ..detect.classical import DetectorConfig
     from ..detect.learned import ProposerConfig
     from ..detect.refine import RefineConfig
     from ..formats.labels import MarkerSpec
+    from ..geometry.camera import camera_from_metadata
 
     if not validated:
         validate_metadata(meta, source)

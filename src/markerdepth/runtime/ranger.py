@@ -14,17 +14,17 @@ from typing import Iterable, Iterator
 
 import numpy as np
 
-from ..geometry.camera import Camera, check_hfov, load_camera_file
 from ..contract import IMAGE_INPUT, PATCH_INPUT, RANGE_INPUTS
 from ..detect import Detection, DetectorConfig, TemplateDetector
 from ..detect.learned import LearnedDetector, ProposerConfig
 from ..detect.refine import QuadRefiner, RefineConfig
 from ..errors import InputError, MarkerDepthError
-from ..geometry.planar import edge_lengths, rigid_shape_residual
 from ..formats.imageio import read_image, to_bgr_u8, to_gray_u8
+from ..geometry.camera import Camera, check_hfov, load_camera_file
+from ..geometry.planar import edge_lengths, rigid_shape_residual
+from ..geometry.uncertainty import N_PERTURBED, corner_sigmas, perturbed_corners, propagated_variance
 from .model_file import load_model
 from .threads import limit_threads
-from ..geometry.uncertainty import N_PERTURBED, corner_sigmas, perturbed_corners, propagated_variance
 
 # A found quad must be a view of the marker for this camera: the best rigid pose of the marker's
 # rectangle may miss its corners by at most this share of its shortest side (or SHAPE_MIN_PX,
