@@ -631,8 +631,8 @@ def _lm(c, poses, data: _Frames, free: np.ndarray, max_iter: int = 100):
     fit = levenberg_marquardt(residual, jacobian, np.concatenate([c[free], poses.ravel()]), max_iter=max_iter,
                               ftol=1e-12, xtol=1e-10)
     c_fit, poses_fit = unpack(fit.params)
-    R, J = _stacked(c_fit, poses_fit, data, free)
-    return c_fit, poses_fit, _Solution(float((R ** 2).sum()), R, J)
+    J = jacobian(fit.params)  # the solution's own evaluation, cached unless a rejected trial came after it
+    return c_fit, poses_fit, _Solution(float((cache["R"] ** 2).sum()), cache["R"], J)
 
 
 def _check_captures(corners_list, ranges_m, image_size, width_m, height_m, names, opts) -> tuple[_Frames, list]:
