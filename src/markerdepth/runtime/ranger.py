@@ -278,17 +278,17 @@ class Ranger:
         cam = self.camera_for(w, h)
         intr = cam.intrinsics
         ideal = det.ideal_corners  # both detectors' (Ranger.detect)
+        miss = rigid_shape_residual(ideal, intr, self.marker.width_m, self.marker.height_m)  # inf: no pose
+        limit = max(SHAPE_MAX_FRAC * float(edge_lengths(ideal).min()), SHAPE_MIN_PX) if np.isfinite(miss) else 0.0
+        if not miss <= limit:  # checked before the range model runs: a refused quad costs no ONNX call
+            return empty_result(name, ms=round((time.perf_counter() - t0) * 1000, 2),
+                                reason=f"not a view of the marker for this camera: its best pose misses the corners "
+                                       f"by {miss:.1f} px RMS (limit {limit:.1f})")
         cov = det.ideal_corner_cov if det.ideal_corner_cov is not None else det.corner_cov
         if cov is None:
             est = self.regress(ideal[None], intr[None])
         else:  # the quad and its 16 one-coordinate nudges in one call: the corners' share of the sigma
             est = self.regress(perturbed_corners(ideal[None])[0], np.repeat(intr[None], N_PERTURBED, axis=0))
-        miss = rigid_shape_residual(ideal, intr, self.marker.width_m, self.marker.height_m)  # inf: no pose
-        limit = max(SHAPE_MAX_FRAC * float(edge_lengths(ideal).min()), SHAPE_MIN_PX) if np.isfinite(miss) else 0.0
-        if not miss <= limit:
-            return empty_result(name, ms=round((time.perf_counter() - t0) * 1000, 2),
-                                reason=f"not a view of the marker for this camera: its best pose misses the corners "
-                                       f"by {miss:.1f} px RMS (limit {limit:.1f})")
         num = {k: float(est[k][0]) for k in NUMERIC_FIELDS}
         corner_sigma = None
         if cov is not None:
