@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..errors import InputError
+from ..errors import InputError, MarkerDepthError
 from .pose_fusion import DEFAULT_DEGREE, DEFAULT_WINDOW, fuse_poses
 from .trajectory import (DEFAULT_GATES, DEFAULT_MAX_REJECT, GateResult, TrajectoryResult, adaptive_gate,
                          camera_in_marker, choose_gate, moving_average, parse_smooth, polynomial_smooth,
@@ -94,7 +94,6 @@ def range_sequence(ranger, frames, on_frame=None) -> RangedSequence:
     reported and skipped. ``on_frame(result, error)``, when given, gets each frame's results
     line as it is made (the ``RangeResult`` dict with ``frame``) and the error text of a frame
     that could not be read or ranged (else None)."""
-    from ..errors import MarkerDepthError
     from ..runtime.ranger import empty_result
 
     log, raw, ranges, n_err = FrameLog(), [], [], 0

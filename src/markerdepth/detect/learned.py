@@ -45,7 +45,9 @@ class ProposerConfig:
     # proposal (min_ecc_direct). Measured (issue 12, default marker, hfov 62): right fits on 600
     # held-out scenes 0.80-1.00 (none below 0.80; occluded ones fail at 0.42-0.69 either way);
     # every false alarm on 5000 hard absent scenes (shuffled tiles of the marker, colour-matched
-    # photos) 0.71-0.79. At 0.6 / 0.7: 8 false alarms; at 0.8: none, detection unchanged.
+    # photos) 0.71-0.79. At 0.6 / 0.7 -> 0.8: 8 -> 0 false alarms there (where 0.8 was chosen),
+    # 3 -> 2 on 5000 fresh ones, detection unchanged; another photograph: 6 -> 2 false alarms,
+    # 92.7 -> 91.3 % detected (its right fits reach lower). README, "Hard false alarms".
     min_ecc: float = 0.8
     min_ecc_direct: float = 0.8
     region_keypoints: bool = True  # try keypoints near a proposal the direct refinement did not confirm
