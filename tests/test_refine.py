@@ -323,3 +323,62 @@ def test_corner_jacobian_matches_finite_differences(refiner):
         down = QuadRefiner._compose(H, -dp, lvl, corners_l, q)[1]
         num[:, k] = ((up - down) / 2e-6).ravel()
     assert np.allclose(G, num, rtol=1e-5, atol=1e-6 * np.abs(num).max())
+
+
+# ----------------------------------------------------------------------------- light and pixels
+@pytest.mark.parametrize("gx, gy", [(0.3, 0.0), (0.0, 0.3), (0.25, 0.25)])
+def test_polish_with_a_gain_gradient_removes_its_bias(gx, gy):
+    """Light that falls off across the marker multiplies its reflectance: a 30 % gain ramp over
+    the paste leaves the stages' fit (an additive gradient only) 0.1-2.7 px off; the polish
+    with the gain gradient in its appearance model (the default) brings it within 0.1 px, the
+    polish without it only to 0.14-1.2 px."""
+    frame, true = pasted(170)
+    h, w = frame.shape
+    gain = 1.0 + gx * ((np.arange(w) - 185) / 85.0)[None, :] + gy * ((np.arange(h) - 144) / 64.0)[:, None]
+    lit = np.clip(frame * gain, 0, 255).round().astype(np.uint8)
+    errs = {}
+    for gg in (True, False):
+        ref = QuadRefiner(default_template(), RefineConfig(gain_gradient=gg, deblur=False))
+        rng = np.random.default_rng(1)
+        res = [ref.polish(lit, ref.refine(lit, perturb(true, rng, 1.5, 0.01))) for _ in range(4)]
+        assert all(r.ok for r in res)
+        errs[gg] = [rms(r.corners, true) for r in res]
+    assert max(errs[True]) < 0.1, errs
+    assert np.mean(errs[False]) > 2.0 * np.mean(errs[True]), errs
+
+
+def test_polish_fits_on_more_pixels_and_keeps_the_gated_correlation():
+    """``polish``: the accepted fit once more on ``polish_pixels`` template pixels. On 16 damaged
+    held-out scenes the median corner error falls by more than 15 % (measured 0.20 -> 0.15 px);
+    the correlation is the fit's own; with polishing off, or for a refused result, the result
+    comes back as it is."""
+    ref = QuadRefiner(default_template(), RefineConfig())
+    rng = np.random.default_rng(2)
+    before, after = [], []
+    for gray, true in scenes(held_out(occlusion_prob=0.0), 3, 16):
+        if true is None:
+            continue
+        r = ref.refine(gray, perturb(true, rng, 1.0, 0.01))
+        if not r.ok:
+            continue
+        p = ref.polish(gray, r)
+        assert p.ok and p.ecc == r.ecc and p.corner_cov is not None and p.blur == r.blur
+        before.append(rms(r.corners, true))
+        after.append(rms(p.corners, true))
+    assert len(before) >= 12
+    assert np.median(after) < 0.85 * np.median(before), (np.median(before), np.median(after))
+    off = QuadRefiner(default_template(), RefineConfig(polish_pixels=0))
+    gray, true = scenes(held_out(occlusion_prob=0.0), 3, 1)[0]
+    r = off.refine(gray, true)
+    assert off.polish(gray, r) is r
+    refused = RefineResult(None, None, False, "no")
+    assert ref.polish(gray, refused) is refused
+
+
+def test_polish_refuses_an_unknown_blur_name():
+    ref = QuadRefiner(default_template(), RefineConfig())
+    frame, true = pasted(170)
+    r = ref.refine(frame, true)
+    r.blur = "smear9"
+    with pytest.raises(InputError, match="smear9"):
+        ref.polish(frame, r)

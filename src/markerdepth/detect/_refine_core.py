@@ -50,6 +50,9 @@ def blur_bank() -> list[tuple[str, np.ndarray, float]]:
     return out
 
 
+N_AFFINE = 3  # the appearance basis ends with an offset and a linear gradient (x, y)
+
+
 class Level:
     """One template pyramid level: image ``(h, w, C)`` in [0, 1], grids, and cached per-smoothing
     appearance bases and steepest-descent images.
@@ -89,10 +92,15 @@ class Level:
         self.X2 = np.stack([z, z, z, x, y, o, -x * y, -y * y], 1).astype(np.float32)
         self._cache: dict = {}
 
-    def basis(self, T: np.ndarray, idx: np.ndarray) -> np.ndarray:
-        """Appearance basis ``(n, 2C + 3)`` at candidates ``idx``: each channel ``T (n, C)`` and its
-        square (gain, tone curve), an offset, and a linear illumination gradient."""
-        return np.concatenate([T, T * T, np.ones((len(idx), 1), np.float32), self.xn[idx, None], self.yn[idx, None]], 1)
+    def basis(self, T: np.ndarray, idx: np.ndarray, gain_gradient: bool = False) -> np.ndarray:
+        """Appearance basis at candidates ``idx``: each channel ``T (n, C)`` and its square (gain,
+        tone curve), with ``gain_gradient`` each channel times ``xn`` and times ``yn`` (a gain
+        that varies linearly over the marker: light falls off across a surface and multiplies
+        its reflectance), then an offset and a linear additive gradient (always the last
+        :data:`N_AFFINE` columns). ``(n, 4C + 3)``, or ``(n, 2C + 3)`` without the gain gradient."""
+        x, y = self.xn[idx, None], self.yn[idx, None]
+        parts = [T, T * T] + ([T * x, T * y] if gain_gradient else [])
+        return np.concatenate(parts + [np.ones((len(idx), 1), np.float32), x, y], 1)
 
     def prepared(self, sigma: float, kernel_name: str = "", kernel: np.ndarray | None = None):
         """``(T, Gx, Gy)``, each ``(n, C)`` float32 at the candidates: the template blurred by

@@ -29,7 +29,7 @@ from ..errors import InputError
 from ..geometry.planar import apply_homography, edge_lengths, homography_4pt
 from .classical import Detection, TemplateDetector, quad_ok
 from .proposals import apply_patch_correction, decode_proposals, extract_patches, to_frame_px, working_size
-from .refine import QuadRefiner
+from .refine import QuadRefiner, RefineResult
 
 
 @dataclass
@@ -101,6 +101,7 @@ class Fit(NamedTuple):
     cov: np.ndarray | None = None
     ideal: np.ndarray | None = None
     ideal_cov: np.ndarray | None = None
+    refined: RefineResult | None = None  # the refiner's result behind it (None: a keypoint quad as it is)
 
     @classmethod
     def unrefined(cls, corners: np.ndarray, ecc: float, lens) -> "Fit":
@@ -232,7 +233,7 @@ class LearnedDetector:
                 why = f"corners not pinned down (sigma {sig:.1f} px > {limit:.1f})"
         if why:
             return Fit(None, res.ecc, why)
-        return Fit(raw, res.ecc, "", cov, res.corners, res.corner_cov)
+        return Fit(raw, res.ecc, "", cov, res.corners, res.corner_cov, res)
 
     def _fit(self, gray: np.ndarray, corners: np.ndarray, min_ecc: float, lens=None) -> Fit:
         """``corners`` (raw px) refined (:meth:`_refine_direct`), then checked against slips
@@ -355,7 +356,7 @@ class LearnedDetector:
         if hint is not None:
             fit = self._fit(gray, np.asarray(hint, np.float64).reshape(4, 2), self.config.track_min_ecc, lens)
             if fit.corners is not None:
-                return self._found(fit, 1.0, [], t0, "track")
+                return self._found(gray, lens, fit, 1.0, [], t0, "track")
         small, scale, props = self._peaks(bgr)
         accepted, reasons = self._candidates(gray, small, scale, props, lens)
         for turn in ((1, 3, 2) if self.config.any_roll and not accepted else ()):
@@ -375,14 +376,14 @@ class LearnedDetector:
                 if fit.corners is None and not self.moves:
                     fit = Fit.unrefined(det.corners, det.ecc, lens)
                 if fit.corners is not None:
-                    return self._found(fit, det.score, [], t0, "classical")
+                    return self._found(gray, lens, fit, det.score, [], t0, "classical")
             reasons.append(f"classical: {det.reason or 'refused'}")
         if not accepted:
             reasons = reasons or ["no proposal above the score threshold"]
             return Detection(False, reason="; ".join(reasons[:2]), ecc=None, ms=(time.perf_counter() - t0) * 1000)
         accepted.sort(key=lambda a: -a[0])
         _, fit, score, how = accepted[0]
-        return self._found(fit, score, [a[1].corners for a in accepted[1:]], t0, how)
+        return self._found(gray, lens, fit, score, [a[1].corners for a in accepted[1:]], t0, how)
 
     def _candidates(self, gray: np.ndarray, small: np.ndarray, scale, props, lens, first_pass: bool = True):
         """The proposals confirmed: ``([(ecc * score, Fit, score, how)], reasons of the refused)``.
@@ -413,14 +414,23 @@ class LearnedDetector:
             accepted.append((fit.ecc * score, fit, score, how))
         return accepted, reasons
 
-    @staticmethod
-    def _found(fit: Fit, score, others, t0, mode) -> Detection:
+    def _found(self, gray: np.ndarray, lens, fit: Fit, score, others, t0, mode) -> Detection:
+        """The detection of the fit kept, its corners polished (``QuadRefiner.polish``; the
+        correlation and every gate are the fit's own)."""
+        gated = None
+        if fit.refined is not None:
+            res = self.refiner.polish(gray, fit.refined, lens)
+            if res is not fit.refined:
+                cov = _cov_to_raw(res.corner_cov, res.corners, lens)
+                gated = fit.ideal
+                fit = Fit(_to_raw(res.corners, lens), fit.ecc, "", cov, res.corners, res.corner_cov, res)
         ecc = float(fit.ecc)
         conf = float(score) * float(np.clip((ecc - 0.3) / 0.6, 0.0, 1.0))
         return Detection(True, corners=np.asarray(fit.corners, np.float64), score=conf, ecc=ecc,
                          ms=(time.perf_counter() - t0) * 1000, model=f"learned/{mode}", ideal_corners=fit.ideal,
                          corner_cov=fit.cov, ideal_corner_cov=fit.ideal_cov if fit.cov is not None else None,
-                         copies=1 + len(others), others=[np.round(o, 3).tolist() for o in others])
+                         copies=1 + len(others), others=[np.round(o, 3).tolist() for o in others],
+                         gated_ideal=gated)
 
 
 def grey_view(bgr: np.ndarray) -> np.ndarray:

@@ -27,6 +27,15 @@ Method: inverse-compositional Gauss-Newton (Baker & Matthews) on the template, c
   widened by the blur's reach (a symmetric blur mismatch otherwise biases the fit at the mask's
   border, and the motion-blurred edge is contaminated over half the streak).
 
+* :meth:`QuadRefiner.polish`: the one fit a detector keeps is fitted once more on
+  ``polish_pixels`` (2000) template pixels, its gain allowed to vary linearly over the marker
+  (``gain_gradient``: light falls off across a surface and multiplies its reflectance; the
+  additive gradient alone leaves 0.1-2.7 px of corner error under a 30 % gain ramp). The stages'
+  600 pixels leave a sampling error of about 0.25 px RMS on the corners of held-out sequences,
+  2000 about 0.13 px. The learned detector polishes only the fit it returns; its correlation
+  and gates are the unpolished fit's (a gain gradient in the gated stages let 3 more of 5000
+  hard absent scenes through).
+
 :meth:`QuadRefiner.screen` scores corners as given (no alignment), for a cheap look at a weak
 candidate or at the turns of a self-similar marker.
 
@@ -46,7 +55,7 @@ import numpy as np
 from ..errors import InputError
 from ..geometry.planar import (apply_homography as apply_h, edge_lengths, homography_4pt, picture_outline as outline,
                                turn_crosses)
-from ._refine_core import Level, blur_bank, edge_distance, lsq, lsq_normal, scale_px
+from ._refine_core import N_AFFINE, Level, blur_bank, edge_distance, lsq, lsq_normal, scale_px
 
 
 @dataclass
@@ -83,6 +92,10 @@ class RefineConfig:
     deblur: bool = True            # estimate the frame's blur (Gaussian or linear streak) and match it
     deblur_after_fine: bool = False  # estimate it after the fine stage and refit (else before it: faster)
     refit_iters: int = 4           # iterations of that refit
+    polish_pixels: int = 2000      # the fit kept, once more on this many template pixels (0: not); the stages' 600
+    polish_iters: int = 2          # ... leave about 0.25 px of sampling error on held-out corners, 2000 about 0.13 px
+    polish_sigma: float = 0.6      # smoothing (template px) of that polish
+    gain_gradient: bool = True     # ... whose gain may vary linearly over the marker (light x reflectance)
     deblur_min_sigma: float = 0.4  # a Gaussian blur below this (template px) is not refitted
     deblur_below: float = 0.995    # ... when the sharp template's correlation is below this
     deblur_min_gain: float = 0.003  # a kernel must raise the correlation by this
@@ -216,7 +229,7 @@ class QuadRefiner:
             if k and min(lw, lh) < 6:
                 break
             img = t if k == 0 else cv2.resize(t, (lw, lh), interpolation=cv2.INTER_AREA)
-            self.levels.append(Level(img, self.tw, self.th, 2 * self.config.max_pixels))
+            self.levels.append(Level(img, self.tw, self.th, 2 * max(self.config.max_pixels, self.config.polish_pixels)))
             k += 1
         self._bank = blur_bank()  # linear streaks
         self._max_reach = max(max(r for _, _, r in self._bank), 3.6)
@@ -268,6 +281,49 @@ class QuadRefiner:
             return _correlation(B, Iw, lvl.C)
         w = self._robust_appearance(B, Iw, max(cfg.prefit_iters, 2))[1]
         return _correlation(B, Iw, lvl.C, w[:, 0])
+
+    def polish(self, gray: np.ndarray, res: RefineResult, lens=None) -> RefineResult:
+        """``res`` (an accepted :meth:`refine` result, its blur model kept) fitted once more on
+        ``polish_pixels`` template pixels (``polish_iters`` Gauss-Newton iterations): the fine
+        stages' few hundred pixels leave a sampling error on the corners (about 0.25 px RMS on
+        held-out sequences; 0.13 px on 2000 pixels), and this last step costs one stage for the
+        one fit kept, not one per candidate. ``res`` itself when polishing is off, not accepted
+        or fails (the correlation stays the gated one's)."""
+        cfg = self.config
+        if cfg.polish_pixels <= cfg.max_pixels or not res.ok or res.corners is None:
+            return res
+        t0 = time.perf_counter()
+        c0 = _check_inputs(gray, res.corners)
+        work, to_work, H_w, size = self._setup(gray, c0, lens)
+        rim = cfg.rim_px * float(to_work[0, 0])
+        lvl, extra, ratio = self._level_for(size)
+        sig, sig_t = cfg.polish_sigma, math.hypot(cfg.polish_sigma, extra)
+        kname, kernel, reach, sig_t = self._blur_model(res.blur, sig_t)
+        stage = _Stage(cv2.GaussianBlur(work, (0, 0), sig / ratio), np.eye(3))
+        H_s, n, why, (_, inliers, cov) = self._stage(stage, H_w @ np.linalg.inv(lvl.to_level), lvl, sig, sig_t,
+                                                     rim + reach / ratio, cfg.polish_iters, cfg.fine_eps_px, kname,
+                                                     kernel, budget=cfg.polish_pixels, want_cov=True,
+                                                     gain_gradient=cfg.gain_gradient, correlate=False)
+        if why:
+            return res
+        H_f = np.linalg.inv(to_work) @ H_s @ lvl.to_level
+        out = self._checked(H_f / H_f[2, 2], c0, np.linalg.norm(np.roll(c0, -1, axis=0) - c0, axis=1),
+                            float(to_work[0, 0]), res.ecc, res.iterations + n, kname, inliers, cov)
+        out.ms = res.ms + (time.perf_counter() - t0) * 1000.0
+        return out if out.ok else res
+
+    def _blur_model(self, name: str, sig_t: float):
+        """``(name, kernel or None, reach template px, template smoothing)`` of a blur that
+        :meth:`_best_blur` named (``''``: none; ``gaussS``: folded into the smoothing)."""
+        if not name:
+            return "", None, 0.0, sig_t
+        if name.startswith("gauss"):
+            g = float(name[5:])
+            return name, None, 2.0 * g, math.hypot(sig_t, g)
+        for kname, kernel, reach in self._bank:
+            if kname == name:
+                return kname, kernel, reach, sig_t
+        raise InputError(f"blur: unknown kernel {name!r}")
 
     # ----------------------------------------------------------------- private
     def _refine(self, gray: np.ndarray, c0: np.ndarray, lens=None) -> RefineResult:
@@ -404,13 +460,16 @@ class QuadRefiner:
                 budget: int | None = None) -> np.ndarray:
         """Template pixels used (indices into the level's candidates): mapped inside the image, at least
         ``rim`` stage px inside the outline, beyond the smoothing's reach (2 sigma) of the
-        template's border; at most ``max_pixels`` of them, an even subsample."""
-        pts = apply_h(H_s, lvl.pts)
+        template's border; at most ``budget`` (default ``max_pixels``) of them, an even subsample
+        of the first ``2 budget`` candidates (so a stage's pixels do not depend on how many
+        candidates a larger budget elsewhere, the polish's, made the level keep)."""
+        n = 2 * (budget or self.config.max_pixels)
+        pts = apply_h(H_s, lvl.pts[:n])
         quad = apply_h(H_s, outline(lvl.w, lvl.h))
         h, w = shape
         ok = (pts[:, 0] >= 0) & (pts[:, 1] >= 0) & (pts[:, 0] <= w - 1) & (pts[:, 1] <= h - 1)
         ok &= edge_distance(quad, pts) >= rim
-        ok &= lvl.border >= 2.0 * sig_t + 0.5
+        ok &= lvl.border[:n] >= 2.0 * sig_t + 0.5
         return np.flatnonzero(ok)[:budget or self.config.max_pixels]  # candidates are in a shuffled order
 
     def _sample(self, stage: _Stage, H_s: np.ndarray, lvl: Level, idx: np.ndarray) -> np.ndarray:
@@ -420,15 +479,17 @@ class QuadRefiner:
 
     def _stage(self, stage: _Stage, H_s, lvl: Level, sigma: float, sig_t: float, rim: float, iters: int,
                eps: float, kname: str = "", kernel: np.ndarray | None = None, budget: int | None = None,
-               want_cov: bool = False):
+               want_cov: bool = False, gain_gradient: bool = False, correlate: bool = True):
         """Gauss-Newton iterations (``sigma``: smoothing of the frame, ``sig_t``: of the template,
         template px; ``rim``: stage px); ``(H_s, iterations, '' or why it failed, (correlation,
         mean robust weight, corner covariance (8, 8) stage px^2 or None))`` (the correlation of
-        the last iteration's samples, see :func:`_correlation`; with ``want_cov``, the covariance
-        from the last iteration's normal equations, see :class:`RefineResult`).
+        the last iteration's samples, see :func:`_correlation`, None without ``correlate``; with
+        ``want_cov``, the covariance from the last iteration's normal equations, see
+        :class:`RefineResult`). ``gain_gradient``: the appearance's gain varies linearly over the
+        marker (:meth:`Level.basis`).
 
         The model is linearised in the warp with the previous iteration's tone-curve slopes and
-        solved jointly for the warp update and the appearance.
+        gains, and solved jointly for the warp update and the appearance.
         """
         cfg = self.config
         T_all, Gx_all, Gy_all = lvl.prepared(sig_t, kname, kernel)
@@ -438,24 +499,21 @@ class QuadRefiner:
         T, Gx, Gy = T_all[idx], Gx_all[idx], Gy_all[idx]
         GxT, GyT = Gx * T * 2.0, Gy * T * 2.0
         X1, X2 = lvl.X1[idx], lvl.X2[idx]
-        B = lvl.basis(T, idx)
+        B = lvl.basis(T, idx, gain_gradient)
         C, m = lvl.C, idx.size
+        xy = (lvl.xn[idx, None], lvl.yn[idx, None]) if gain_gradient else None
         corners_l = outline(lvl.w, lvl.h)
         J = np.empty((m, 8 + B.shape[1]), np.float32)
         J[:, 8:] = B
         w = np.ones((m, 1), np.float32)
         M = res = w_used = None
         Iw = self._sample(stage, H_s, lvl, idx)
-        coef, w = self._robust_appearance(B, Iw, cfg.prefit_iters)
+        coef, w = self._start_appearance(lvl.basis(T, idx), B.shape[1], Iw, C)
         q_old = apply_h(H_s, corners_l)
         max_step = cfg.max_step_frac * max(lvl.w, lvl.h)
         n = 0
         for n in range(1, iters + 1):
-            # frame gradient predicted through the tone curves: sum_c (a_c + 2 q_c T_c) grad T_c
-            a, q = coef[:C], coef[C:2 * C]
-            gx = (Gx @ a + GxT @ q)[:, None]
-            gy = (Gy @ a + GyT @ q)[:, None]
-            J[:, :8] = gx * X1 + gy * X2
+            J[:, :8] = _warp_jacobian(coef, C, Gx, Gy, GxT, GyT, X1, X2, xy)
             Jw = J * w
             M, rhs = (Jw.T @ J).astype(np.float64), (Jw.T @ Iw).astype(np.float64)
             sol = _solve_normal(M, rhs)
@@ -476,7 +534,17 @@ class QuadRefiner:
                 break
             Iw = self._sample(stage, H_s, lvl, idx)
         cov = None if M is None or not want_cov else self._corner_cov(M, res, w_used, H_s, lvl, corners_l)
-        return H_s, n, "", (_correlation(B, Iw, C, w[:, 0] if cfg.weighted_ecc else None), float(w.mean()), cov)
+        score = _correlation(B, Iw, C, w[:, 0] if cfg.weighted_ecc else None) if correlate else None
+        return H_s, n, "", (score, float(w.mean()), cov)
+
+    def _start_appearance(self, B0: np.ndarray, n_cols: int, Iw: np.ndarray, C: int):
+        """The appearance coefficients ``(n_cols,)`` and robust weights ``(n, 1)`` a stage starts
+        from: the robust pre-fit over ``B0`` (gain, tone curve, offset, additive gradient: a gain
+        gradient must not explain an occluder away), the other coefficients 0."""
+        pre, w = self._robust_appearance(B0, Iw, self.config.prefit_iters)
+        coef = np.zeros(n_cols, np.float32)
+        coef[:2 * C], coef[-N_AFFINE:] = pre[:2 * C], pre[-N_AFFINE:]
+        return coef, w
 
     @staticmethod
     def _corner_cov(M: np.ndarray, res: np.ndarray, w: np.ndarray, H_s: np.ndarray, lvl: Level,
@@ -649,15 +717,28 @@ _DP_COL = np.array([0, 1, 2, 0, 1, 2, 0, 1])  # matrix (see ``QuadRefiner._compo
 _LUMA_BGR = np.array([0.114, 0.587, 0.299], np.float32)  # OpenCV's BGR -> grey weights
 
 
+def _warp_jacobian(coef, C: int, Gx, Gy, GxT, GyT, X1, X2, xy=None) -> np.ndarray:
+    """``(n, 8)`` derivative of the modelled frame w.r.t. the warp: the template gradient seen
+    through the tone curves and the gain, ``sum_c (a_c [+ e_c x + f_c y] + 2 q_c T_c) grad T_c``
+    (``coef``: the appearance coefficients; ``xy``: the normalised coordinates ``(xn, yn)``, each
+    ``(n, 1)``, when the gain varies over the marker), times the warp's ``X1, X2 (n, 8)``."""
+    a, q = coef[:C], coef[C:2 * C]
+    gx, gy = Gx @ a + GxT @ q, Gy @ a + GyT @ q
+    if xy is not None:
+        gain = xy[0] * coef[2 * C:3 * C] + xy[1] * coef[3 * C:4 * C]
+        gx, gy = gx + np.sum(Gx * gain, axis=1), gy + np.sum(Gy * gain, axis=1)
+    return gx[:, None] * X1 + gy[:, None] * X2
+
+
 def _correlation(B: np.ndarray, Iw: np.ndarray, C: int, w: np.ndarray | None = None) -> float:
     """Zero-mean normalised correlation of the frame samples ``Iw (n,)`` with the template's grey
-    level (from the appearance basis ``B (n, 2C + 3)``: channels first, then squares, offset and
-    illumination gradient), both with the offset and the linear illumination gradient removed.
+    level (from the appearance basis ``B`` of :meth:`Level.basis`: channels first, offset and
+    additive gradient last), both with the offset and the linear additive gradient removed.
 
     Deliberately stricter than the fitted model (no per-channel gains, no tone curve): a wrong
     region cannot be explained by re-weighting the channels."""
     t = B[:, :C] @ (_LUMA_BGR if C == 3 else np.ones(C, np.float32))
-    G = B[:, 2 * C:]
+    G = B[:, -N_AFFINE:]
     if w is not None:
         sw = np.sqrt(np.maximum(w, 0.0)).astype(np.float32)
         t, G, Iw = t * sw, G * sw[:, None], Iw * sw

@@ -278,8 +278,11 @@ class Ranger:
         cam = self.camera_for(w, h)
         intr = cam.intrinsics
         ideal = det.ideal_corners  # both detectors' (Ranger.detect)
-        miss = rigid_shape_residual(ideal, intr, self.marker.width_m, self.marker.height_m)  # inf: no pose
-        limit = max(SHAPE_MAX_FRAC * float(edge_lengths(ideal).min()), SHAPE_MIN_PX) if np.isfinite(miss) else 0.0
+        # the quad the detector's gates judged (before a polish: the polish must not carry a wrong fit past
+        # this gate, measured: 2 of 5000 hard absent scenes); inf: no pose
+        gated = ideal if det.gated_ideal is None else det.gated_ideal
+        miss = rigid_shape_residual(gated, intr, self.marker.width_m, self.marker.height_m)
+        limit = max(SHAPE_MAX_FRAC * float(edge_lengths(gated).min()), SHAPE_MIN_PX) if np.isfinite(miss) else 0.0
         if not miss <= limit:  # checked before the range model runs: a refused quad costs no ONNX call
             return empty_result(name, ms=round((time.perf_counter() - t0) * 1000, 2),
                                 reason=f"not a view of the marker for this camera: its best pose misses the corners "
