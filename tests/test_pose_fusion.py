@@ -159,6 +159,37 @@ def test_track_path_rejects_decoys_and_resolves_pose_flips():
     assert np.nanmedian(e0[good]) > 2 * np.median(e[good])
 
 
+@pytest.mark.parametrize("n, seed", [(40, 2), (60, 2), (90, 0)])
+def test_decoys_in_fast_motion_are_rejected(n, seed):
+    """A full circle in 40-90 frames at 1.5 m (windows halved to 5-15 frames) with half-size
+    copies elsewhere on 5 % of the frames: every decoy rejected (before: a short window centred
+    on a decoy followed it with a cubic through five frames, or a shorter window worse than the
+    longer one was kept, and its own large scale made every frame in it look good; measured
+    3 of 3 and 2 of 4 decoys kept in two of these)."""
+    from markerdepth.data_gen.sequences import circle_path
+
+    truth = circle_path(n, 0.8, (0.0, 0.0, 1.5), turns=1.0)
+    rng = np.random.default_rng(seed)
+    c = _corners(look_at_poses(truth))
+    c = c + rng.normal(0, NOISE, c.shape)
+    bad = np.zeros(n, bool)
+    bad[rng.choice(np.arange(3, n - 3), max(2, n // 20), replace=False)] = True
+    for i in np.flatnonzero(bad):
+        m = c[i].mean(0)
+        c[i] = m + 0.55 * (c[i] - m) + rng.uniform(-150, 150, 2)
+    log = FrameLog()
+    for i in range(n):
+        log.add(i, c[i], [NOISE] * 4, np.eye(3), [0.0, 0.0, 2.0])
+    tr = track_path(log, INTR, W, H)
+    inl = tr.trajectory.gate.inlier
+    assert not inl[bad].any(), np.flatnonzero(inl & bad)
+    assert np.mean(~inl[~bad]) <= 0.06
+    assert tr.fusion["frames_on_a_shorter_window"] > n // 2
+    # a kept frame's final score is within the chosen gate (scores after the refit are gated too)
+    g = tr.trajectory.gate
+    assert np.all(g.score[inl] <= g.chosen_gate)
+
+
 def test_bad_input_is_refused_with_the_name():
     c = np.zeros((5, 4, 2))
     with pytest.raises(InputError, match="corners"):

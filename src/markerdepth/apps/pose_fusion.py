@@ -20,8 +20,11 @@ with a Cauchy weight per frame (a frame whose four corners disagree with the mot
 or a wrong detection, loses its say as a whole). The fused pose of frame ``k`` is the model at
 ``tau = 0``; its covariance is ``s^2 (J^T W J)^-1`` (``s`` the window's robust residual scale)
 propagated to the position. The planar ambiguity is resolved over time: the fit starts from
-both IPPE branches of the window's middle frame and keeps the better one, so a frame whose
-own best branch is the mirror one gets the window's pose.
+both IPPE branches of the window's medoid frame (nearest the others in position; not the
+middle frame, which may be a decoy) and keeps the better one, so a frame whose own best
+branch is the mirror one gets the window's pose. A window whose motion model does not explain
+its frames is halved (down to 5 frames, the polynomial's degree at most ``(frames - 1) // 3``)
+and the window that explains its frames best is kept.
 
 Each frame's ``score`` is the chi-square of its eight corner residuals against its window's
 fit (in units of ``s`` times each corner's sigma) expressed as the Gaussian z of the same tail
@@ -124,9 +127,11 @@ def _project(R, v, obj, intr, mode: str) -> np.ndarray:
 
 
 def _window_degree(n_frames: int, degree: int) -> int:
-    """The motion polynomial's degree over ``n_frames``: at most ``degree``, and at least twice
-    as many corner coordinates (8 a frame) as coefficients (6 per degree)."""
-    return int(max(0, min(degree, (2 * int(n_frames)) // 3 - 1)))
+    """The motion polynomial's degree over ``n_frames``: at most ``degree``, and at least three
+    frames per coefficient of the polynomial in time beyond the first, ``(n - 1) // 3`` (5 frames:
+    linear, 7: quadratic, 10: cubic), so that one wrong frame (a decoy at the window's middle)
+    cannot be followed by the curve through the others."""
+    return int(max(0, min(degree, (int(n_frames) - 1) // 3)))
 
 
 def _residuals_and_jacobian(theta, V, R0, obj, intr, meas, sig, mode):
@@ -376,8 +381,9 @@ def _fit_about(k, h, f, fk, idx, c, sig, intr, width_m, height_m, mode, degree, 
         starts.append((prev.R0, shift_polynomial(prev.theta, (f[k] - prev_f) / h, d)))
     restarted = not starts or since_restart >= RESTART_EVERY
     if restarted:
-        # both branches of the planar ambiguity, from the IPPE poses of the middle frame
-        mid = with_pose[int(np.argmin(np.abs(f[with_pose] - f[k])))]
+        # both branches of the planar ambiguity, from the IPPE poses of the window's medoid (the
+        # frame nearest the others in position): a decoy at the window's middle must not anchor it
+        mid = _medoid(with_pose, Ct)
         tau_p = (f[with_pose] - f[k]) / h
         for j in range(2 if len(cands[mid]) > 1 else 1):
             starts.append(_start(tau_p, CR[with_pose], Ct[with_pose], CR[mid, j], d, mode))
@@ -392,6 +398,14 @@ def _fit_about(k, h, f, fk, idx, c, sig, intr, width_m, height_m, mode, degree, 
     if best is not None:
         best.restarted = restarted
     return best
+
+
+def _medoid(frames: np.ndarray, Ct: np.ndarray) -> int:
+    """Of ``frames`` (indices), the one whose IPPE position (first branch of ``Ct: (N, 2, 3)``)
+    has the smallest median distance to the others' (the first such; a lone frame itself)."""
+    t = Ct[frames, 0]
+    d = np.linalg.norm(t[:, None] - t[None], axis=-1)
+    return int(frames[int(np.argmin(np.median(d, axis=1)))])
 
 
 def _noise_scale(f, c, sig, intr, width_m, height_m, mode, idx, CR, Ct, has_pose, cands) -> float:
@@ -436,15 +450,20 @@ def fuse_poses(frames, corners, corner_sigma, intr, width_m: float, height_m: fl
     ref = res.noise_scale = _noise_scale(f, c, sig, intr, width_m, height_m, mode, idx, CR, Ct, has_pose, cands)
     prev, prev_f, since_restart = None, None, RESTART_EVERY
     for k in np.flatnonzero(targets):  # every found frame gets a fused pose and a score
-        h = half
+        h, best, best_h = half, None, half
         while True:
-            best = _fit_about(k, h, f, fk, idx, c, sig, intr, width_m, height_m, mode, degree, CR, Ct, has_pose,
-                              cands, prev if h == half else None, prev_f, since_restart)
+            fit = _fit_about(k, h, f, fk, idx, c, sig, intr, width_m, height_m, mode, degree, CR, Ct, has_pose,
+                             cands, prev if h == half else None, prev_f, since_restart)
+            if fit is not None and (best is None or fit.scale < best.scale):
+                best, best_h = fit, h
             # the motion model must explain the window as well as short windows explain the noise;
-            # else the motion is too fast for this window: halve it (down to 5 frames)
-            if best is None or best.scale <= ADEQUACY * ref or h <= 2:
+            # else the motion is too fast for this window: halve it (down to 5 frames), and keep
+            # the window that explains its frames best (a shorter one can be worse: a decoy among
+            # fewer frames)
+            if fit is None or fit.scale <= ADEQUACY * ref or h <= 2:
                 break
             h = max(h // 2, 2)
+        h = best_h
         since_restart = 0 if best is not None and best.restarted else since_restart + 1
         if best is None:
             prev = None

@@ -32,6 +32,7 @@ from .trajectory import (DEFAULT_GATES, DEFAULT_MAX_REJECT, GateResult, Trajecto
 
 FUSIONS = ("window", "none")
 DEFAULT_SMOOTH = "poly"  # measured best with fusion (docs/trajectories.md); `track --smooth`'s default too
+REFIT_ROUNDS = 3  # gate -> refit without the rejected frames -> gate again, at most this often
 
 
 @dataclass
@@ -245,19 +246,25 @@ def _fused_path(log: FrameLog, intr, width_m, height_m, mode, fusion_window, fus
     known = np.isfinite(csig)
     sig = np.where(known, csig, np.median(csig[known])) if known.any() else None
     fz = fuse_poses(f, corners, sig, intr, width_m, height_m, mode, fusion_window, fusion_degree)
-    scored = np.isfinite(fz.score)
     chosen, ok, rates = choose_gate(fz.score, int(found.sum()), gates, max_reject)
-    rejected = scored & (fz.score > chosen)
-    if rejected.any():
-        # the rejected frames leave their neighbours' fits (only the windows that held one change)
-        half = max(int(fusion_window) // 2, 1)
-        near = found & (np.min(np.abs(f[:, None] - f[rejected][None]), axis=1) <= 2 * half)
+    rejected = np.zeros(n, bool)
+    half = max(int(fusion_window) // 2, 1)
+    for _ in range(REFIT_ROUNDS):
+        # the rejected frames leave their neighbours' fits (only the windows that held one change);
+        # a frame is kept only when its score after that is within the gate too (a decoy that a
+        # window had followed while its neighbours were in it stands out once they are fitted without it)
+        new = np.isfinite(fz.score) & (fz.score > chosen) & ~rejected
+        if not new.any():
+            break
+        rejected |= new
+        near = found & (np.min(np.abs(f[:, None] - f[new][None]), axis=1) <= 2 * half)
         fz2 = fuse_poses(f, corners, sig, intr, width_m, height_m, mode, fusion_window, fusion_degree,
                          exclude=rejected, only=near)
         for fld in dataclasses.fields(fz):  # every per-frame array
             arr = getattr(fz, fld.name)
             if isinstance(arr, np.ndarray) and arr.shape[:1] == (n,):
                 arr[near] = getattr(fz2, fld.name)[near]
+    rejected |= np.isfinite(fz.score) & (fz.score > chosen)  # after the last round, without another refit
     p = fz.position_m.copy()
     inlier = found & np.isfinite(fz.score) & ~rejected
     for i in np.flatnonzero(found):
