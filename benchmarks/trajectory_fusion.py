@@ -107,6 +107,8 @@ def main() -> int:
         "fused, ma:3": dict(fusion="window", smooth="ma:3"),
         "fused, ma:9": dict(fusion="window", smooth="ma:9"),
         "fused, poly": dict(fusion="window", smooth="poly"),
+        "fused, poly, gate 6 only": dict(fusion="window", smooth="poly", gates=(6.0,)),
+        "fused, poly, gate 8 only": dict(fusion="window", smooth="poly", gates=(8.0,)),
     }
     rows = []
     for mode, depth, radius in sets:
