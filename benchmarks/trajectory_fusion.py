@@ -107,8 +107,8 @@ def main() -> int:
         "fused, ma:3": dict(fusion="window", smooth="ma:3"),
         "fused, ma:9": dict(fusion="window", smooth="ma:9"),
         "fused, poly": dict(fusion="window", smooth="poly"),
+        "fused, poly, GFV gates 3-6": dict(fusion="window", smooth="poly", gates=DEFAULT_GATES),
         "fused, poly, gate 6 only": dict(fusion="window", smooth="poly", gates=(6.0,)),
-        "fused, poly, gate 8 only": dict(fusion="window", smooth="poly", gates=(8.0,)),
     }
     rows = []
     for mode, depth, radius in sets:
@@ -156,7 +156,7 @@ def main() -> int:
                "seconds_render": round(t_render, 1), "seconds_track": round(t_track, 1), "results": {}}
         summ = json.loads((seq / "track" / "summary.json").read_text())
         for vname, kw in [("default (" + summ["fusion"]["method"] + f", {SMOOTH_DEFAULT})", {})] + list(variants.items()):
-            base = dict(mode=mode, smooth=SMOOTH_DEFAULT, gates=DEFAULT_GATES)
+            base = dict(mode=mode, smooth=SMOOTH_DEFAULT)  # each method's default gates
             base.update(kw)
             t0 = time.perf_counter()
             tr = track_path(log, camera.intrinsics, W, H, **base)

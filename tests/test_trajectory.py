@@ -287,7 +287,7 @@ def test_track_cli_end_to_end_on_rendered_frames(tmp_path, capsys):
     summ = json.loads((out / "summary.json").read_text())
     assert summ["fusion"]["method"] == "window" and summ["fusion"]["window_frames"] == 31
     assert summ["n_frames"] == n and summ["n_errors"] == 1 and summ["frames_read"] == n
-    assert summ["gate"]["chosen_gate_sigma"] in (3, 4, 5, 6)
+    assert summ["gate"]["chosen_gate_sigma"] == 8  # the fused default (apps.tracking.FUSED_GATES)
     assert (out / "trajectory.png").stat().st_size > 5000 and (out / "trajectory_gfv.csv").exists()
     # Object mode: the marker in the camera frame, range = |position|.
     rc = main(["track", "--model", str(model), str(folder), "--out", str(tmp_path / "obj"), "--mode", "object",

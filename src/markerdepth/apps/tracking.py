@@ -33,6 +33,12 @@ from .trajectory import (DEFAULT_GATES, DEFAULT_MAX_REJECT, GateResult, Trajecto
 FUSIONS = ("window", "none")
 DEFAULT_SMOOTH = "poly"  # measured best with fusion (docs/trajectories.md); `track --smooth`'s default too
 REFIT_ROUNDS = 3  # gate -> refit without the rejected frames -> gate again, at most this often
+# The fused path's default gate: z 8 on the fused corner residuals (a frame whose corners miss the
+# fused motion by about 3.5 times the window's residual scale, RMS). Measured on 11 held-out
+# sequences (docs/trajectories.md): decoys score z 440-1270, good frames' tails reach z 6-10
+# (corner errors that change slowly with the view are not Gaussian); the GFV rule over 3-6 lost
+# 0.7-3.5 % of the good frames, z 8 0-1.4 %, every decoy rejected by both.
+FUSED_GATES = (8.0,)
 
 
 @dataclass
@@ -216,13 +222,15 @@ def _per_frame_poses(f, corners, R, t, found, intr, width_m, height_m):
 
 def track_path(log: FrameLog, intr, width_m: float, height_m: float, *, mode: str = "camera",
                fusion: str = "window", fusion_window: int = DEFAULT_WINDOW, fusion_degree: int = DEFAULT_DEGREE,
-               gates=DEFAULT_GATES, max_reject: float = DEFAULT_MAX_REJECT, smooth: str = DEFAULT_SMOOTH,
+               gates=None, max_reject: float = DEFAULT_MAX_REJECT, smooth: str = DEFAULT_SMOOTH,
                window: int = 15, sigma_floor: float = 0.003, rotation_window: int = 3) -> TrackResult:
     """The cleaned path of a sequence (see the module docstring).
 
     ``intr``: (fx, fy, cx, cy) of the ideal camera the log's corners are in. ``fusion_window``,
     ``fusion_degree``: the fusion's window (frames) and motion polynomial. ``gates``,
-    ``max_reject``: the GFV paper's adaptive gate. ``smooth``: ``ma:N``, ``poly`` or ``none``.
+    ``max_reject``: the GFV paper's adaptive gate (the tightest of ``gates`` rejecting at most
+    ``max_reject``; default: :data:`FUSED_GATES` with fusion, the paper's 3, 4, 5, 6 without).
+    ``smooth``: ``ma:N``, ``poly`` or ``none``.
     ``window``, ``sigma_floor``, ``rotation_window``: the per-frame method's running fit, sigma
     floor (fraction of the distance) and rotation averaging (``fusion="none"`` only).
     """
@@ -230,9 +238,10 @@ def track_path(log: FrameLog, intr, width_m: float, height_m: float, *, mode: st
     if len(log) == 0:
         raise InputError("track_path: no frames")
     if fusion == "window":
-        return _fused_path(log, intr, width_m, height_m, mode, fusion_window, fusion_degree, gates, max_reject, smooth)
-    return _per_frame_path(log, intr, width_m, height_m, mode, gates, max_reject, smooth, window, sigma_floor,
-                           rotation_window)
+        return _fused_path(log, intr, width_m, height_m, mode, fusion_window, fusion_degree,
+                           FUSED_GATES if gates is None else gates, max_reject, smooth)
+    return _per_frame_path(log, intr, width_m, height_m, mode, DEFAULT_GATES if gates is None else gates, max_reject,
+                           smooth, window, sigma_floor, rotation_window)
 
 
 def _fused_path(log: FrameLog, intr, width_m, height_m, mode, fusion_window, fusion_degree, gates, max_reject,

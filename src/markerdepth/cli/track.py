@@ -59,7 +59,10 @@ def register(sub) -> None:
                    help="degree of the motion polynomial over a fusion window, 0-3 (default 3)")
     p.add_argument("--smooth", default=SMOOTH_DEFAULT,
                    help=f"ma:N (moving average of N frames), poly, or none (default {SMOOTH_DEFAULT})")
-    p.add_argument("--gates", default="3,4,5,6", help="sigma gates to try, tightest first (default 3,4,5,6)")
+    p.add_argument("--gates", default=None,
+                   help="gates to try (z of each frame's residuals), the tightest rejecting at most --max-reject is used; "
+                        "default 8 with fusion (measured: docs/trajectories.md), the GFV paper's 3,4,5,6 with "
+                        "--fusion none; 3,4,5,6 with fusion is the paper's rule on the fused residuals")
     p.add_argument("--sigma-floor", type=float, default=0.003,
                    help="--fusion none: the gate's sigma is at least this fraction of the distance (the ranging precision; "
                         "default 0.003; 0 = the paper's plain robust sigma)")
@@ -155,7 +158,7 @@ def _checked_options(args):
     from ..apps.trajectory import parse_gates, parse_smooth
     from ..errors import InputError
 
-    gates = parse_gates(args.gates)
+    gates = None if args.gates is None else parse_gates(args.gates)
     parse_smooth(args.smooth)
     if not 0.0 <= args.sigma_floor < 1.0:
         raise InputError(f"--sigma-floor: {args.sigma_floor} must be within 0-1 (a fraction of the distance)")
