@@ -14,7 +14,7 @@ import time
 
 import numpy as np
 
-from _common import default_marker, heldout_config, md_table, render_set, summary_ms, write_json
+from _common import default_marker, heldout_config, md_table, num, render_set, summary_ms, write_json
 
 
 def main() -> int:
@@ -54,10 +54,11 @@ def main() -> int:
         err = [float(np.sqrt(np.mean((corners[name][i] - np.asarray(labels[i]["corners_px"])) ** 2))) for i in both]
         t = summary_ms(ms[name])
         found = sum(c is not None for c in corners[name]) / len(frames)
-        out["variants"][name] = {"ms": t, "found": found, "corner_rms_px_median": float(np.median(err)),
-                                 "corner_rms_px_p90": float(np.percentile(err, 90)), "ratio_median": t["median"] / ref}
+        med, p90 = (float(np.median(err)), float(np.percentile(err, 90))) if err else (None, None)
+        out["variants"][name] = {"ms": t, "found": found, "corner_rms_px_median": med, "corner_rms_px_p90": p90,
+                                 "ratio_median": t["median"] / ref}
         rows.append([name, f"{t['median']:.2f}", f"{t['p90']:.2f}", f"{t['median'] / ref:.2f}", f"{100 * found:.1f} %",
-                     f"{np.median(err):.3f}", f"{np.percentile(err, 90):.3f}"])
+                     num(med, 3), num(p90, 3)])
     print(f"{args.model}: {len(frames)} held-out frames, one thread, alternately timed; corners over the {len(both)} "
           f"frames both found\n")
     print(md_table(["variant", "ms median", "ms p90", "ratio (median)", "found", "corner RMS px median", "p90"], rows))

@@ -69,3 +69,16 @@ def test_bench_precision_smoke(tiny_learned_model, tmp_path):
     assert r.returncode == 0, r.stderr[-2000:]
     data = json.loads(out.read_text())
     assert set(data["precisions"]) == {"fp32", "fp16", "int8"} and data["fp32_identical_to_original"] == 3
+
+
+def test_bench_polish_smoke(tiny_learned_model, tmp_path):
+    """Both variants on a few frames; the JSON has the fields the README quotes."""
+    out = tmp_path / "p.json"
+    r = subprocess.run([sys.executable, str(REPO / "benchmarks" / "bench_polish.py"), "--model",
+                        str(tiny_learned_model), "--frames", "3", "--json", str(out)],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    data = json.loads(out.read_text())
+    assert set(data["variants"]) == {"polish (default)", "no polish"}
+    for v in data["variants"].values():
+        assert {"ms", "found", "corner_rms_px_median", "ratio_median"} <= set(v)
