@@ -461,9 +461,9 @@ class QuadRefiner:
         """Template pixels used (indices into the level's candidates): mapped inside the image, at least
         ``rim`` stage px inside the outline, beyond the smoothing's reach (2 sigma) of the
         template's border; at most ``budget`` (default ``max_pixels``) of them, an even subsample
-        of the first ``2 budget`` candidates (so a stage's pixels do not depend on how many
-        candidates a larger budget elsewhere, the polish's, made the level keep)."""
-        n = 2 * (budget or self.config.max_pixels)
+        of the first ``2 max(budget, max_pixels)`` candidates (what the level held before the
+        polish's larger budget made it keep more: the gated stages' pixels do not depend on it)."""
+        n = 2 * max(budget or 0, self.config.max_pixels)
         pts = apply_h(H_s, lvl.pts[:n])
         quad = apply_h(H_s, outline(lvl.w, lvl.h))
         h, w = shape
