@@ -296,19 +296,16 @@ class QuadRefiner:
         c0 = _check_inputs(gray, res.corners)
         work, to_work, H_w, size = self._setup(gray, c0, lens)
         rim = cfg.rim_px * float(to_work[0, 0])
-        lvl, extra, ratio = self._level_for(size)
-        sig, sig_t = cfg.polish_sigma, math.hypot(cfg.polish_sigma, extra)
+        sig = cfg.polish_sigma
+        lvl, ratio, stage, H_s, sig_t = self._full_res(work, H_w, size, sig)
         kname, kernel, reach, sig_t = self._blur_model(res.blur, sig_t)
-        stage = _Stage(cv2.GaussianBlur(work, (0, 0), sig / ratio), np.eye(3))
-        H_s, n, why, (_, inliers, cov) = self._stage(stage, H_w @ np.linalg.inv(lvl.to_level), lvl, sig, sig_t,
-                                                     rim + reach / ratio, cfg.polish_iters, cfg.fine_eps_px, kname,
-                                                     kernel, budget=cfg.polish_pixels, want_cov=True,
+        H_s, n, why, (_, inliers, cov) = self._stage(stage, H_s, lvl, sig, sig_t, rim + reach / ratio,
+                                                     cfg.polish_iters, cfg.fine_eps_px, kname, kernel,
+                                                     budget=cfg.polish_pixels, want_cov=True,
                                                      gain_gradient=cfg.gain_gradient, correlate=False)
         if why:
             return res
-        H_f = np.linalg.inv(to_work) @ H_s @ lvl.to_level
-        out = self._checked(H_f / H_f[2, 2], c0, np.linalg.norm(np.roll(c0, -1, axis=0) - c0, axis=1),
-                            float(to_work[0, 0]), res.ecc, res.iterations + n, kname, inliers, cov)
+        out = self._checked(H_s, lvl, to_work, c0, res.ecc, res.iterations + n, kname, inliers, cov)
         out.ms = res.ms + (time.perf_counter() - t0) * 1000.0
         return out if out.ok else res
 
@@ -333,17 +330,14 @@ class QuadRefiner:
             return RefineResult(None, None, False, "initial " + why)
         if not _overlaps(c0, gray.shape):
             return RefineResult(None, None, False, "initial quad outside the frame")
-        sides = np.linalg.norm(np.roll(c0, -1, axis=0) - c0, axis=1)
         work, to_work, H_w, size = self._setup(gray, c0, lens)
         rim = cfg.rim_px * float(to_work[0, 0])  # frame px -> working px
         H_w, iters, why = self._coarse(work, H_w, size, rim)
         if why:
             return RefineResult(None, None, False, "coarse: " + why, iters)
         # fine, with the frame's blur matched
-        lvl, extra, ratio = self._level_for(size)
-        sig, sig_t = cfg.fine_sigma, math.hypot(cfg.fine_sigma, extra)
-        stage = _Stage(cv2.GaussianBlur(work, (0, 0), sig / ratio), np.eye(3))
-        H_s = H_w @ np.linalg.inv(lvl.to_level)
+        sig = cfg.fine_sigma
+        lvl, ratio, stage, H_s, sig_t = self._full_res(work, H_w, size, sig)
         if cfg.deblur and not cfg.deblur_after_fine:
             kname, kernel, reach, sig_t = self._best_blur(stage, H_s, lvl, sig, sig_t, rim)
         else:
@@ -365,9 +359,7 @@ class QuadRefiner:
                     kname = ""
                 else:
                     H_s, score, inliers, cov = H_b, s_b, i_b, c_b
-        H_f = np.linalg.inv(to_work) @ H_s @ lvl.to_level
-        H_f /= H_f[2, 2]
-        return self._checked(H_f, c0, sides, float(to_work[0, 0]), score, iters, kname, inliers, cov)
+        return self._checked(H_s, lvl, to_work, c0, score, iters, kname, inliers, cov)
 
     def _coarse(self, work: np.ndarray, H_w: np.ndarray, size: float, rim: float):
         """The coarse stage: at half resolution for markers of ``coarse_min_side_px`` and more,
@@ -388,10 +380,21 @@ class QuadRefiner:
             return H_w, n, why
         return np.linalg.inv(to_img) @ H_s @ lvl.to_level, n, ""
 
-    def _checked(self, H_f, c0, sides, to_work_scale: float, score, iters, kname, inliers, cov) -> RefineResult:
-        """The refined quad of the homography ``H_f`` (full template px -> frame px), refused when
-        not finite, implausible or moved too far from ``c0``; the covariance in frame px^2."""
+    def _full_res(self, work: np.ndarray, H_w: np.ndarray, size: float, sigma: float):
+        """The full-resolution stage (the fine stages', the polish's) smoothed by ``sigma``
+        template px: ``(level, level / frame scale, stage, working homography in level px,
+        template smoothing)``."""
+        lvl, extra, ratio = self._level_for(size)
+        stage = _Stage(cv2.GaussianBlur(work, (0, 0), sigma / ratio), np.eye(3))
+        return lvl, ratio, stage, H_w @ np.linalg.inv(lvl.to_level), math.hypot(sigma, extra)
+
+    def _checked(self, H_s, lvl: Level, to_work, c0, score, iters, kname, inliers, cov) -> RefineResult:
+        """The refined quad of the stage homography ``H_s`` (``lvl`` px -> working px; ``to_work``:
+        frame px -> working px), refused when not finite, implausible or moved too far from
+        ``c0``; the covariance in frame px^2."""
         cfg = self.config
+        H_f = np.linalg.inv(to_work) @ H_s @ lvl.to_level
+        H_f /= H_f[2, 2]
         new = apply_h(H_f, self.outline)
         if not np.all(np.isfinite(new)):
             return RefineResult(None, score, False, "non-finite corners", iters)
@@ -399,11 +402,11 @@ class QuadRefiner:
         if why:
             return RefineResult(None, score, False, "refined " + why, iters)
         moved = float(np.linalg.norm(new - c0, axis=1).max())
-        limit = max(cfg.max_shift_px, cfg.max_shift_frac * float(sides.min()))
+        limit = max(cfg.max_shift_px, cfg.max_shift_frac * float(edge_lengths(c0).min()))
         if moved > limit:
             return RefineResult(None, score, False, f"a corner moved {moved:.1f} px (limit {limit:.1f})", iters)
         if cov is not None:  # stage px (the fine stage works in working px) -> frame px
-            cov = cov * (cfg.cov_scale / to_work_scale) ** 2
+            cov = cov * (cfg.cov_scale / float(to_work[0, 0])) ** 2
         return RefineResult(new, score, True, "", iters, kname, H=H_f, inliers=inliers, corner_cov=cov)
 
     def _setup(self, gray: np.ndarray, c0: np.ndarray, lens=None):
