@@ -258,14 +258,14 @@ def _fused_path(log: FrameLog, intr, width_m, height_m, mode, fusion_window, fus
     chosen, ok, rates = choose_gate(fz.score, int(found.sum()), gates, max_reject)
     rejected = np.zeros(n, bool)
     half = max(int(fusion_window) // 2, 1)
-    for _ in range(REFIT_ROUNDS):
+    for refits in range(REFIT_ROUNDS + 1):
         # the rejected frames leave their neighbours' fits (only the windows that held one change);
         # a frame is kept only when its score after that is within the gate too (a decoy that a
         # window had followed while its neighbours were in it stands out once they are fitted without it)
         new = np.isfinite(fz.score) & (fz.score > chosen) & ~rejected
-        if not new.any():
-            break
         rejected |= new
+        if not new.any() or refits == REFIT_ROUNDS:
+            break  # the last round's rejections get no refit
         near = found & (np.min(np.abs(f[:, None] - f[new][None]), axis=1) <= 2 * half)
         fz2 = fuse_poses(f, corners, sig, intr, width_m, height_m, mode, fusion_window, fusion_degree,
                          exclude=rejected, only=near)
@@ -273,7 +273,6 @@ def _fused_path(log: FrameLog, intr, width_m, height_m, mode, fusion_window, fus
             arr = getattr(fz, fld.name)
             if isinstance(arr, np.ndarray) and arr.shape[:1] == (n,):
                 arr[near] = getattr(fz2, fld.name)[near]
-    rejected |= np.isfinite(fz.score) & (fz.score > chosen)  # after the last round, without another refit
     p = fz.position_m.copy()
     inlier = found & np.isfinite(fz.score) & ~rejected
     for i in np.flatnonzero(found):
