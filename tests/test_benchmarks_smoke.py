@@ -82,3 +82,21 @@ def test_bench_polish_smoke(tiny_learned_model, tmp_path):
     assert set(data["variants"]) == {"polish (default)", "no polish"}
     for v in data["variants"].values():
         assert {"ms", "found", "corner_rms_px_median", "ratio_median"} <= set(v)
+
+
+def test_bench_breakdown_smoke(tiny_learned_model, tmp_path):
+    """A few frames with and without the marker: every part is reported, the parts and the rest
+    add up to the whole path's mean, and the proposer ran at least once a frame."""
+    out = tmp_path / "b.json"
+    r = subprocess.run([sys.executable, str(REPO / "benchmarks" / "bench_breakdown.py"), "--model",
+                        str(tiny_learned_model), "--frames", "3", "--absent", "2", "--json", str(out)],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    data = json.loads(out.read_text())
+    for key in ("present", "absent"):
+        parts = data[key]["parts"]
+        assert set(parts) == {"proposer", "patch network", "refine", "screen", "polish", "keypoints near",
+                              "range model", "rest"}
+        assert parts["proposer"]["calls_per_frame"] >= 1.0
+        total = sum(p["mean_ms"] for p in parts.values())
+        assert total == pytest.approx(data[key]["whole_ms"]["mean"], rel=1e-6)
