@@ -10,7 +10,9 @@ defaults (the row "default"), and its ``frames.jsonl`` replayed through
 Columns: decoys rejected (or missed), good frames lost, per-frame position error of the kept
 good frames (median / p90, mm) before fusion (each frame's own pose) and after, the Cramer-Rao
 bound of each (one frame's four corners / the fusion window's corners, for the measured corner
-noise), the smoothed path's RMS over the radius, and the 1-sigma coverage of the fused sigmas.
+noise), the smoothed path's RMS over the radius, the unsmoothed path's (``raw_rms_over_radius``) and its
+slow part (``slow_rms_over_radius``: the RMS of the 31-frame running mean of the error, what no
+smoother of that span removes), and the 1-sigma coverage of the fused sigmas.
 
     python benchmarks/trajectory_fusion.py --model RUN/marker.onnx [--frames 300] [--out DIR]
 """
@@ -29,6 +31,7 @@ REPO = Path(__file__).resolve().parents[1]
 CAMERA_SETS = [(1.5, 0.3), (1.5, 0.5), (1.5, 0.8), (2.0, 0.3), (2.0, 0.5), (2.0, 0.8), (3.0, 0.3), (3.0, 0.5),
                (3.0, 0.8)]
 OBJECT_SETS = [(1.5, 0.3), (2.5, 0.5)]  # (depth of the path's centre, radius) in the camera frame
+SLOW_SPAN = 31  # frames: the slow error is the running mean of the position error over this span
 
 
 def load_log(frames_jsonl: Path, cam):
@@ -47,6 +50,16 @@ def load_log(frames_jsonl: Path, cam):
     return log, np.asarray(raw)
 
 
+def slow_rms(err, keep, span: int = SLOW_SPAN) -> float:
+    """RMS of the ``span``-frame running mean of the position errors ``err (N, 3)`` over the
+    ``keep`` frames: the slow part of the error, which no smoother of that span removes."""
+    e = np.where(keep[:, None], err, np.nan)
+    n, h = len(e), span // 2
+    lp = np.array([np.nanmean(e[max(0, i - h):i + h + 1], axis=0) if keep[max(0, i - h):i + h + 1].any()
+                   else np.full(3, np.nan) for i in range(n)])
+    return float(np.sqrt(np.nanmean(np.sum(lp ** 2, axis=1))))
+
+
 def evaluate(tr, truth, bad, radius):
     p = tr.trajectory.raw
     inl = tr.trajectory.gate.inlier
@@ -60,7 +73,9 @@ def evaluate(tr, truth, bad, radius):
            "pos_med_mm": float(np.median(e[keep]) * 1000), "pos_p90_mm": float(np.percentile(e[keep], 90) * 1000),
            "smoothed_rms_over_radius": float(np.sqrt(np.nanmean(es[good] ** 2)) / radius) if np.isfinite(es).any()
            else None,
-           "gate": tr.trajectory.gate.chosen_gate, "gate_ok": tr.trajectory.gate.gate_ok}
+           "gate": tr.trajectory.gate.chosen_gate, "gate_ok": tr.trajectory.gate.gate_ok,
+           "raw_rms_over_radius": float(np.sqrt(np.mean(np.sum((p - truth)[keep] ** 2, axis=1))) / radius),
+           "slow_rms_over_radius": slow_rms(p - truth, keep) / radius}
     s = tr.sigma_m
     if np.isfinite(s[keep]).any():
         z = np.abs(p[keep] - truth[keep]) / s[keep]
@@ -170,6 +185,7 @@ def main() -> int:
         for vname, res in d.items():
             print(f"   {vname:48s} decoys {res['decoys_rejected']:.2f} lost {100*res['good_lost']:.1f}% pos "
                   f"{res['pos_med_mm']:.1f}/{res['pos_p90_mm']:.1f} mm smoothed {100*(res['smoothed_rms_over_radius'] or np.nan):.2f}% "
+                  f"raw {100*res['raw_rms_over_radius']:.2f}% slow {100*res['slow_rms_over_radius']:.2f}% "
                   f"cov1 {res.get('coverage_1sigma', float('nan')):.2f} ({res['ms_per_frame_path']} ms/frame)",
                   file=sys.stderr)
     table = {"frames": args.frames, "corrupt": args.corrupt, "model": args.model, "rows": rows}
