@@ -91,6 +91,8 @@ def main() -> int:
     ap.add_argument("--corrupt", type=float, default=0.05)
     ap.add_argument("--seed", type=int, default=7)
     ap.add_argument("--quick", action="store_true", help="one camera and one object sequence")
+    ap.add_argument("--supersample", type=int, default=1,
+                    help="draw the marker on an s x finer grid, area-averaged (SceneConfig.supersample; default 1)")
     ap.add_argument("--out", default="/tmp/markerdepth_bench_fusion")
     ap.add_argument("--json", help="also write the table as JSON here")
     args = ap.parse_args()
@@ -109,7 +111,7 @@ def main() -> int:
     tpl = cv2.imread(str(REPO / "src/markerdepth/assets/default_marker.png"), cv2.IMREAD_COLOR)
     W, H = 0.40, 0.30
     cfg = SceneConfig(image_size=(640, 480), distractors=(1, 3), occlusion_prob=0.0, motion_blur_prob=0.1,
-                      noise_sigma=(0.0, 3.0), jpeg_quality=(80, 95))
+                      noise_sigma=(0.0, 3.0), jpeg_quality=(80, 95), supersample=args.supersample)
     intr = intrinsics_from_hfov(62.0, 640, 480)
     camera = Camera.from_hfov(62.0, 640, 480)
     sets = [("camera", d, r) for d, r in CAMERA_SETS] + [("object", d, r) for d, r in OBJECT_SETS]
@@ -188,7 +190,8 @@ def main() -> int:
                   f"raw {100*res['raw_rms_over_radius']:.2f}% slow {100*res['slow_rms_over_radius']:.2f}% "
                   f"cov1 {res.get('coverage_1sigma', float('nan')):.2f} ({res['ms_per_frame_path']} ms/frame)",
                   file=sys.stderr)
-    table = {"frames": args.frames, "corrupt": args.corrupt, "model": args.model, "rows": rows}
+    table = {"frames": args.frames, "corrupt": args.corrupt, "model": args.model, "supersample": args.supersample,
+             "rows": rows}
     print(json.dumps(table, indent=1))
     if args.json:
         Path(args.json).write_text(json.dumps(table, indent=1) + "\n")

@@ -79,14 +79,19 @@ def _alpha_source(quad: np.ndarray, shift: np.ndarray) -> tuple[np.ndarray, int,
 
 
 def warp_to_quad(src: torch.Tensor | None, quad: np.ndarray, width: int, height: int,
-                 color: tuple[float, float, float] | None = None) -> Patch | None:
+                 color: tuple[float, float, float] | None = None, supersample: int = 1) -> Patch | None:
     """Warp picture ``src`` ``(1, 3, h, w)`` so its outline lands on ``quad`` ``(4, 2)`` px (kornia).
 
     Used for the marker (and its frame): exact to the project's pixel convention.
     ``src=None`` with ``color`` paints a flat colour instead. Returns ``None`` when the quad
-    misses the ``width x height`` image.
+    misses the ``width x height`` image. ``supersample`` ``s > 1``: drawn on an ``s`` times finer
+    grid and area-averaged (each image pixel the mean of its ``s x s`` samples, as a camera's
+    pixel integrates the light over its area) instead of one bilinear sample per pixel, whose
+    error depends on the quad's sub-pixel phase (:func:`supersampled`).
     """
     quad = np.asarray(quad, np.float64).reshape(4, 2)
+    if supersample > 1:
+        return supersampled(lambda q, w, h: warp_to_quad(src, q, w, h, color), quad, width, height, supersample)
     local = _local_frame(quad, width, height)
     if local is None:
         return None
@@ -104,6 +109,31 @@ def warp_to_quad(src: torch.Tensor | None, quad: np.ndarray, width: int, height:
     alpha = warp_perspective(ones, torch.from_numpy(mm).float().unsqueeze(0), dsize, mode="bilinear",
                              padding_mode="zeros", align_corners=True)[0, 0].numpy()
     return Patch(col, alpha, x0, y0)
+
+
+def supersampled(draw, quad: np.ndarray, width: int, height: int, s: int) -> Patch | None:
+    """``draw(quad, width, height) -> Patch`` run on an ``s`` times finer grid (pixel ``i`` of the
+    image covers fine pixels ``s i .. s i + s - 1``: fine coordinate ``(x + 0.5) s - 0.5``), its
+    colour and alpha area-averaged back to image pixels (the colour weighted by the alpha, so
+    that each image pixel holds the mean light of its covered part). None when it misses."""
+    local = _local_frame(quad, width, height)
+    if local is None:
+        return None
+    (x0, y0, x1, y1), _ = local
+    fine = (quad - [x0, y0] + 0.5) * s - 0.5
+    p = draw(fine, (x1 - x0) * s, (y1 - y0) * s)
+    if p is None:
+        return None
+    bh, bw = (y1 - y0) * s, (x1 - x0) * s
+    col = np.zeros((bh, bw, 3), np.float32)
+    alpha = np.zeros((bh, bw), np.float32)
+    ys, xs = p.box
+    alpha[ys, xs] = p.alpha
+    col[ys, xs] = p.color * p.alpha[..., None]
+    a = cv2.resize(alpha, (x1 - x0, y1 - y0), interpolation=cv2.INTER_AREA)
+    c = cv2.resize(col, (x1 - x0, y1 - y0), interpolation=cv2.INTER_AREA)
+    c = np.where(a[..., None] > 1e-6, c / np.maximum(a, 1e-6)[..., None], 0.0).astype(np.float32)
+    return Patch(c, a, x0, y0)
 
 
 def warp_to_quad_fast(src_u8: np.ndarray, quad: np.ndarray, width: int, height: int) -> Patch | None:

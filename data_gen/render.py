@@ -66,6 +66,8 @@ class SceneConfig:
     max_vignette: float = 0.35
     max_illumination: float = 0.35   # smooth light gradient strength
     max_template_side: int = 1280    # larger templates are shrunk once at start
+    supersample: int = 1             # the marker (and its frame) drawn on an s x finer grid and area-averaged
+    # (a camera's pixel integrates its area; 1: one bilinear sample per pixel, as the networks were trained)
     camera: dict | None = None       # a real camera (markerdepth.geometry.camera.Camera.to_dict() at image_size): its
     # intrinsics and lens; the scene is drawn for the ideal camera and seen through the lens (corners_px raw).
     # hfov_deg then scales its focal lengths (a spread around the camera's own angle of view)
@@ -107,6 +109,8 @@ def check_config(cfg: SceneConfig) -> SceneConfig:
                  "max_vignette", "max_illumination"):
         if not float(getattr(cfg, name)) >= 0:
             raise InputError(f"{name}: {getattr(cfg, name)} must be >= 0")
+    if not 1 <= int(cfg.supersample) <= 8 or int(cfg.supersample) != cfg.supersample:
+        raise InputError(f"supersample: {cfg.supersample} must be a whole number from 1 to 8")
     if int(cfg.max_template_side) < 16:
         raise InputError(f"max_template_side: {cfg.max_template_side} must be at least 16")
     if cfg.camera is not None:
@@ -346,17 +350,18 @@ class SceneRenderer:
             colour = tuple(bg.wall_color(rng) / 255.0) if rng.random() < 0.5 else tuple(rng.uniform(0, 1, 3))
             fq = self._project(pose, intr, margin)
             wood_tex = to_tensor(np.clip(bg.wood(rng, 64, 64), 0, 255).astype(np.uint8)) if rng.random() < 0.35 else None
-            frame = warp_to_quad(wood_tex, fq, W, H, color=colour)
+            frame = warp_to_quad(wood_tex, fq, W, H, color=colour, supersample=int(cfg.supersample))
             layers = [frame]
             if rng.random() < 0.4:  # passe-partout (mat) between frame and picture
                 mat_col = tuple(np.clip(rng.uniform(0.75, 1.0) + rng.normal(0, 0.03, 3), 0, 1))
                 layers.append(warp_to_quad(None, self._project(pose, intr, margin * rng.uniform(0.3, 0.7)),
-                                           W, H, color=mat_col))
+                                           W, H, color=mat_col, supersample=int(cfg.supersample)))
             shadow_src = frame
         else:
             layers = []
-        level = self._level_for(quad)
-        patch = warp_to_quad(level, quad, W, H)
+        ss = int(cfg.supersample)
+        level = self._level_for((quad + 0.5) * ss - 0.5)
+        patch = warp_to_quad(level, quad, W, H, supersample=ss)
         if rng.random() < cfg.shadow_prob:
             src = shadow_src if shadow_src is not None else patch
             if src is not None:

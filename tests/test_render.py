@@ -274,3 +274,47 @@ def test_a_large_marker_seen_close_never_puts_its_frame_behind_the_camera():
     for i in range(40):
         img, lab = ren.render_index(i)
         assert img.shape == (640, 800, 3) and len(lab["corners_px"]) == 4
+
+
+def _exact_coverage(quad: np.ndarray, w: int, h: int, sub: int = 32) -> np.ndarray:
+    """Each pixel's covered share of a convex clockwise (y down) quad, from ``sub x sub`` point samples."""
+    o = (np.arange(sub) + 0.5) / sub - 0.5
+    ys, xs = np.mgrid[0:h, 0:w]
+    px = np.broadcast_to(xs[:, :, None, None] + o[None, None, None, :], (h, w, sub, sub)).reshape(h, w, -1)
+    py = np.broadcast_to(ys[:, :, None, None] + o[None, None, :, None], (h, w, sub, sub)).reshape(h, w, -1)
+    inside = np.ones(px.shape, bool)
+    for k in range(4):
+        a, b = quad[k], quad[(k + 1) % 4]
+        inside &= (b[0] - a[0]) * (py - a[1]) - (b[1] - a[1]) * (px - a[0]) >= 0
+    return inside.mean(-1)
+
+
+def test_supersampled_warp_integrates_each_pixels_area():
+    """``supersample``: each pixel's alpha is the share of its area the quad covers (as a camera's
+    pixel integrates its light), within 0.01 at every pixel of a perspective quad at 8x (one bilinear
+    sample per pixel: 0.09 off at a corner), and the alpha's total and centroid are the quad's area
+    and centroid; the colour of a flat quad is its colour wherever it covers; the labels of a
+    supersampled scene are the same."""
+    quad = np.array([[10.3, 8.7], [50.6, 12.2], [47.1, 55.4], [6.8, 44.9]])
+    p = warp_to_quad(None, quad, 64, 64, color=(0.2, 0.6, 0.9), supersample=8)
+    alpha = np.zeros((64, 64), np.float32)
+    alpha[p.box] = p.alpha
+    exact = _exact_coverage(quad, 64, 64, 64)
+    assert np.abs(alpha - exact).max() < 0.01
+    one = warp_to_quad(None, quad, 64, 64, color=(0.2, 0.6, 0.9))
+    alpha1 = np.zeros((64, 64), np.float32)
+    alpha1[one.box] = one.alpha
+    assert np.abs(alpha1 - exact).max() > 0.05
+    area, centroid = polygon_area_centroid(quad)
+    assert alpha.sum() == pytest.approx(area, rel=2e-3)
+    ys, xs = np.mgrid[0:64, 0:64]
+    np.testing.assert_allclose([(xs * alpha).sum() / alpha.sum(), (ys * alpha).sum() / alpha.sum()], centroid, atol=0.01)
+    covered = p.alpha > 0.01
+    np.testing.assert_allclose(p.color[covered], np.broadcast_to([0.2, 0.6, 0.9], p.color[covered].shape), atol=1e-4)
+    cfg = clean_config(blur_prob=0.0, motion_blur_prob=0.0, noise_sigma=(0.0, 0.0))
+    a = SceneRenderer(textured_template(), W_M, H_M, cfg, seed=2).render_index(0)
+    b = SceneRenderer(textured_template(), W_M, H_M, SceneConfig(**{**cfg.__dict__, "supersample": 4}), seed=2).render_index(0)
+    assert a[1]["corners_px"] == b[1]["corners_px"]
+    assert 0 < np.abs(a[0].astype(float) - b[0].astype(float)).mean() < 3.0
+    with pytest.raises(InputError, match="supersample"):
+        SceneRenderer(textured_template(), W_M, H_M, SceneConfig(supersample=0))
