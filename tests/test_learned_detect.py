@@ -212,6 +212,28 @@ def test_self_similar_turns():
     assert self_similar_turns(np.full((40, 40), 128, np.uint8)) == ()
 
 
+def test_a_wrong_turn_of_a_tag_is_refused_however_well_it_refines():
+    """Robust weights can drop the few code cells that tell a tag's turns apart, so a fit in the
+    wrong quarter turn may refine to a correlation near 1; such a fit is refused because one of
+    its outline's other labellings explains the frame better (unweighted), and the right one is kept."""
+    global TPL
+    tag, saved = _tag_template(), TPL
+    try:
+        TPL = tag
+        q = _quad(320, 240, 170, 170, skew=6)
+        img = cv2.GaussianBlur(_scene([q], seed=4), (0, 0), 0.8)
+        gray = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+        det = _detector(PerfectProposer([q], (640, 480)), region_keypoints=False)
+        for k in (1, 3):  # the outline labelled from another corner
+            raw = det.refiner.refine(gray, np.roll(q, -k, axis=0))
+            fit = det._fit(gray, np.roll(q, -k, axis=0), 0.8)
+            assert fit.corners is None and "self-similar marker" in fit.why, (raw.ecc, fit.why)
+        right = det._fit(gray, q, 0.8)
+        assert right.corners is not None and _rms(right.corners, q) < 17, right.why
+    finally:
+        TPL = saved
+
+
 def test_a_turned_tag_proposed_with_relabelled_corners_is_found():
     """The proposer (trained on small rolls) proposes a tag seen upside down with its corners in
     the wrong order: the direct refinement fails, the relabelled corners are screened, and the

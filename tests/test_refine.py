@@ -382,3 +382,36 @@ def test_polish_refuses_an_unknown_blur_name():
     r.blur = "smear9"
     with pytest.raises(InputError, match="smear9"):
         ref.polish(frame, r)
+
+
+def test_two_level_pictures_are_told_from_photographs():
+    """A printed tag and a chessboard are two-level (no tone curve is fitted for them: it is not
+    identifiable); the bundled photograph, a gradient and a three-level picture are not."""
+    from markerdepth.detect._refine_core import two_level
+
+    tag = cv2.aruco.generateImageMarker(cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_APRILTAG_36h11), 0, 200)
+    chess = ((np.indices((70, 90)) // 10).sum(0) % 2 * 255).astype(np.uint8)
+    assert two_level(tag) and two_level(cv2.cvtColor(chess, cv2.COLOR_GRAY2BGR))
+    assert two_level(cv2.resize(tag, (150, 150), interpolation=cv2.INTER_AREA))  # a few grey edge pixels
+    assert not two_level(default_template())
+    assert not two_level(np.tile(np.arange(256, dtype=np.uint8), (40, 1)))
+    assert not two_level(np.repeat(np.array([0, 128, 255], np.uint8), 300).reshape(30, 30))
+    assert QuadRefiner(cv2.cvtColor(tag, cv2.COLOR_GRAY2BGR)).tone is False
+    assert QuadRefiner(default_template()).tone is True
+
+
+def test_warp_marginal_is_the_inverses_warp_block_and_survives_collinear_appearance():
+    """``_warp_marginal(M)`` is ``inv(M)[:8, :8]`` for a well-conditioned normal matrix, and for
+    one whose appearance columns are collinear (a duplicated column) it is the marginal of the
+    same problem without the duplicate, where ``inv`` is round-off."""
+    from markerdepth.detect.refine import _warp_marginal
+
+    rng = np.random.default_rng(0)
+    J = rng.normal(size=(400, 13))
+    M = J.T @ J
+    np.testing.assert_allclose(_warp_marginal(M), np.linalg.inv(M)[:8, :8], rtol=1e-9, atol=1e-12)
+    Jd = np.concatenate([J, J[:, 9:10] * 2.0], 1)  # an appearance column twice (scaled)
+    np.testing.assert_allclose(_warp_marginal(Jd.T @ Jd), np.linalg.inv(M)[:8, :8], rtol=1e-6, atol=1e-12)
+    Jw = J.copy()
+    Jw[:, 3] = 0.0  # a warp parameter the data do not see
+    assert _warp_marginal(Jw.T @ Jw) is None or not np.all(np.isfinite(_warp_marginal(Jw.T @ Jw)))

@@ -340,7 +340,9 @@ def test_onnx_export_matches_torch(method):
         ref = mod(corners[:b], intr[:b])
         for key, val in zip(POSE_KEYS, got):
             assert val.shape == tuple(ref[key].shape), key
-            atol = 2e-3 if key in ANGLE_KEYS else 1e-5  # degrees near 0 vs unitless/metres
+            # degrees near 0; the rotation's float32 entries (a pose solved through the homography: on an
+            # AMD EPYC one entry of 576 differed by 1.6e-5 between torch and ONNX Runtime); metres
+            atol = 2e-3 if key in ANGLE_KEYS else 5e-5 if key == "R" else 1e-5
             np.testing.assert_allclose(val, ref[key].numpy(), rtol=1e-4, atol=atol, err_msg=key)
         # and float32 is still close to the float64 ground truth
         np.testing.assert_allclose(got[2], [d["range_m"] for d in data["truth"][:b]], rtol=1e-3)

@@ -40,6 +40,27 @@ def lsq(A: np.ndarray, y: np.ndarray) -> np.ndarray:
     return lsq_normal(A.T @ A, A.T @ y)
 
 
+def two_level(img: np.ndarray, min_mid: float = 0.25) -> bool:
+    """Whether a uint8 picture ``(h, w)`` or ``(h, w, C)`` is two-level (a printed tag, a
+    chessboard, also resampled: its edges' grey pixels are 3 % of a 150 px tag): fewer than
+    ``min_mid`` of its pixels lie more than a tenth of its range away from both of its two most
+    common levels (a photograph: most of them). On such a picture a tone curve is not identifiable
+    (its square is an affine function of itself, up to the edge pixels), and fitting one makes the
+    appearance model, and with it the warp's steps, ill-conditioned."""
+    g = img.astype(np.float32)
+    g = g.mean(axis=2) if g.ndim == 3 else g
+    lo, hi = float(np.percentile(g, 1)), float(np.percentile(g, 99))
+    if hi - lo < 1.0:
+        return True
+    tol = 0.1 * (hi - lo)
+    hist = np.histogram(g, bins=16, range=(lo, hi + 1e-3))[0]
+    edges = np.linspace(lo, hi + 1e-3, 17)
+    top = np.argsort(-hist)[:2]
+    centres = [0.5 * (edges[k] + edges[k + 1]) for k in top]
+    mid = np.all([np.abs(g - c) > tol for c in centres], axis=0)
+    return float(mid.mean()) < min_mid
+
+
 def blur_bank() -> list[tuple[str, np.ndarray, float]]:
     """Candidate linear motion-blur kernels ``(name, kernel (k, k) float32, reach px)``,
     template pixels: 4 directions x 3 lengths."""
@@ -62,7 +83,8 @@ class Level:
     the template. ``pts``, ``xn``, ``yn``, ``border`` and the prepared arrays are per candidate.
     """
 
-    def __init__(self, img: np.ndarray, full_w: int, full_h: int, n_candidates: int):
+    def __init__(self, img: np.ndarray, full_w: int, full_h: int, n_candidates: int, tone: bool = True):
+        self.tone = bool(tone)  # the tone-curve columns (T^2) of the basis; False: zeros (not identifiable)
         img = img.astype(np.float32) * np.float32(1 / 255)
         self.img = img[:, :, None] if img.ndim == 2 else img
         self.h, self.w, self.C = self.img.shape
@@ -99,7 +121,7 @@ class Level:
         its reflectance), then an offset and a linear additive gradient (always the last
         :data:`N_AFFINE` columns). ``(n, 4C + 3)``, or ``(n, 2C + 3)`` without the gain gradient."""
         x, y = self.xn[idx, None], self.yn[idx, None]
-        parts = [T, T * T] + ([T * x, T * y] if gain_gradient else [])
+        parts = [T, T * T if self.tone else np.zeros_like(T)] + ([T * x, T * y] if gain_gradient else [])
         return np.concatenate(parts + [np.ones((len(idx), 1), np.float32), x, y], 1)
 
     def prepared(self, sigma: float, kernel_name: str = "", kernel: np.ndarray | None = None):

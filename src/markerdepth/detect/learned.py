@@ -245,6 +245,8 @@ class LearnedDetector:
         correlation at the fit must beat every slipped copy's by ``slip_margin``. A better
         copy is refined and checked once more; a tie refuses the candidate (a repetitive
         marker whose true place cannot be told)."""
+        if fit.corners is not None and self.turns:
+            fit = self._turn_checked(gray, fit, lens)
         if fit.corners is None or not self.moves:
             return fit
         for attempt in range(2):
@@ -264,6 +266,20 @@ class LearnedDetector:
             break
         return Fit(None, fit.ecc, f"repetitive pattern: a slipped copy fits as well (correlation "
                                   f"{best:.3f} against {own:.3f})")
+
+    def _turn_checked(self, gray: np.ndarray, fit: Fit, lens=None) -> Fit:
+        """``fit`` refused when one of its outline's other labellings (``turns``: a tag's quarter
+        turns) explains the frame as well, unweighted: robust weights can drop the few cells that
+        tell the turns apart, so a wrong turn may refine to a correlation of 0.99 (seen on a
+        pasted tag whose right turn had failed)."""
+        own = self.refiner.screen(gray, fit.ideal, weighted=False, lens=lens)
+        own = -1.0 if own is None else own
+        for k in self.turns:
+            sc = self.refiner.screen(gray, np.roll(fit.ideal, -k, axis=0), weighted=False, lens=lens)
+            if sc is not None and sc > own - self.config.slip_margin:
+                return Fit(None, fit.ecc, f"self-similar marker: its outline turned by {90 * k} deg fits as well "
+                                          f"(unweighted correlation {sc:.3f} against {own:.3f})")
+        return fit
 
     def _slip_scores(self, gray: np.ndarray, ideal: np.ndarray, lens):
         """``(unweighted correlation at the fit, the best slipped copy's, that copy's ideal corners)``."""

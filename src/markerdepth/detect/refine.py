@@ -55,7 +55,7 @@ import numpy as np
 from ..errors import InputError
 from ..geometry.planar import (apply_homography as apply_h, edge_lengths, homography_4pt, picture_outline as outline,
                                turn_crosses)
-from ._refine_core import N_AFFINE, Level, blur_bank, edge_distance, lsq, lsq_normal, scale_px
+from ._refine_core import N_AFFINE, Level, blur_bank, edge_distance, lsq, lsq_normal, scale_px, two_level
 
 
 @dataclass
@@ -176,6 +176,27 @@ def _solve_normal(M: np.ndarray, rhs: np.ndarray) -> np.ndarray | None:
             return None
 
 
+def _warp_marginal(M: np.ndarray) -> np.ndarray | None:
+    """The warp block ``(8, 8)`` of ``M^-1`` for a normal matrix ``M`` (warp parameters first,
+    then appearance): the inverse of the Schur complement ``A - B D^+ B^T``, the appearance block
+    ``D`` pseudo-inverted. The same as ``inv(M)[:8, :8]`` when ``M`` is well conditioned, and
+    still right when appearance columns are collinear (a two-level template, whose square is an
+    affine function of itself): there ``inv(M)`` amplifies round-off into the warp block (a
+    pasted tag's corner sigma came out 19 px on one CPU and under 3 px on another). None when
+    the warp itself is not determined."""
+    A, B, D = M[:8, :8], M[:8, 8:], M[8:, 8:]
+    if D.size:
+        ev, V = np.linalg.eigh(0.5 * (D + D.T))
+        keep = ev > 1e-10 * max(float(ev.max()), 1e-300)
+        D_pinv = (V[:, keep] / ev[keep]) @ V[:, keep].T
+        A = A - B @ D_pinv @ B.T
+    try:
+        out = np.linalg.inv(0.5 * (A + A.T))
+    except np.linalg.LinAlgError:
+        return None
+    return out if np.all(np.isfinite(out)) else None
+
+
 def quad_problem(corners: np.ndarray, min_side: float) -> str:
     """'' when ``corners (4, 2)`` is a convex TL TR BR BL quad with sides >= ``min_side``, else why not."""
     if not np.all(turn_crosses(corners) > 0):
@@ -222,6 +243,7 @@ class QuadRefiner:
         self.th, self.tw = t.shape[:2]
         self.outline = outline(self.tw, self.th)
         self.levels: list[Level] = []
+        self.tone = not two_level(t)  # a two-level template (a tag) gets no tone curve: not identifiable
         k = 0
         while True:
             f = 2.0 ** (-k / 2)
@@ -229,7 +251,8 @@ class QuadRefiner:
             if k and min(lw, lh) < 6:
                 break
             img = t if k == 0 else cv2.resize(t, (lw, lh), interpolation=cv2.INTER_AREA)
-            self.levels.append(Level(img, self.tw, self.th, 2 * max(self.config.max_pixels, self.config.polish_pixels)))
+            self.levels.append(Level(img, self.tw, self.th, 2 * max(self.config.max_pixels, self.config.polish_pixels),
+                                     tone=self.tone))
             k += 1
         self._bank = blur_bank()  # linear streaks
         self._max_reach = max(max(r for _, _, r in self._bank), 3.6)
@@ -563,10 +586,10 @@ class QuadRefiner:
         if dof < 1.0:
             return None
         s2 = float(wv @ (res.astype(np.float64) ** 2)) / dof
-        try:
-            cov_p = s2 * np.linalg.inv(M)[:8, :8]
-        except np.linalg.LinAlgError:
+        cov_p = _warp_marginal(M)
+        if cov_p is None:
             return None
+        cov_p = s2 * cov_p
         G = QuadRefiner._corner_jacobian(H_s, lvl, corners_l)
         cov = G @ cov_p @ G.T
         cov = 0.5 * (cov + cov.T)
