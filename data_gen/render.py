@@ -344,22 +344,22 @@ class SceneRenderer:
         cfg = self.config
         W, H = cfg.image_size
         quad = self._project(pose, intr)
+        ss = int(cfg.supersample)
         shadow_src = None
         margin = rng.uniform(0.03, 0.12) * min(self.width_m, self.height_m)
         if rng.random() < cfg.frame_prob and self._in_front(pose, margin):
             colour = tuple(bg.wall_color(rng) / 255.0) if rng.random() < 0.5 else tuple(rng.uniform(0, 1, 3))
             fq = self._project(pose, intr, margin)
             wood_tex = to_tensor(np.clip(bg.wood(rng, 64, 64), 0, 255).astype(np.uint8)) if rng.random() < 0.35 else None
-            frame = warp_to_quad(wood_tex, fq, W, H, color=colour, supersample=int(cfg.supersample))
+            frame = warp_to_quad(wood_tex, fq, W, H, color=colour, supersample=ss)
             layers = [frame]
             if rng.random() < 0.4:  # passe-partout (mat) between frame and picture
                 mat_col = tuple(np.clip(rng.uniform(0.75, 1.0) + rng.normal(0, 0.03, 3), 0, 1))
                 layers.append(warp_to_quad(None, self._project(pose, intr, margin * rng.uniform(0.3, 0.7)),
-                                           W, H, color=mat_col, supersample=int(cfg.supersample)))
+                                           W, H, color=mat_col, supersample=ss))
             shadow_src = frame
         else:
             layers = []
-        ss = int(cfg.supersample)
         level = self._level_for((quad + 0.5) * ss - 0.5)
         patch = warp_to_quad(level, quad, W, H, supersample=ss)
         if rng.random() < cfg.shadow_prob:
