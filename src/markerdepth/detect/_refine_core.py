@@ -53,8 +53,7 @@ def two_level(img: np.ndarray, min_mid: float = 0.25) -> bool:
     if hi - lo < 1.0:
         return True
     tol = 0.1 * (hi - lo)
-    hist = np.histogram(g, bins=16, range=(lo, hi + 1e-3))[0]
-    edges = np.linspace(lo, hi + 1e-3, 17)
+    hist, edges = np.histogram(g, bins=16, range=(lo, hi + 1e-3))
     top = np.argsort(-hist)[:2]
     centres = [0.5 * (edges[k] + edges[k + 1]) for k in top]
     mid = np.all([np.abs(g - c) > tol for c in centres], axis=0)
