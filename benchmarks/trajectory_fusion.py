@@ -91,6 +91,8 @@ def main() -> int:
     ap.add_argument("--corrupt", type=float, default=0.05)
     ap.add_argument("--seed", type=int, default=7)
     ap.add_argument("--quick", action="store_true", help="one camera and one object sequence")
+    ap.add_argument("--only", action="append", default=[], metavar="TEXT",
+                    help="run only the sequences whose name holds TEXT (e.g. 'camera 3 m'; repeatable)")
     ap.add_argument("--supersample", type=int, default=1,
                     help="draw the marker on an s x finer grid, area-averaged (SceneConfig.supersample; default 1)")
     ap.add_argument("--out", default="/tmp/markerdepth_bench_fusion")
@@ -128,9 +130,11 @@ def main() -> int:
         "fused, poly, gate 6 only": dict(fusion="window", smooth="poly", gates=(6.0,)),
     }
     rows = []
-    for mode, depth, radius in sets:
+    for index, (mode, depth, radius) in enumerate(sets):
         name = f"{mode} {depth:g} m r {radius:g} m"
-        seed = args.seed + len(rows)
+        seed = args.seed + index  # a sequence's seed does not depend on which others run
+        if args.only and not any(text in name for text in args.only):
+            continue
         ren = SceneRenderer(tpl, W, H, cfg, seed=seed)
         if mode == "camera":
             truth = circle_path(args.frames, radius, (0.0, 0.0, depth))
