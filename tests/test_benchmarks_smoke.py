@@ -100,3 +100,25 @@ def test_bench_breakdown_smoke(tiny_learned_model, tmp_path):
         assert parts["proposer"]["calls_per_frame"] >= 1.0
         total = sum(p["mean_ms"] for p in parts.values())
         assert total == pytest.approx(data[key]["whole_ms"]["mean"], rel=1e-6)
+
+
+def test_bench_keystone_smoke(tmp_path):
+    """Two distances, three frames each, the bundled marker and the runtime's refiner settings:
+    every row has its keystone means, standard errors and tilts, and the table is printed."""
+    out = tmp_path / "k.json"
+    r = subprocess.run([sys.executable, str(REPO / "benchmarks" / "bench_keystone.py"), "--distances", "2.0:2.4:0.4",
+                        "--frames", "3", "--json", str(out)], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "| distance m | width px |" in r.stdout
+    data = json.loads(out.read_text())
+    assert [row["distance_m"] for row in data["rows"]] == [2.0, 2.4]
+    for row in data["rows"]:
+        assert row["fitted"] >= 2
+        assert {"tb_mean_px", "tb_se_px", "lr_mean_px", "tb_tilt_deg", "corner_rms_px_median"} <= set(row)
+        assert abs(row["tb_mean_px"]) < 2.0 and row["corner_rms_px_median"] < 1.0  # sub-pixel fits of a clean face-on marker
+
+
+def test_bench_keystone_refuses_bad_distances():
+    r = subprocess.run([sys.executable, str(REPO / "benchmarks" / "bench_keystone.py"), "--distances", "3:2:0.1"],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "--distances" in r.stderr
