@@ -28,7 +28,6 @@ import argparse
 import math
 import sys
 
-import cv2
 import numpy as np
 
 from _common import default_marker, md_table, num, write_json
