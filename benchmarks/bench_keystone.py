@@ -17,7 +17,7 @@ horizontal axis, ``tb / (w_px h_m / Z)`` radians; ``lr``: about the vertical one
 corners' RMS error. A mean keystone error several standard errors from 0 is a bias of the
 refiner that no averaging over frames removes.
 
-    python benchmarks/bench_keystone.py [--model RUN/marker.onnx] [--supersample 4] [--json OUT]
+    python benchmarks/bench_keystone.py [--model RUN/marker.onnx] [--supersample 4] [--refine JSON] [--json OUT]
 
 Without ``--model`` the bundled default marker and ``RefineConfig()`` (the runtime's defaults);
 with it, the model file's template and refiner settings; ``--template`` another picture.
@@ -25,6 +25,7 @@ with it, the model file's template and refiner settings; ``--template`` another 
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import sys
 
@@ -52,6 +53,8 @@ def main() -> int:
     ap.add_argument("--start-px", type=float, default=0.5, help="noise of the start corners (px, default 0.5)")
     ap.add_argument("--supersample", type=int, default=1,
                     help="draw the marker on an s x finer grid, area-averaged (SceneConfig.supersample)")
+    ap.add_argument("--refine", metavar="JSON", help="override refiner settings, e.g. "
+                    "'{\"level_antialias\": 0.5, \"interp_var\": 0.1667}'")
     ap.add_argument("--seed", type=int, default=916_000_001)
     ap.add_argument("--json", help="also write the table as JSON here")
     args = ap.parse_args()
@@ -79,6 +82,14 @@ def main() -> int:
         tpl, cfg = default_marker()[0], RefineConfig()
     if args.template:
         tpl = read_image(args.template, gray=False)
+    if args.refine:
+        try:
+            over = json.loads(args.refine)
+        except json.JSONDecodeError as e:
+            ap.error(f"--refine: not JSON ({e})")
+        if not isinstance(over, dict):
+            ap.error("--refine: expected a JSON object of settings")
+        cfg = RefineConfig.from_dict({**cfg.to_dict(), **over}, "--refine")
     refiner = QuadRefiner(tpl, cfg)
     scene = SceneConfig(image_size=(640, 480), distractors=(1, 3), occlusion_prob=0.0, motion_blur_prob=0.0,
                         noise_sigma=(0.0, 3.0), jpeg_quality=(80, 95), supersample=args.supersample)

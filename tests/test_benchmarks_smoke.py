@@ -107,10 +107,12 @@ def test_bench_keystone_smoke(tmp_path):
     every row has its keystone means, standard errors and tilts, and the table is printed."""
     out = tmp_path / "k.json"
     r = subprocess.run([sys.executable, str(REPO / "benchmarks" / "bench_keystone.py"), "--distances", "2.0:2.4:0.4",
-                        "--frames", "3", "--json", str(out)], capture_output=True, text=True, timeout=300)
+                        "--frames", "3", "--json", str(out), "--refine", '{"level_antialias": 0.5}'],
+                       capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
     assert "| distance m | width px |" in r.stdout
     data = json.loads(out.read_text())
+    assert data["refine"]["level_antialias"] == 0.5
     assert [row["distance_m"] for row in data["rows"]] == [2.0, 2.4]
     for row in data["rows"]:
         assert row["fitted"] >= 2

@@ -415,3 +415,94 @@ def test_warp_marginal_is_the_inverses_warp_block_and_survives_collinear_appeara
     Jw = J.copy()
     Jw[:, 3] = 0.0  # a warp parameter the data do not see
     assert _warp_marginal(Jw.T @ Jw) is None or not np.all(np.isfinite(_warp_marginal(Jw.T @ Jw)))
+
+
+# ------------------------------------------------------------------ anti-aliased template levels
+def test_antialiased_level_keeps_flat_areas_and_removes_aliasing():
+    """A uniform picture stays uniform; a grating finer than the level's pixels (period 3 source
+    px, reduced 8x) is folded into a false low-frequency pattern by a plain area average, and
+    all but removed by the anti-aliased one."""
+    from markerdepth.detect._refine_core import antialiased_level
+
+    flat = np.full((360, 480, 3), 117, np.uint8)
+    out = antialiased_level(flat, 60, 45, 0.5)
+    assert out.shape == (45, 60, 3) and out.dtype == np.float32 and np.allclose(out, 117.0, atol=1e-3)
+    x = np.arange(480, dtype=np.float64)
+    grating = np.tile((127.5 + 100 * np.sin(2 * np.pi * x / 3.0)).astype(np.uint8), (360, 1))
+    plain = cv2.resize(grating, (60, 45), interpolation=cv2.INTER_AREA).astype(np.float64)
+    aa = antialiased_level(grating, 60, 45, 0.5).astype(np.float64)
+    assert plain[5:-5, 5:-5].std() > 1.0  # the aliased false pattern
+    assert aa[5:-5, 5:-5].std() < 0.1 * plain[5:-5, 5:-5].std()
+    assert abs(aa[5:-5, 5:-5].mean() - grating.mean()) < 1.0  # the mean level is kept
+
+
+def test_level_blur_counts_towards_the_requested_smoothing():
+    """A level that already carries a Gaussian of ``blur`` px is smoothed by only the rest:
+    its prepared template equals that of the sharp level smoothed to the same total."""
+    from markerdepth.detect._refine_core import Level
+
+    rng = np.random.default_rng(3)
+    img = cv2.GaussianBlur(rng.integers(0, 256, (64, 80)).astype(np.float32), (0, 0), 1.0)
+    pre = cv2.GaussianBlur(img, (0, 0), 0.5, borderType=cv2.BORDER_REPLICATE)
+    sharp, blurred = Level(img, 80, 64, 500), Level(pre, 80, 64, 500, blur=0.5)
+    naive = Level(pre, 80, 64, 500)  # the same pre-blurred picture, its blur not counted
+    for sigma in (1.2, 2.0):  # (OpenCV's kernels of sigma under 1 are too coarse to compose exactly)
+        a, b, c = (lvl.prepared(sigma)[0] for lvl in (sharp, blurred, naive))
+        inner = (sharp.border >= 8)[:len(a)]
+        assert np.abs(a - b)[inner].max() < 3e-3  # Gaussians compose: 0.5 then sqrt(s^2 - 0.25) = s
+        assert np.abs(a - b)[inner].mean() < 0.3 * np.abs(a - c)[inner].mean()
+
+
+def test_refine_config_refuses_negative_blur_settings():
+    for name in ("match_blur", "interp_var", "level_antialias"):
+        with pytest.raises(InputError, match=name):
+            RefineConfig(**{name: -0.1})
+    with pytest.raises(InputError, match="interp_var"):
+        RefineConfig.from_dict({"interp_var": float("inf")}, "model")
+
+
+def _camera_like(tpl: np.ndarray, width: float, cx: float, cy: float, rng):
+    """The picture drawn camera-like: warped 4x supersampled (bilinear) onto grey and
+    area-averaged (each pixel its area's mean light), light noise. ``(grey frame, corners)``."""
+    from markerdepth.geometry.planar import homography_4pt, picture_outline
+
+    h = width * tpl.shape[0] / tpl.shape[1]
+    q = np.array([[cx - width / 2, cy - h / 2], [cx + width / 2, cy - h / 2], [cx + width / 2, cy + h / 2],
+                  [cx - width / 2, cy + h / 2]])
+    H = homography_4pt(picture_outline(tpl.shape[1], tpl.shape[0]), (q + 0.5) * 4 - 0.5)
+    big = cv2.warpPerspective(tpl.astype(np.float32), H, (640 * 4, 480 * 4), flags=cv2.INTER_LINEAR,
+                              borderMode=cv2.BORDER_CONSTANT, borderValue=-1)
+    big[(big < 0).any(axis=-1) if big.ndim == 3 else big < 0] = 90.0
+    img = cv2.resize(big, (640, 480), interpolation=cv2.INTER_AREA)
+    img = np.clip(img + rng.normal(0, 2, img.shape), 0, 255).astype(np.uint8)
+    return (cv2.cvtColor(img, cv2.COLOR_BGR2GRAY) if img.ndim == 3 else img), q
+
+
+@pytest.mark.slow  # 48 refinements of camera-like frames
+def test_antialiased_levels_remove_the_keystone_bias_of_a_small_marker():
+    """The default marker 58 px wide, drawn camera-like at random sub-pixel offsets, refined from
+    its corners (+0.5 px) and polished: with plain area-averaged levels its top edge comes out
+    longer than its bottom one on average (the content's aliasing: about 0.12 px); with
+    anti-aliased levels and the interpolation variance the mean is near 0 (paired, frame by frame)."""
+    tpl = default_template()
+    rng = np.random.default_rng(11)
+    frames = [_camera_like(tpl, 58.0, 320 + rng.uniform(-8, 8), 240 + rng.uniform(-8, 8), rng) for _ in range(24)]
+    starts = [q + rng.normal(0, 0.5, (4, 2)) for _, q in frames]
+
+    def keystone_errors(cfg):
+        r = QuadRefiner(tpl, cfg)
+        out = []
+        for (frame, q), c0 in zip(frames, starts):
+            fit = r.refine(frame, c0)
+            assert fit.ok, fit.reason
+            c = r.polish(frame, fit).corners
+            out.append((np.linalg.norm(c[1] - c[0]) - np.linalg.norm(c[2] - c[3]))
+                       - (np.linalg.norm(q[1] - q[0]) - np.linalg.norm(q[2] - q[3])))
+        return np.asarray(out)
+
+    plain = keystone_errors(RefineConfig())
+    aa = keystone_errors(RefineConfig(level_antialias=0.5, interp_var=1.0 / 6.0))
+    d = plain - aa
+    assert plain.mean() > 0.08, plain.mean()
+    assert d.mean() > 5 * d.std(ddof=1) / np.sqrt(len(d)), (plain.mean(), aa.mean())
+    assert abs(aa.mean()) < 0.5 * plain.mean(), (plain.mean(), aa.mean())

@@ -72,6 +72,27 @@ def blur_bank() -> list[tuple[str, np.ndarray, float]]:
 
 N_AFFINE = 3  # the appearance basis ends with an offset and a linear gradient (x, y)
 
+# Anti-aliasing of the template pyramid (``RefineConfig.level_antialias``; 0 = plain area
+# averages, the default): each level below the full template is the template smoothed by a
+# Gaussian of that many *level* px (net of the area box's own reach), then area-averaged. A plain
+# area average folds the template's fine texture into false low-frequency detail that a camera's
+# image of the marker at another scale does not share; on ideally rendered frames 54-62 px wide
+# that mismatch biased the fitted keystone by 0.06-0.15 px, its sign set by the picture's content
+# (the picture flipped: the sign flipped). ``docs/detector.md``, round 19. The level's template
+# smoothing (``Level.prepared``) is reduced by the same amount, so the total blur of a level's
+# template stays the one the stages ask for.
+def antialiased_level(img: np.ndarray, w: int, h: int, sigma_level: float) -> np.ndarray:
+    """``img (H, W[, C])`` uint8 reduced to ``(h, w[, C])``: smoothed by a Gaussian of
+    ``sigma_level`` level px net of the area box (``sigma_level * sqrt(f^2 - 1)`` source px per
+    axis, ``f`` the axis' reduction), then area-averaged; float32 on the input's scale."""
+    fx, fy = img.shape[1] / float(w), img.shape[0] / float(h)
+    sx, sy = (sigma_level * float(np.sqrt(max(f * f - 1.0, 0.0))) for f in (fx, fy))
+    img = img.astype(np.float32)
+    if sx > 0 or sy > 0:
+        img = cv2.GaussianBlur(img, (0, 0), sigmaX=max(sx, 1e-3), sigmaY=max(sy, 1e-3),
+                               borderType=cv2.BORDER_REPLICATE)
+    return cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)
+
 
 class Level:
     """One template pyramid level: image ``(h, w, C)`` in [0, 1], grids, and cached per-smoothing
@@ -82,8 +103,10 @@ class Level:
     the template. ``pts``, ``xn``, ``yn``, ``border`` and the prepared arrays are per candidate.
     """
 
-    def __init__(self, img: np.ndarray, full_w: int, full_h: int, n_candidates: int, tone: bool = True):
+    def __init__(self, img: np.ndarray, full_w: int, full_h: int, n_candidates: int, tone: bool = True,
+                 blur: float = 0.0):
         self.tone = bool(tone)  # the tone-curve columns (T^2) of the basis; False: zeros (not identifiable)
+        self.blur = float(blur)  # Gaussian (level px) already in ``img`` (the pyramid's anti-aliasing)
         img = img.astype(np.float32) * np.float32(1 / 255)
         self.img = img[:, :, None] if img.ndim == 2 else img
         self.h, self.w, self.C = self.img.shape
@@ -125,8 +148,9 @@ class Level:
 
     def prepared(self, sigma: float, kernel_name: str = "", kernel: np.ndarray | None = None):
         """``(T, Gx, Gy)``, each ``(n, C)`` float32 at the candidates: the template blurred by
-        ``kernel`` then smoothed by ``sigma`` (quantised to 0.1 px), centred on 0.5, and its
-        gradients w.r.t. the normalised coordinates (central differences)."""
+        ``kernel`` then smoothed to a total of ``sigma`` (quantised to 0.1 px; the level's own
+        ``blur`` counts towards it), centred on 0.5, and its gradients w.r.t. the normalised
+        coordinates (central differences)."""
         sigma = round(sigma * 10.0) / 10.0
         key = (sigma, kernel_name)
         if key in self._cache:
@@ -137,8 +161,9 @@ class Level:
         t = self.img
         if kernel is not None:
             t = cv2.filter2D(t, -1, kernel, borderType=cv2.BORDER_REPLICATE)
-        if sigma > 0:
-            t = cv2.GaussianBlur(t, (0, 0), sigma, borderType=cv2.BORDER_REPLICATE)
+        extra = float(np.sqrt(max(sigma * sigma - self.blur * self.blur, 0.0)))
+        if extra > 0:
+            t = cv2.GaussianBlur(t, (0, 0), extra, borderType=cv2.BORDER_REPLICATE)
         t = t.reshape(self.h, self.w, self.C)
         cand = self.candidates
         gx = cv2.Sobel(t, cv2.CV_32F, 1, 0, ksize=1, scale=0.5 * self.s, borderType=cv2.BORDER_REPLICATE)

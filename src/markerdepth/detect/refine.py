@@ -8,8 +8,9 @@ Method: inverse-compositional Gauss-Newton (Baker & Matthews) on the template, c
 
 * the frame's neighbourhood of the quad is area-downscaled when the marker's longer side exceeds
   ``RefineConfig.max_side_px``; the template is taken from an area-averaged pyramid (sqrt(2)
-  steps) at the first level at least as large as the marker there (the frame is interpolated,
-  never aliased), smoothed a little more to match the frame's coarser pixels;
+  steps; optionally anti-aliased, ``RefineConfig.level_antialias``) at the first level at least as
+  large as the marker there (the frame is interpolated, never aliased), smoothed a little more to
+  match the frame's coarser pixels;
 * both are smoothed by the same Gaussian at each stage; the fit runs on an even pseudo-random
   subsample of at most ``max_pixels`` template pixels (cost independent of the marker's size);
 * a rim inside the outline, measured in *frame* pixels (plus the smoothing's and the blur's
@@ -55,7 +56,8 @@ import numpy as np
 from ..errors import InputError
 from ..geometry.planar import (apply_homography as apply_h, edge_lengths, homography_4pt, picture_outline as outline,
                                turn_crosses)
-from ._refine_core import N_AFFINE, Level, blur_bank, edge_distance, lsq, lsq_normal, scale_px, two_level
+from ._refine_core import (N_AFFINE, Level, antialiased_level, blur_bank, edge_distance, lsq, lsq_normal, scale_px,
+                           two_level)
 
 
 @dataclass
@@ -79,6 +81,17 @@ class RefineConfig:
     coarse_sigma: float = 1.0      # smoothing (template px) of the coarse stage (x 2 without the half step)
     fine_sigma: float = 0.6        # smoothing (template px) of the fine stage
     match_blur: float = 0.25       # extra template variance per ((level / frame scale)^2 - 1)
+    # The frame is sampled bilinearly at the template's pixels, at every phase between the frame's
+    # pixel centres: on average a smoothing of 1/6 frame px^2 per axis (u (1 - u) at phase u).
+    # match_blur covers the part that grows with the scale ratio; interp_var (template px^2 at a
+    # ratio of 1, scaled by min(ratio^2, 1)) adds the rest, 1/6 in full. level_antialias: the
+    # template pyramid's anti-aliasing Gaussian (level px; 0: plain area averages). Both off by
+    # default (measured, round 19, docs/detector.md: together they take the keystone bias of ideal
+    # sharp frames 54-100 px wide from 0.03-0.14 px to within 0.045 px and their corner RMS from
+    # 0.031-0.049 to 0.022-0.030 px; on 300 held-out scenes 94.7 -> 94.0 % detected, corners 0.19 /
+    # 0.68 -> 0.18 / 0.62 px; a pasted tag's right turn no longer pinned down)
+    interp_var: float = 0.0
+    level_antialias: float = 0.0
     coarse_iters: int = 4
     fine_iters: int = 6
     coarse_eps_px: float = 0.05    # a stage stops when no corner moves more than this (stage px)
@@ -106,6 +119,12 @@ class RefineConfig:
     min_pixels: int = 40           # fewer usable template pixels than this: refused
     cov_scale: float = 2.5         # the corner covariance's standard deviations are multiplied by this (measured:
     # the median Mahalanobis distance of the learned detector's corners on 2 x 300 held-out scenes: 2.64 and 2.30)
+
+    def __post_init__(self):
+        for name in ("match_blur", "interp_var", "level_antialias"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise InputError(f"RefineConfig.{name}: must be a finite number >= 0, got {v!r}")
 
     @classmethod
     def coarse_start(cls, **overrides) -> "RefineConfig":
@@ -250,9 +269,11 @@ class QuadRefiner:
             lw, lh = max(round(self.tw * f), 1), max(round(self.th * f), 1)
             if k and min(lw, lh) < 6:
                 break
-            img = t if k == 0 else cv2.resize(t, (lw, lh), interpolation=cv2.INTER_AREA)
+            aa = 0.0 if k == 0 else self.config.level_antialias
+            img = t if k == 0 else (antialiased_level(t, lw, lh, aa) if aa > 0 else
+                                    cv2.resize(t, (lw, lh), interpolation=cv2.INTER_AREA))
             self.levels.append(Level(img, self.tw, self.th, 2 * max(self.config.max_pixels, self.config.polish_pixels),
-                                     tone=self.tone))
+                                     tone=self.tone, blur=aa))
             k += 1
         self._bank = blur_bank()  # linear streaks
         self._max_reach = max(max(r for _, _, r in self._bank), 3.6)
@@ -473,14 +494,17 @@ class QuadRefiner:
     def _level_for(self, size: float) -> tuple[Level, float, float]:
         """``(level, extra, ratio)``: the smallest template level whose geometric-mean side is at
         least ``size`` px (the frame is then interpolated, never aliased), the template smoothing
-        (px) matching its extra sharpness, and template px per frame px."""
+        (px) matching its extra sharpness (``match_blur`` per ``ratio^2 - 1``, and the frame's
+        bilinear sampling: ``interp_var``), and template px per frame px."""
         lvl = self.levels[0]
         for cand in reversed(self.levels):
             if math.sqrt(cand.w * cand.h) >= size:
                 lvl = cand
                 break
         ratio = math.sqrt(lvl.w * lvl.h) / max(size, 1e-6)
-        return lvl, math.sqrt(max(ratio * ratio - 1.0, 0.0) * self.config.match_blur), ratio
+        r2 = ratio * ratio
+        cfg = self.config
+        return lvl, math.sqrt(max(r2 - 1.0, 0.0) * cfg.match_blur + cfg.interp_var * min(r2, 1.0)), ratio
 
     def _pixels(self, H_s: np.ndarray, lvl: Level, shape, rim: float, sig_t: float,
                 budget: int | None = None) -> np.ndarray:
