@@ -213,9 +213,13 @@ def test_self_similar_turns():
 
 
 def test_a_wrong_turn_of_a_tag_is_refused_however_well_it_refines():
-    """Robust weights can drop the few code cells that tell a tag's turns apart, so a fit in the
-    wrong quarter turn may refine to a correlation near 1; such a fit is refused because one of
-    its outline's other labellings explains the frame better (unweighted), and the right one is kept."""
+    """A fit in a wrong quarter turn of a tag is refused, and the right one kept to a tenth of a
+    pixel. Robust weights can drop the few code cells that tell the turns apart, so a wrong turn
+    may refine to a correlation near 1 (a uniform pixel sample of a tag is mostly flat cells);
+    such a fit is refused because one of its outline's other labellings explains the frame as
+    well, unweighted (the turn check, exercised directly below on the right fit's outline
+    relabelled). With its edge pixels sampled (``_refine_core.EDGE_SHARE``) the wrong turns of
+    this tag already fail the correlation gate."""
     global TPL
     tag, saved = _tag_template(), TPL
     try:
@@ -227,9 +231,15 @@ def test_a_wrong_turn_of_a_tag_is_refused_however_well_it_refines():
         for k in (1, 3):  # the outline labelled from another corner
             raw = det.refiner.refine(gray, np.roll(q, -k, axis=0))
             fit = det._fit(gray, np.roll(q, -k, axis=0), 0.8)
-            assert fit.corners is None and "self-similar marker" in fit.why, (raw.ecc, fit.why)
+            assert fit.corners is None and ("self-similar marker" in fit.why or "photometric check" in fit.why), \
+                (raw.ecc, fit.why)
         right = det._fit(gray, q, 0.8)
-        assert right.corners is not None and _rms(right.corners, q) < 17, right.why
+        assert right.corners is not None and _rms(right.corners, q) < 0.3, (right.why, right.corners)
+        assert det._turn_checked(gray, right) is right  # the right turn passes its own turn check
+        for k in (1, 2, 3):  # a fit on the right outline but labelled from another corner is refused
+            wrong = right._replace(corners=np.roll(right.corners, -k, axis=0), ideal=np.roll(right.ideal, -k, axis=0))
+            out = det._turn_checked(gray, wrong)
+            assert out.corners is None and "self-similar marker" in out.why, out.why
     finally:
         TPL = saved
 

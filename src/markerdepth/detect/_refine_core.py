@@ -81,6 +81,48 @@ N_AFFINE = 3  # the appearance basis ends with an offset and a linear gradient (
 # (the picture flipped: the sign flipped). ``docs/detector.md``, round 19. The level's template
 # smoothing (``Level.prepared``) is reduced by the same amount, so the total blur of a level's
 # template stays the one the stages ask for.
+# Two-level templates (tags, chessboards): the share of the sampled pixels taken where the
+# level's picture has an edge. A uniform sample of such a picture is mostly flat cells, which
+# say nothing about the geometry and correlate near 1 however the quad is placed; the fit then
+# rests on the few edge pixels the sample happens to hold. Measured on the pasted test tag
+# refined from its true corners (``test_a_wrong_turn_of_a_tag_is_refused_however_well_it_refines``):
+# 0.05-3.3 px off depending on unrelated settings with a uniform sample (chaotic), 0.10-0.12 px
+# under all of them with this share (round 19, ``docs/detector.md``).
+EDGE_SHARE = 0.75
+EDGE_LEVEL = 0.1  # an edge pixel: gradient magnitude (picture smoothed by 1 px) above this share of its maximum
+
+
+def candidate_order(img: np.ndarray, n: int, edge_share: float = 0.0, seed: int = 12345) -> np.ndarray:
+    """Up to ``n`` pixel indices of ``img (h, w[, C])`` (raveled) in a fixed pseudo-random order,
+    so that the first ``k`` of any masked subset spread evenly over the picture; with
+    ``edge_share`` > 0 that share of every prefix is taken from its edge pixels (while they last;
+    the rest from the others, each group in its own random order)."""
+    h, w = img.shape[:2]
+    perm = np.random.default_rng(seed).permutation(w * h)
+    if edge_share <= 0:
+        return perm[:n]
+    g = img.astype(np.float32)
+    g = g.mean(axis=2) if g.ndim == 3 else g
+    g = cv2.GaussianBlur(g, (0, 0), 1.0)
+    mag = np.hypot(cv2.Sobel(g, cv2.CV_32F, 1, 0), cv2.Sobel(g, cv2.CV_32F, 0, 1)).ravel()
+    is_edge = mag[perm] > EDGE_LEVEL * max(float(mag.max()), 1e-12)
+    edge, flat = perm[is_edge], perm[~is_edge]
+    m = min(n, w * h)
+    # position k of the order holds edge pixel number floor((k + 1) * share) - 1 when that advances
+    k = np.arange(m)
+    want_edge = np.floor((k + 1) * edge_share) > np.floor(k * edge_share)
+    n_edge = np.cumsum(want_edge)
+    want_edge &= n_edge <= len(edge)  # edges used up: the rest flat
+    n_flat_needed = m - int(want_edge.sum())
+    if n_flat_needed > len(flat):  # flat pixels used up: more edges
+        extra = np.flatnonzero(~want_edge)[len(flat):]
+        want_edge[extra] = True
+    out = np.empty(m, perm.dtype)
+    out[want_edge] = edge[:int(want_edge.sum())]
+    out[~want_edge] = flat[:m - int(want_edge.sum())]
+    return out
+
+
 def antialiased_level(img: np.ndarray, w: int, h: int, sigma_level: float) -> np.ndarray:
     """``img (H, W[, C])`` uint8 reduced to ``(h, w[, C])``: smoothed by a Gaussian of
     ``sigma_level`` level px net of the area box (``sigma_level * sqrt(f^2 - 1)`` source px per
@@ -100,11 +142,11 @@ class Level:
 
     ``candidates``: up to ``n_candidates`` pixel indices (into the raveled grid) in a fixed
     pseudo-random order, so that the first ``k`` of any masked subset are spread evenly over
-    the template. ``pts``, ``xn``, ``yn``, ``border`` and the prepared arrays are per candidate.
+    the template (``edge_share`` of them at its edges: :func:`candidate_order`). ``pts``, ``xn``, ``yn``, ``border`` and the prepared arrays are per candidate.
     """
 
     def __init__(self, img: np.ndarray, full_w: int, full_h: int, n_candidates: int, tone: bool = True,
-                 blur: float = 0.0):
+                 blur: float = 0.0, edge_share: float = 0.0):
         self.tone = bool(tone)  # the tone-curve columns (T^2) of the basis; False: zeros (not identifiable)
         self.blur = float(blur)  # Gaussian (level px) already in ``img`` (the pyramid's anti-aliasing)
         img = img.astype(np.float32) * np.float32(1 / 255)
@@ -123,7 +165,7 @@ class Level:
         self.xn = ((x - cx) / s).astype(np.float32)
         self.yn = ((y - cy) / s).astype(np.float32)
         self.border = np.minimum(np.minimum(x + 0.5, self.w - 0.5 - x), np.minimum(y + 0.5, self.h - 0.5 - y))
-        cand = np.random.default_rng(12345).permutation(self.w * self.h)[:n_candidates]
+        cand = candidate_order(self.img, n_candidates, edge_share)  # edge_share: two-level templates
         self.candidates = cand
         # per candidate (in candidate order): coordinates, normalised coordinates, border distance
         self.pts = self.pts[cand]

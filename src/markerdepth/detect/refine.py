@@ -56,8 +56,8 @@ import numpy as np
 from ..errors import InputError
 from ..geometry.planar import (apply_homography as apply_h, edge_lengths, homography_4pt, picture_outline as outline,
                                turn_crosses)
-from ._refine_core import (N_AFFINE, Level, antialiased_level, blur_bank, edge_distance, lsq, lsq_normal, scale_px,
-                           two_level)
+from ._refine_core import (EDGE_SHARE, N_AFFINE, Level, antialiased_level, blur_bank, edge_distance, lsq, lsq_normal,
+                           scale_px, two_level)
 
 
 @dataclass
@@ -262,7 +262,8 @@ class QuadRefiner:
         self.th, self.tw = t.shape[:2]
         self.outline = outline(self.tw, self.th)
         self.levels: list[Level] = []
-        self.tone = not two_level(t)  # a two-level template (a tag) gets no tone curve: not identifiable
+        # a two-level template (a tag) gets no tone curve (not identifiable) and samples its edges
+        self.tone = not two_level(t)
         k = 0
         while True:
             f = 2.0 ** (-k / 2)
@@ -273,7 +274,7 @@ class QuadRefiner:
             img = t if k == 0 else (antialiased_level(t, lw, lh, aa) if aa > 0 else
                                     cv2.resize(t, (lw, lh), interpolation=cv2.INTER_AREA))
             self.levels.append(Level(img, self.tw, self.th, 2 * max(self.config.max_pixels, self.config.polish_pixels),
-                                     tone=self.tone, blur=aa))
+                                     tone=self.tone, blur=aa, edge_share=0.0 if self.tone else EDGE_SHARE))
             k += 1
         self._bank = blur_bank()  # linear streaks
         self._max_reach = max(max(r for _, _, r in self._bank), 3.6)
