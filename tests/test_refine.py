@@ -506,3 +506,38 @@ def test_antialiased_levels_remove_the_keystone_bias_of_a_small_marker():
     assert plain.mean() > 0.08, plain.mean()
     assert d.mean() > 5 * d.std(ddof=1) / np.sqrt(len(d)), (plain.mean(), aa.mean())
     assert abs(aa.mean()) < 0.5 * plain.mean(), (plain.mean(), aa.mean())
+
+
+def test_candidate_order_takes_its_share_of_edge_pixels():
+    """The candidates of a two-level picture: 75 % of every prefix at its edges (where its
+    smoothed gradient is above a tenth of the largest), each pixel once; without a share, the
+    fixed random order photographs have always had."""
+    from markerdepth.detect._refine_core import EDGE_LEVEL, candidate_order
+
+    board = np.kron((np.indices((6, 8)).sum(axis=0) % 2) * 255, np.ones((10, 10))).astype(np.uint8)  # 60 x 80
+    g = cv2.GaussianBlur(board.astype(np.float32), (0, 0), 1.0)
+    mag = np.hypot(cv2.Sobel(g, cv2.CV_32F, 1, 0), cv2.Sobel(g, cv2.CV_32F, 0, 1)).ravel()
+    edge = mag > EDGE_LEVEL * mag.max()
+    order = candidate_order(board, 2000, 0.75)
+    assert len(order) == 2000 and len(np.unique(order)) == 2000 and order.min() >= 0 and order.max() < board.size
+    for k in (100, 400, 1000):
+        assert abs(edge[order[:k]].mean() - 0.75) <= 0.01
+    everything = candidate_order(board, 10 * board.size, 0.75)  # more asked than there are: all, once
+    assert sorted(everything.tolist()) == list(range(board.size))
+    assert np.array_equal(candidate_order(board, 500), np.random.default_rng(12345).permutation(board.size)[:500])
+
+
+def test_two_level_templates_sample_their_edges_and_photographs_do_not():
+    from markerdepth.detect._refine_core import EDGE_SHARE
+
+    board = cv2.cvtColor(np.kron((np.indices((6, 8)).sum(axis=0) % 2) * 255,
+                                 np.ones((40, 40))).astype(np.uint8), cv2.COLOR_GRAY2BGR)
+    tag_like, photo = QuadRefiner(board, RefineConfig()), QuadRefiner(default_template(), RefineConfig())
+    assert not tag_like.tone and photo.tone
+    lvl = tag_like.levels[2]
+    g = cv2.GaussianBlur(lvl.img.mean(axis=2), (0, 0), 1.0)
+    mag = np.hypot(cv2.Sobel(g, cv2.CV_32F, 1, 0), cv2.Sobel(g, cv2.CV_32F, 0, 1)).ravel()
+    share = (mag[lvl.candidates[:600]] > 0.1 * mag.max()).mean()
+    assert abs(share - EDGE_SHARE) < 0.02
+    p = photo.levels[2]
+    assert np.array_equal(p.candidates, np.random.default_rng(12345).permutation(p.w * p.h)[:len(p.candidates)])
