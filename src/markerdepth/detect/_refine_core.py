@@ -72,15 +72,6 @@ def blur_bank() -> list[tuple[str, np.ndarray, float]]:
 
 N_AFFINE = 3  # the appearance basis ends with an offset and a linear gradient (x, y)
 
-# Anti-aliasing of the template pyramid (``RefineConfig.level_antialias``; 0 = plain area
-# averages, the default): each level below the full template is the template smoothed by a
-# Gaussian of that many *level* px (net of the area box's own reach), then area-averaged. A plain
-# area average folds the template's fine texture into false low-frequency detail that a camera's
-# image of the marker at another scale does not share; on ideally rendered frames 54-62 px wide
-# that mismatch biased the fitted keystone by 0.06-0.15 px, its sign set by the picture's content
-# (the picture flipped: the sign flipped). ``docs/detector.md``, round 19. The level's template
-# smoothing (``Level.prepared``) is reduced by the same amount, so the total blur of a level's
-# template stays the one the stages ask for.
 # Two-level templates (tags, chessboards): the share of the sampled pixels taken where the
 # level's picture has an edge. A uniform sample of such a picture is mostly flat cells, which
 # say nothing about the geometry and correlate near 1 however the quad is placed; the fit then
@@ -123,8 +114,17 @@ def candidate_order(img: np.ndarray, n: int, edge_share: float = 0.0, seed: int 
     return out
 
 
+# Anti-aliasing of the template pyramid (``RefineConfig.level_antialias``; 0 = plain area
+# averages, the default): each level below the full template is the template smoothed by a
+# Gaussian of that many *level* px (net of the area box's own reach), then area-averaged. A plain
+# area average folds the template's fine texture into false low-frequency detail that a camera's
+# image of the marker at another scale does not share; on ideally rendered frames 54-62 px wide
+# that mismatch biased the fitted keystone by 0.06-0.15 px, its sign set by the picture's content
+# (the picture flipped: the sign flipped). ``docs/detector.md``, round 19. The level's template
+# smoothing (``Level.prepared``) is reduced by the same amount, so the total blur of a level's
+# template stays the one the stages ask for.
 def antialiased_level(img: np.ndarray, w: int, h: int, sigma_level: float) -> np.ndarray:
-    """``img (H, W[, C])`` uint8 reduced to ``(h, w[, C])``: smoothed by a Gaussian of
+    """``img (H, W[, C])`` (uint8 or float) reduced to ``(h, w[, C])``: smoothed by a Gaussian of
     ``sigma_level`` level px net of the area box (``sigma_level * sqrt(f^2 - 1)`` source px per
     axis, ``f`` the axis' reduction), then area-averaged; float32 on the input's scale."""
     fx, fy = img.shape[1] / float(w), img.shape[0] / float(h)
@@ -142,7 +142,8 @@ class Level:
 
     ``candidates``: up to ``n_candidates`` pixel indices (into the raveled grid) in a fixed
     pseudo-random order, so that the first ``k`` of any masked subset are spread evenly over
-    the template (``edge_share`` of them at its edges: :func:`candidate_order`). ``pts``, ``xn``, ``yn``, ``border`` and the prepared arrays are per candidate.
+    the template (``edge_share`` of them at its edges: :func:`candidate_order`). ``pts``, ``xn``,
+    ``yn``, ``border`` and the prepared arrays are per candidate.
     """
 
     def __init__(self, img: np.ndarray, full_w: int, full_h: int, n_candidates: int, tone: bool = True,
