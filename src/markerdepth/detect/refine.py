@@ -88,9 +88,9 @@ class RefineConfig:
     # template pyramid's anti-aliasing Gaussian (level px; 0: plain area averages). Both off by
     # default (measured, round 19, docs/detector.md: together they take the keystone bias of ideal
     # sharp frames 54-100 px wide from 0.03-0.14 px to within 0.045 px and their corner RMS from
-    # 0.031-0.049 to 0.022-0.030 px, issue 14's 3 m paths from 4.8-8.0 to 3.0-5.1 %; but on 300
-    # held-out scenes of the one-sample renderer 94.7 -> 94.0 % detected, and not yet run on the
-    # 5000 hard absent scenes)
+    # 0.031-0.049 to 0.022-0.030 px, issue 14's 3 m paths from 4.8-8.0 to 3.0-5.1 %, the same
+    # false alarms on 2 x 5000 hard absent scenes; but on 300 held-out scenes of the one-sample
+    # renderer 94.7 -> 94.0 % detected)
     interp_var: float = 0.0
     level_antialias: float = 0.0
     coarse_iters: int = 4
