@@ -36,8 +36,10 @@ from _common import default_marker, md_table, num, write_json
 
 def keystones(q: np.ndarray) -> tuple[float, float]:
     """``(top - bottom, left - right)`` edge lengths (px) of a quad ``(4, 2)`` TL, TR, BR, BL."""
-    n = np.linalg.norm
-    return float(n(q[1] - q[0]) - n(q[2] - q[3])), float(n(q[3] - q[0]) - n(q[2] - q[1]))
+    from markerdepth.geometry.planar import edge_lengths
+
+    top, right, bottom, left = edge_lengths(q)
+    return float(top - bottom), float(left - right)
 
 
 def main() -> int:

@@ -263,8 +263,10 @@ class QuadRefiner:
         self.th, self.tw = t.shape[:2]
         self.outline = outline(self.tw, self.th)
         self.levels: list[Level] = []
-        # a two-level template (a tag) gets no tone curve (not identifiable) and samples its edges
-        self.tone = not two_level(t)
+        # a two-level template (a tag, a chessboard) gets no tone curve (not identifiable) and
+        # samples its edges (a uniform sample is mostly flat cells)
+        self.two_level = two_level(t)
+        self.tone = not self.two_level
         k = 0
         while True:
             f = 2.0 ** (-k / 2)
@@ -275,7 +277,7 @@ class QuadRefiner:
             img = t if k == 0 else (antialiased_level(t, lw, lh, aa) if aa > 0 else
                                     cv2.resize(t, (lw, lh), interpolation=cv2.INTER_AREA))
             self.levels.append(Level(img, self.tw, self.th, 2 * max(self.config.max_pixels, self.config.polish_pixels),
-                                     tone=self.tone, blur=aa, edge_share=0.0 if self.tone else EDGE_SHARE))
+                                     tone=self.tone, blur=aa, edge_share=EDGE_SHARE if self.two_level else 0.0))
             k += 1
         self._bank = blur_bank()  # linear streaks
         self._max_reach = max(max(r for _, _, r in self._bank), 3.6)
