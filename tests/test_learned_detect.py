@@ -137,6 +137,32 @@ def test_a_weak_second_peak_is_screened_not_refined():
     assert calls == {0.3: 1, 0.0: 2}
 
 
+def test_a_candidate_failing_the_shape_check_lets_the_next_one_be_tried():
+    """``shape_check`` (the Ranger's rigid-pose test) is one of the candidate's gates: a refined
+    fit it refuses does not end the search (the next proposal is confirmed instead), every fit is
+    shown to it in ideal px with the frame's size, and its reason is reported when all fail."""
+    a, b = _quad(170, 200, 180, 135), _quad(480, 260, 110, 82)
+    img = _scene([a, b], seed=1)
+    seen = []
+
+    def left_is_no_view(ideal, size):
+        seen.append((np.array(ideal), size))
+        return "no view (left)" if float(np.mean(ideal[:, 0])) < 320 else ""
+
+    prop = PerfectProposer([a, b], (640, 480), scores=[1.0, 0.9])
+    det = _detector(prop, region_keypoints=False)
+    det.shape_check = left_is_no_view
+    out = det.detect(img)
+    assert out.found and out.copies == 1 and _rms(out.corners, b) < 0.3  # the left copy refused, the right one kept
+    assert all(size == (640, 480) for _, size in seen) and any(_rms(c, a) < 0.3 for c, _ in seen)
+    det.shape_check = lambda ideal, size: "no view at all"
+    out = det.detect(img)
+    assert not out.found and "no view at all" in out.reason
+    det.shape_check = None  # without one: the best copy, as before
+    out = det.detect(img)
+    assert out.found and out.copies == 2 and _rms(out.corners, a) < 0.3
+
+
 def test_tracking_hint_skips_the_proposer():
     q = _quad(320, 240, 200, 150, skew=5)
     img = _scene([q], seed=2)

@@ -204,6 +204,22 @@ def test_a_found_quad_that_is_no_view_of_the_marker_is_refused(tiny_model):
     assert res["found"] is True and abs(res["range_m"] - float(np.linalg.norm([0.1, 0.0, 1.5]))) < 0.02
 
 
+def test_the_learned_detector_applies_the_rangers_shape_check(tiny_learned_model):
+    """The same rigid-pose test gates the learned detector's candidates (so a refused fit lets the
+    next way be tried) and the Ranger's result: ``Ranger.shape_problem``, '' for a true view, the
+    reason for a squashed quad."""
+    from markerdepth.geometry.planar import marker_object_points, project_points, rotation_from_angles
+
+    r = Ranger(tiny_learned_model, hfov_deg=62)
+    assert r.learned.shape_check == r.shape_problem
+    w_m, h_m = r.marker.width_m, r.marker.height_m
+    true = project_points(marker_object_points(w_m, h_m), rotation_from_angles(30, 10, 5), np.array([0.1, 0.0, 1.5]),
+                          r.intrinsics(640, 480))
+    assert r.shape_problem(true, (640, 480)) == ""
+    squashed = np.array([[220, 200], [420, 200], [420, 265], [220, 265]], np.float64)
+    assert "not a view of the marker" in r.shape_problem(squashed, (640, 480))
+
+
 def test_range_result_is_typed_and_its_dict_is_the_results_line(tiny_model):
     """``Ranger.range`` returns a ``RangeResult``: typed fields, ``to_dict()`` the results
     file's line (the conventions' fields in their order; ``ms``/``reason``/``error`` only when

@@ -132,14 +132,24 @@ class LearnedDetector:
     must be explained whole (its unweighted correlation near the robust one), not by the part the
     robust weights keep.
 
+    With a ``shape_check`` (the Ranger's: the quad must be a view of the marker for this camera,
+    ``Ranger.shape_problem``) every refined candidate must also pass it; a quad refined onto the
+    wrong place (a small marker's fit slipped by pixels) then lets the other ways be tried instead
+    of ending the search.
+
     With a ``lens`` (a :class:`~markerdepth.geometry.camera.Camera` with distortion) the networks run
     on the raw frame and the refiner in the ideal camera's pixels, sampling the frame through
     the lens; results carry both (``Fit``).
     """
 
     def __init__(self, run_proposer, run_patch, keypoints: TemplateDetector, refiner: QuadRefiner,
-                 config: ProposerConfig | None = None, geometry: NetworkGeometry | None = None):
+                 config: ProposerConfig | None = None, geometry: NetworkGeometry | None = None,
+                 shape_check=None):
         self.run_proposer = run_proposer
+        # shape_check(ideal corners (4, 2), (W, H) of the frame) -> why the quad is no view of the marker
+        # for this camera ('' when it is; the Ranger's rigid-pose test): a refined candidate that fails it
+        # is refused like any other, so the next labelling, the keypoint search or the next proposal is tried
+        self.shape_check = shape_check
         self.geometry = geometry or NetworkGeometry()
         self.run_patch = run_patch
         self.keypoints = keypoints
@@ -231,6 +241,8 @@ class LearnedDetector:
             limit = max(self.config.max_corner_sigma_px, self.config.max_corner_sigma_frac * side)
             if sig > limit:
                 why = f"corners not pinned down (sigma {sig:.1f} px > {limit:.1f})"
+        if not why and self.shape_check is not None:
+            why = self.shape_check(res.corners, size)
         if why:
             return Fit(None, res.ecc, why)
         return Fit(raw, res.ecc, "", cov, res.corners, res.corner_cov, res)

@@ -158,7 +158,7 @@ class Ranger:
                 refiner = QuadRefiner(tpl, refine_config or self.info.refine_config)
                 self.learned = LearnedDetector(self._run_proposer, self._run_patch, self.detector, refiner,
                                                config=proposer_config or self.info.proposer_config,
-                                               geometry=self.info.networks)
+                                               geometry=self.info.networks, shape_check=self.shape_problem)
         self.detector_kind = "learned" if self.learned is not None else "classical"
 
     @property
@@ -244,6 +244,24 @@ class Ranger:
                 return det
         return self.detector.detect(gray)
 
+    def shape_problem(self, ideal: np.ndarray, size: tuple[int, int]) -> str:
+        """Why the quad ``ideal`` ((4, 2) ideal px of a ``(W, H)`` frame) is no view of the marker
+        for this camera, or '' when it is: its best rigid pose must reproject within
+        ``SHAPE_MAX_FRAC`` of its shortest side (at least ``SHAPE_MIN_PX``). '' also when no camera
+        is known for the frame (nothing to judge by; ranging then refuses)."""
+        try:
+            cam = self._known_camera(*size)
+        except InputError:  # another aspect than the camera file's
+            return ""
+        if cam is None:
+            return ""
+        miss = rigid_shape_residual(ideal, cam.intrinsics, self.marker.width_m, self.marker.height_m)
+        limit = max(SHAPE_MAX_FRAC * float(edge_lengths(ideal).min()), SHAPE_MIN_PX) if np.isfinite(miss) else 0.0
+        if miss <= limit:
+            return ""
+        return (f"not a view of the marker for this camera: its best pose misses the corners by {miss:.1f} px RMS "
+                f"(limit {limit:.1f})")
+
     def regress(self, corners, intrinsics) -> dict:
         """Run the ONNX model. corners: (N, 4, 2) px; intrinsics: (N, 4). Returns (N,...) arrays."""
         c = np.asarray(corners, np.float32).reshape(-1, 4, 2)
@@ -281,12 +299,10 @@ class Ranger:
         # the quad the detector's gates judged (before a polish: the polish must not carry a wrong fit past
         # this gate, measured: 2 of 5000 hard absent scenes); inf: no pose
         gated = ideal if det.gated_ideal is None else det.gated_ideal
-        miss = rigid_shape_residual(gated, intr, self.marker.width_m, self.marker.height_m)
-        limit = max(SHAPE_MAX_FRAC * float(edge_lengths(gated).min()), SHAPE_MIN_PX) if np.isfinite(miss) else 0.0
-        if not miss <= limit:  # checked before the range model runs: a refused quad costs no ONNX call
-            return empty_result(name, ms=round((time.perf_counter() - t0) * 1000, 2),
-                                reason=f"not a view of the marker for this camera: its best pose misses the corners "
-                                       f"by {miss:.1f} px RMS (limit {limit:.1f})")
+        why = self.shape_problem(gated, (w, h))
+        if why:  # checked before the range model runs: a refused quad costs no ONNX call (the learned detector
+            # checked its refined candidates already; its unrefined keypoint quads and the classical ones are checked here)
+            return empty_result(name, ms=round((time.perf_counter() - t0) * 1000, 2), reason=why)
         cov = det.ideal_corner_cov if det.ideal_corner_cov is not None else det.corner_cov
         if cov is None:
             est = self.regress(ideal[None], intr[None])
