@@ -104,6 +104,9 @@ def main(argv=None) -> int:
                     help="render the frames through a lens with this radial distortion (e.g. -0.3) and range them "
                          "with that camera (Ranger(camera=...)); 0: an ideal pinhole camera")
     ap.add_argument("--max-roll", type=float, default=20.0, help="largest roll of the held-out scenes (default 20)")
+    ap.add_argument("--supersample", type=int, default=1,
+                    help="draw the marker on an s x finer grid, area-averaged, as a camera's pixels integrate the "
+                         "light (SceneConfig.supersample; default 1: one sample per pixel)")
     ap.add_argument("--json", help="also write the numbers as JSON here")
     args = ap.parse_args(argv)
     if args.frames < 1 or args.absent < 0 or args.repeat < 1:
@@ -159,9 +162,11 @@ def main(argv=None) -> int:
     tpl = tpl if tpl.ndim == 3 else cv2.cvtColor(tpl, cv2.COLOR_GRAY2BGR)
     k = w_m / 0.40
     cam = {"camera": camera.to_dict()} if args.k1 else {}
-    cfg = heldout_config(hfov_deg=(hfov, hfov), range_m=(0.6 * k, 6.0 * k), max_roll_deg=args.max_roll, **cam)
+    cfg = heldout_config(hfov_deg=(hfov, hfov), range_m=(0.6 * k, 6.0 * k), max_roll_deg=args.max_roll,
+                         supersample=args.supersample, **cam)
     frames, labels = render_set(tpl, w_m, h_m, cfg, args.frames, SEED_FRAMES + args.seed, "render scenes")
-    absent, _ = render_set(tpl, w_m, h_m, heldout_config(hfov_deg=(hfov, hfov), absent_fraction=1.0, **cam),
+    absent, _ = render_set(tpl, w_m, h_m, heldout_config(hfov_deg=(hfov, hfov), absent_fraction=1.0,
+                                                                supersample=args.supersample, **cam),
                            args.absent, SEED_ABSENT + args.seed, "render absent scenes")
     if args.grey:
         frames = [cv2.cvtColor(f, cv2.COLOR_BGR2GRAY) for f in frames]
@@ -196,7 +201,7 @@ def main(argv=None) -> int:
             scores[n]["per_frame_ratio_vs_classical"] = float(np.median(np.asarray(ms[n][:nf]) /
                                                                        np.asarray(ms["classical"][:nf])))
     out = {"benchmark": "bench_detector", "model": str(args.model), "marker": m, "hfov_deg": hfov,
-           "grey": bool(args.grey), "k1": args.k1, "max_roll_deg": args.max_roll,
+           "grey": bool(args.grey), "k1": args.k1, "max_roll_deg": args.max_roll, "supersample": args.supersample,
            "range_m": [0.6 * k, 6.0 * k], "frames": nf, "absent": len(absent), "targets_issue4": TARGETS,
            "seeds": [SEED_FRAMES + args.seed, SEED_ABSENT + args.seed], "repeat": args.repeat,
            "overrides": {"refine": args.refine, "proposer": args.proposer}, "detectors": scores,
