@@ -17,6 +17,8 @@ import numpy as np
 from markerdepth.detect.proposals import decode_proposals
 from markerdepth.geometry.planar import shoelace_area
 
+from .prefetch import prefetched
+
 _STATE: dict = {}
 
 
@@ -214,29 +216,36 @@ def train_proposer(train: SceneStack, opt: ProposerOptions, progress=None):
     sched = torch.optim.lr_scheduler.OneCycleLR(optim, max_lr=opt.lr, total_steps=total, pct_start=0.15)
     cw, ch = opt.crop
     hist = {"loss": [], "focal": [], "reg": []}
+    perm = np.empty(0, np.int64)
+
+    def batch(k: int):  # step k's batch; each epoch's order drawn at its first step (the same sequence as inline)
+        nonlocal perm
+        s = k % steps_per_epoch
+        if s == 0:
+            perm = rng.permutation(len(train.images))
+        imgs, corners, present = _crop_batch(train, perm[s * opt.batch:(s + 1) * opt.batch], opt.crop, rng)
+        x = torch.from_numpy(_photometric(imgs, rng, opt.grey))
+        return (x, *make_targets(torch.from_numpy(corners), torch.from_numpy(present), ch // 8, cw // 8))
+
     t0 = time.perf_counter()
     model.train()
-    for epoch in range(opt.epochs):
-        perm = rng.permutation(len(train.images))
-        run = {"loss": 0.0, "focal": 0.0, "reg": 0.0}
-        for s in range(steps_per_epoch):
-            idx = perm[s * opt.batch:(s + 1) * opt.batch]
-            imgs, corners, present = _crop_batch(train, idx, opt.crop, rng)
-            x = torch.from_numpy(_photometric(imgs, rng, opt.grey))
-            heat, off, wgt = make_targets(torch.from_numpy(corners), torch.from_numpy(present), ch // 8, cw // 8)
-            out = model(x)
-            loss, parts = proposer_loss(out, heat, off, wgt)
-            optim.zero_grad(set_to_none=True)
-            loss.backward()
-            optim.step()
-            sched.step()
-            run["loss"] += float(loss.detach())
-            run["focal"] += parts["focal"]
-            run["reg"] += parts["reg"]
-            if progress:
-                progress(1)
-        for k in run:
-            hist[k].append(run[k] / steps_per_epoch)
+    run = {"loss": 0.0, "focal": 0.0, "reg": 0.0}
+    for k, (x, heat, off, wgt) in enumerate(prefetched(batch, total)):
+        out = model(x)
+        loss, parts = proposer_loss(out, heat, off, wgt)
+        optim.zero_grad(set_to_none=True)
+        loss.backward()
+        optim.step()
+        sched.step()
+        run["loss"] += float(loss.detach())
+        run["focal"] += parts["focal"]
+        run["reg"] += parts["reg"]
+        if progress:
+            progress(1)
+        if (k + 1) % steps_per_epoch == 0:
+            for key in run:
+                hist[key].append(run[key] / steps_per_epoch)
+            run = dict.fromkeys(run, 0.0)
     hist["seconds"] = time.perf_counter() - t0
     hist["steps"] = total
     model.eval()
@@ -289,14 +298,17 @@ def train_patch_net(train: SceneStack, opt: ProposerOptions, steps: int = 2000, 
     model = PatchRefiner()
     optim = torch.optim.AdamW(model.parameters(), lr=2e-3, weight_decay=1e-4)
     sched = torch.optim.lr_scheduler.OneCycleLR(optim, max_lr=2e-3, total_steps=steps, pct_start=0.1)
+
+    def make(_k: int):
+        p, t = patch_batch(train, rng.choice(present, size=batch), rng)
+        return torch.from_numpy(_photometric(p, rng, opt.grey)), torch.from_numpy(t)
+
     t0 = time.perf_counter()
     losses = []
     model.train()
-    for _ in range(steps):
-        idx = rng.choice(present, size=batch)
-        p, t = patch_batch(train, idx, rng)
-        out = model(torch.from_numpy(_photometric(p, rng, opt.grey)))
-        loss = F.smooth_l1_loss(out, torch.from_numpy(t), beta=0.5)
+    for x, t in prefetched(make, steps):
+        out = model(x)
+        loss = F.smooth_l1_loss(out, t, beta=0.5)
         optim.zero_grad(set_to_none=True)
         loss.backward()
         optim.step()
