@@ -186,22 +186,28 @@ def test_rigid_shape_residual_tells_views_from_squashed_fits():
 
 
 def test_a_found_quad_that_is_no_view_of_the_marker_is_refused(tiny_model):
-    """The runtime's last gate: a detection whose quad no pose of the marker explains (here a
-    squashed rectangle) is reported not found, with the reason; a true view passes."""
+    """The runtime's last gate (``Ranger.detect``, so ``range`` and ``evaluate`` agree): a detection
+    whose quad no pose of the marker explains (here a squashed rectangle) is not found, with the
+    reason; a true view passes; ``check_shape=False`` (calibration) lets it through."""
     from markerdepth.detect import Detection
     from markerdepth.geometry.planar import marker_object_points, project_points, rotation_from_angles
 
-    r = Ranger(tiny_model, hfov_deg=62)
+    r = Ranger(tiny_model, hfov_deg=62, detector="classical")
     img = np.full((480, 640, 3), 128, np.uint8)
     squashed = np.array([[220, 200], [420, 200], [420, 265], [220, 265]], np.float64)
-    r.detect = lambda image: Detection(True, squashed, score=0.9, ideal_corners=squashed)
+    r._detect_classical = lambda image: Detection(True, squashed, score=0.9)
     res = r.range(img)
     assert res["found"] is False and "not a view of the marker" in res["reason"]
+    det = r.detect(img)  # Ranger.detect refuses it too (what `evaluate` counts is what `infer` returns)
+    assert not det.found and "not a view of the marker" in det.reason
     true = project_points(marker_object_points(0.4, 0.3), rotation_from_angles(30, 10, 5), np.array([0.1, 0.0, 1.5]),
                           r.intrinsics(640, 480))
-    r.detect = lambda image: Detection(True, true, score=0.9, ideal_corners=true)
+    r._detect_classical = lambda image: Detection(True, true, score=0.9)
     res = r.range(img)
     assert res["found"] is True and abs(res["range_m"] - float(np.linalg.norm([0.1, 0.0, 1.5]))) < 0.02
+    r.check_shape = False  # calibrate --captures: the camera is what is being measured
+    r._detect_classical = lambda image: Detection(True, squashed, score=0.9)
+    assert r.detect(img).found
 
 
 def test_the_learned_detector_applies_the_rangers_shape_check(tiny_learned_model):

@@ -146,7 +146,7 @@ def run_captures(args):
     if args.model:
         from ..runtime.ranger import Ranger
 
-        ranger = Ranger(args.model)
+        ranger = Ranger(args.model, check_shape=False)  # the model's camera is what is being calibrated
     width_m, height_m = marker_size(args, ranger)
     frames, rejected = load_captures(args.captures, ranger)
     if not frames:

@@ -116,14 +116,18 @@ class Ranger:
     are the model file's; ``detector_config`` (keypoints), ``proposer_config`` (the learned
     detector) and ``refine_config`` (its sub-pixel refiner), each a whole typed config
     (``DetectorConfig``, ``ProposerConfig``, ``RefineConfig``; ``from_dict`` loads one
-    strictly), replace the file's.
+    strictly), replace the file's. ``check_shape``: refuse a quad that is no view of the marker
+    for this camera (:meth:`shape_problem`); False only where the camera itself is being measured
+    (``markerdepth calibrate --captures``: a wrong focal length must not refuse the captures).
     """
 
     def __init__(self, model_path, hfov_deg: float | None = None, threads: int = 1,
                  detector_config: DetectorConfig | None = None, detector: str = "auto", camera=None,
-                 proposer_config: ProposerConfig | None = None, refine_config: RefineConfig | None = None):
+                 proposer_config: ProposerConfig | None = None, refine_config: RefineConfig | None = None,
+                 check_shape: bool = True):
         import cv2
 
+        self.check_shape = bool(check_shape)
         self.thread_pools = limit_threads(threads)  # OpenCV and NumPy's BLAS; ONNX Runtime's per session
         if camera is not None and hfov_deg is not None:
             raise InputError("give a camera (file) or an angle of view (--hfov), not both")
@@ -220,18 +224,26 @@ class Ranger:
 
     def detect(self, image) -> Detection:
         """Detect the marker in a grey or BGR array (tracking hint first, if set).
-        ``Detection.ideal_corners`` holds the corners in the ideal camera's pixels."""
+        ``Detection.ideal_corners`` holds the corners in the ideal camera's pixels. A quad that is
+        no view of the marker for this camera (:meth:`shape_problem`) is not found, whichever
+        detector gave it (the learned one tests its candidates itself, before choosing)."""
+        img = np.asarray(image)
+        size = (img.shape[1], img.shape[0])
         if self.learned is not None:
-            img = np.asarray(image)
             if not (img.dtype == np.uint8 and (img.ndim == 2 or (img.ndim == 3 and img.shape[2] == 3))):
                 img = to_bgr_u8(img)
-            return self.learned.detect(np.ascontiguousarray(img), hint=self._hint,
-                                       lens=self._lens(img.shape[1], img.shape[0]))
-        img = np.asarray(image)
-        det = self._detect_classical(img)
-        if det.found:  # keypoints and ECC on the raw frame; the geometry wants ideal px
-            lens = self._lens(img.shape[1], img.shape[0])
-            det.ideal_corners = det.corners if lens is None else lens.undistort_points(det.corners)
+            det = self.learned.detect(np.ascontiguousarray(img), hint=self._hint, lens=self._lens(*size))
+        else:
+            det = self._detect_classical(img)
+            if det.found:  # keypoints and ECC on the raw frame; the geometry wants ideal px
+                lens = self._lens(*size)
+                det.ideal_corners = det.corners if lens is None else lens.undistort_points(det.corners)
+        if det.found:
+            # the quad the detector's gates judged (before a polish: the polish must not carry a wrong fit
+            # past this gate, measured: 2 of 5000 hard absent scenes)
+            why = self.shape_problem(det.ideal_corners if det.gated_ideal is None else det.gated_ideal, size)
+            if why:
+                return Detection(False, reason=why, ecc=det.ecc, ms=det.ms)
         return det
 
     def _detect_classical(self, image) -> Detection:
@@ -248,7 +260,10 @@ class Ranger:
         """Why the quad ``ideal`` ((4, 2) ideal px of a ``(W, H)`` frame) is no view of the marker
         for this camera, or '' when it is: its best rigid pose must reproject within
         ``SHAPE_MAX_FRAC`` of its shortest side (at least ``SHAPE_MIN_PX``). '' also when no camera
-        is known for the frame (nothing to judge by; ranging then refuses)."""
+        is known for the frame (nothing to judge by; ranging then refuses), and without
+        ``check_shape``."""
+        if not self.check_shape:
+            return ""
         try:
             cam = self._known_camera(*size)
         except InputError:  # another aspect than the camera file's
@@ -295,14 +310,7 @@ class Ranger:
             return empty_result(name, ms=round((time.perf_counter() - t0) * 1000, 2), reason=det.reason)
         cam = self.camera_for(w, h)
         intr = cam.intrinsics
-        ideal = det.ideal_corners  # both detectors' (Ranger.detect)
-        # the quad the detector's gates judged (before a polish: the polish must not carry a wrong fit past
-        # this gate, measured: 2 of 5000 hard absent scenes); inf: no pose
-        gated = ideal if det.gated_ideal is None else det.gated_ideal
-        why = self.shape_problem(gated, (w, h))
-        if why:  # checked before the range model runs: a refused quad costs no ONNX call (the learned detector
-            # checked its refined candidates already; its unrefined keypoint quads and the classical ones are checked here)
-            return empty_result(name, ms=round((time.perf_counter() - t0) * 1000, 2), reason=why)
+        ideal = det.ideal_corners  # both detectors' (Ranger.detect, which also refused quads of no view)
         cov = det.ideal_corner_cov if det.ideal_corner_cov is not None else det.corner_cov
         if cov is None:
             est = self.regress(ideal[None], intr[None])
