@@ -1,4 +1,4 @@
-"""``markerdepth.training.prefetch.prefetched``: the training loops' batches made one step ahead
+"""``markerdepth.training.prefetch.prefetched`` (the training loops' batches made one step ahead
 on a thread, exactly as the loop would make them itself."""
 import threading
 import time
@@ -59,3 +59,48 @@ def test_bad_arguments_are_refused():
         list(prefetched(lambda k: k, -1))
     with pytest.raises(ValueError, match="depth 0"):
         list(prefetched(lambda k: k, 3, depth=0))
+
+
+def test_the_patch_network_trained_beside_the_proposer_is_the_one_trained_here(tmp_path):
+    """``PatchTraining`` (its own process, one thread, the scenes mapped from a file) returns the
+    very network ``train_patch_net`` trains with one thread in this process, and its steps."""
+    from dataclasses import replace
+
+    import torch
+
+    from helpers import default_template
+    from markerdepth.data_gen.render import SceneConfig
+    from markerdepth.training.detector_nets import (PatchTraining, ProposerOptions, proposer_scene_config,
+                                                    render_scenes, train_patch_net)
+
+    opt = replace(ProposerOptions(), patch_steps=6)
+    cfg = proposer_scene_config(SceneConfig(image_size=(640, 480), hfov_deg=(62.0, 62.0)), (320, 240), 62.0, opt)
+    store = tmp_path / "scenes.npy"
+    stack = render_scenes(default_template(), 0.4, 0.3, cfg, 24, seed=5, workers=1, store=store)
+    assert isinstance(stack.images, np.memmap) and stack.present.sum() >= 10
+    job = PatchTraining(store, stack, opt, 6)
+    steps = []
+    try:
+        model, hist = job.result(steps.append)
+    finally:
+        job.stop()
+    assert sum(steps) == 6 and hist["steps"] == 6
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        here, _ = train_patch_net(stack, opt, steps=6)
+    finally:
+        torch.set_num_threads(threads)
+    a, b = model.state_dict(), here.state_dict()
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    # a failure in the process is raised here, naming it
+    from markerdepth.errors import TrainingError
+    from markerdepth.training.detector_nets import SceneStack
+
+    none = SceneStack(stack.images, stack.corners, np.zeros_like(stack.present), stack.min_side)
+    job = PatchTraining(store, none, opt, 6)
+    try:
+        with pytest.raises(TrainingError, match="patch network.*need at least 10"):
+            job.result()
+    finally:
+        job.stop()

@@ -64,10 +64,13 @@ def _render(index: int):
 
 
 def render_scenes(template_bgr, width_m: float, height_m: float, config, n: int, seed: int, workers: int = 2,
-                  progress=None) -> SceneStack:
-    """Render ``n`` scenes of ``config`` (whose ``image_size`` is the working size) into memory."""
+                  progress=None, store=None) -> SceneStack:
+    """Render ``n`` scenes of ``config`` (whose ``image_size`` is the working size) into memory;
+    with ``store`` (a path), into a ``.npy`` file there, memory-mapped (another process can then
+    read the same images: :class:`PatchTraining`)."""
     W, H = config.image_size
-    images = np.zeros((n, H, W, 3), np.uint8)
+    images = np.zeros((n, H, W, 3), np.uint8) if store is None else \
+        np.lib.format.open_memmap(store, mode="w+", dtype=np.uint8, shape=(n, H, W, 3))
     corners = np.full((n, 4, 2), np.nan, np.float32)
     args = (template_bgr, width_m, height_m, config, seed)
     if workers <= 1:
@@ -319,3 +322,104 @@ def train_patch_net(train: SceneStack, opt: ProposerOptions, steps: int = 2000, 
     model.eval()
     return model, {"seconds": time.perf_counter() - t0, "steps": steps, "loss_first": float(np.mean(losses[:50])),
                    "loss_last": float(np.mean(losses[-50:]))}
+
+
+class PatchTraining:
+    """:func:`train_patch_net` in a process of its own (one thread) while this one trains the
+    proposer: the proposer's two threads leave about a third of the second core idle (small
+    convolutions), and the two networks need only the same scenes. ``stack.images`` must be
+    the ``.npy`` file ``store`` (``render_scenes(..., store=...)``), which the process maps.
+
+    :meth:`poll` reports the process's steps to a progress callback, :meth:`result` waits for
+    the trained network; :meth:`stop` ends the process (always call it: ``finally``). The network
+    is the one ``train_patch_net`` trains with one thread in this process, bit for bit."""
+
+    def __init__(self, store, stack: SceneStack, opt: ProposerOptions, steps: int):
+        ctx = mp.get_context("spawn")
+        self._queue = ctx.Queue()
+        self._done = None
+        self._proc = ctx.Process(target=_patch_worker, name="markerdepth-patch-network", daemon=True,
+                                 args=(str(store), stack.corners, stack.present, stack.min_side, opt, steps,
+                                       self._queue))
+        self._proc.start()
+
+    def poll(self, progress=None) -> None:
+        """Report the steps made since the last call (``progress(k)``); raises if the process failed."""
+        import queue
+
+        while self._done is None:
+            try:
+                msg = self._queue.get_nowait()
+            except queue.Empty:
+                return
+            self._handle(msg, progress)
+
+    def result(self, progress=None):
+        """``(PatchRefiner, history)`` once the process has trained it (reporting its steps)."""
+        import queue
+
+        from markerdepth.errors import TrainingError
+
+        while self._done is None:
+            try:
+                msg = self._queue.get(timeout=0.5)
+            except queue.Empty:
+                if not self._proc.is_alive():
+                    raise TrainingError(f"training the patch network: its process ended without a result "
+                                        f"(exit code {self._proc.exitcode})") from None
+                continue
+            self._handle(msg, progress)
+        self._proc.join()
+        from markerdepth.models.proposer import PatchRefiner
+
+        import torch
+
+        state, widths, hist = self._done
+        model = PatchRefiner(tuple(widths))
+        model.load_state_dict({k: torch.from_numpy(v) for k, v in state.items()})
+        return model.eval(), hist
+
+    def stop(self) -> None:
+        if self._proc.is_alive():
+            self._proc.terminate()
+        self._proc.join()
+
+    def _handle(self, msg, progress) -> None:
+        from markerdepth.errors import TrainingError
+
+        kind = msg[0]
+        if kind == "steps":
+            if progress:
+                progress(msg[1])
+        elif kind == "done":
+            self._done = msg[1:]
+        else:
+            raise TrainingError(f"training the patch network: {msg[1]}")
+
+
+def _patch_worker(store: str, corners, present, min_side, opt: ProposerOptions, steps: int, out) -> None:
+    """:class:`PatchTraining`'s process: the scenes mapped from ``store``, the network trained
+    with one thread, progress every 10 steps, then ``("done", state, widths, history)`` (or
+    ``("error", message)``) on ``out``."""
+    try:
+        import cv2
+        import torch
+
+        torch.set_num_threads(1)
+        cv2.setNumThreads(1)
+        stack = SceneStack(np.load(store, mmap_mode="r"), corners, present, min_side)
+        pending = [0]
+
+        def tick(k: int) -> None:
+            pending[0] += k
+            if pending[0] >= 10:
+                out.put(("steps", pending[0]))
+                pending[0] = 0
+
+        model, hist = train_patch_net(stack, opt, steps=steps, progress=tick)
+        if pending[0]:
+            out.put(("steps", pending[0]))
+        # as NumPy arrays: tensors on a queue travel by file descriptors that end with this process
+        out.put(("done", {k: v.numpy().copy() for k, v in model.state_dict().items()}, list(model.widths), hist))
+    except BaseException as e:  # reported to the training process, which raises it
+        out.put(("error", f"{type(e).__name__}: {e}"))

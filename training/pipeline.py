@@ -213,7 +213,7 @@ def detector_stage(opt: TrainOptions, cam: CameraStage, scenes, det_cfg, detecto
     pcfg = ProposerConfig(any_roll=bool(opt.proposer) and opt.any_roll, grey_networks=bool(opt.proposer_options.grey))
     if not opt.proposer:
         return DetectorStage(None, None, None, pcfg, det_cfg, cam.captured)
-    proposer, patch_net, report = train_proposer_stage(opt, scenes, cam.hfov, progress_factory)
+    proposer, patch_net, report = train_proposer_stage(opt, scenes, cam.hfov, progress_factory, tmp)
     meta = build_metadata(_template_for_file(opt.template_bgr, detector), opt.marker.to_json(), cam.camera,
                           det_cfg.to_dict(), proposer_config=pcfg.to_dict(), training={"stage": "proposer"},
                           refine_config=RefineConfig().to_dict())
@@ -325,23 +325,28 @@ def _template_for_file(template_bgr: np.ndarray, detector: TemplateDetector) -> 
     return cv2.resize(bgr, (detector.tw, detector.th), interpolation=cv2.INTER_AREA)
 
 
-def train_proposer_stage(opt: TrainOptions, base, hfov: float, progress_factory):
+def train_proposer_stage(opt: TrainOptions, base, hfov: float, progress_factory, tmp: Path | None = None):
     """Render the proposer's scenes at the working size, train it, validate it on scenes of
-    the camera's own field of view; train the patch network on the same scenes. Returns
+    the camera's own field of view; train the patch network on the same scenes, at the same
+    time in a process of its own when there are two workers or more and a folder ``tmp`` for
+    the scenes (:class:`~markerdepth.training.detector_nets.PatchTraining`). Returns
     ``(proposer, patch network, report dict)``."""
     from dataclasses import replace
 
     from markerdepth.detect.proposals import working_size
 
-    from .detector_nets import evaluate_proposer, proposer_scene_config, render_scenes, train_patch_net, train_proposer
+    from .detector_nets import (PatchTraining, evaluate_proposer, proposer_scene_config, render_scenes,
+                                train_patch_net, train_proposer)
 
     popt = opt.proposer_options
     w, h, _, _ = working_size(*base.image_size)
     t0 = time.perf_counter()
     cfg = proposer_scene_config(base, (w, h), hfov, popt)
     bar = progress_factory("render proposer scenes", popt.n_train + popt.n_val)
+    store = Path(tmp) / "proposer_scenes.npy" if tmp is not None and opt.workers >= 2 else None
     train = render_scenes(opt.template_bgr, opt.marker.width_m, opt.marker.height_m, cfg, popt.n_train,
-                          opt.seed + SEED_OFFSETS["proposer_train"], workers=opt.workers, progress=bar.update)
+                          opt.seed + SEED_OFFSETS["proposer_train"], workers=opt.workers, progress=bar.update,
+                          store=store)
     vcfg = replace(cfg, hfov_deg=(hfov, hfov), max_roll_deg=min(20.0, popt.max_roll_deg), absent_fraction=0.25,
                    allow_cut=False)
     val = render_scenes(opt.template_bgr, opt.marker.width_m, opt.marker.height_m, vcfg, popt.n_val,
@@ -349,18 +354,36 @@ def train_proposer_stage(opt: TrainOptions, base, hfov: float, progress_factory)
     bar.close()
     t_render = time.perf_counter() - t0
     steps = max(1, popt.n_train // popt.batch) * popt.epochs
-    bar = progress_factory("train proposer", steps)
-    model, hist = train_proposer(train, popt, progress=bar.update)
-    bar.close()
-    bar = progress_factory("train patch network", popt.patch_steps)
-    patch_net, phist = train_patch_net(train, popt, steps=popt.patch_steps, progress=bar.update)
-    bar.close()
+    if store is None:
+        bar = progress_factory("train proposer", steps)
+        model, hist = train_proposer(train, popt, progress=bar.update)
+        bar.close()
+        bar = progress_factory("train patch network", popt.patch_steps)
+        patch_net, phist = train_patch_net(train, popt, steps=popt.patch_steps, progress=bar.update)
+        bar.close()
+    else:  # both at once: the patch network in its own process, one thread (measured: 558 -> about 440 s)
+        bar = progress_factory("train proposer + patch network", steps + popt.patch_steps)
+        job = PatchTraining(store, train, popt, popt.patch_steps)
+        try:
+            def step(k: int) -> None:
+                bar.update(k)
+                job.poll(bar.update)
+
+            model, hist = train_proposer(train, popt, progress=step)
+            t_wait = time.perf_counter()
+            patch_net, phist = job.result(bar.update)
+            phist["seconds_after_proposer"] = round(time.perf_counter() - t_wait, 1)  # its share of the wall time
+        finally:
+            job.stop()
+        bar.close()
     ev = evaluate_proposer(model, val, grey=popt.grey)
     absent, present = ev.pop("absent_scores"), ev.pop("present_scores")
     report = {"working_size": [w, h], "scenes": popt.n_train, "epochs": popt.epochs, "steps": steps,
               "seconds_render": round(t_render, 1), "seconds_train": round(hist["seconds"], 1),
               "final_loss": hist["loss"][-1], "validation": ev,
               "patch_net": {"steps": phist["steps"], "seconds": round(phist["seconds"], 1),
+                            "concurrent": store is not None,
+                            "seconds_after_proposer": phist.get("seconds_after_proposer"),
                             "loss_first": phist["loss_first"], "loss_last": phist["loss_last"]},
               "absent_score_p99": float(np.percentile(absent, 99)) if absent else None,
               "present_score_p05": float(np.percentile(present, 5)) if present else None}
