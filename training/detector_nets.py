@@ -91,6 +91,8 @@ def render_scenes(template_bgr, width_m: float, height_m: float, config, n: int,
         if pool is not None:
             pool.close()
             pool.join()
+    if store is not None:
+        images.flush()  # on disk before another process maps the file
     present = np.isfinite(corners[:, 0, 0])
     sides = np.linalg.norm(np.roll(corners, -1, axis=1) - corners, axis=2).min(axis=1)
     return SceneStack(images, corners, present, sides)

@@ -361,7 +361,7 @@ def train_proposer_stage(opt: TrainOptions, base, hfov: float, progress_factory,
         bar = progress_factory("train patch network", popt.patch_steps)
         patch_net, phist = train_patch_net(train, popt, steps=popt.patch_steps, progress=bar.update)
         bar.close()
-    else:  # both at once: the patch network in its own process, one thread (measured: 558 -> about 440 s)
+    else:  # both at once: the patch network in its own process, one thread (measured: the two 4-13 % faster)
         bar = progress_factory("train proposer + patch network", steps + popt.patch_steps)
         job = PatchTraining(store, train, popt, popt.patch_steps)
         try:
