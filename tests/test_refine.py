@@ -180,6 +180,33 @@ def test_config_round_trip():
     assert r.ok and r.blur == "" and rms(r.corners, true) < 0.1
 
 
+def test_least_median_start_sees_past_a_high_contrast_occluder():
+    """``_least_median_start`` (``RefineConfig.prefit_subsets``): with a fifth of the samples
+    replaced by a high-contrast pattern (an occluding photograph), the plain least squares is
+    dragged off the marker's appearance, the least-median start is not; without subsets it is the
+    plain fit, and the setting is validated."""
+    from markerdepth.detect._refine_core import lsq
+    from markerdepth.detect.refine import _least_median_start
+
+    rng = np.random.default_rng(4)
+    n = 600
+    t = rng.uniform(0, 1, n).astype(np.float32)
+    x, y = rng.uniform(-1, 1, (2, n)).astype(np.float32)
+    B = np.stack([t, t * t, np.ones(n, np.float32), x, y], 1)
+    true = np.float32([150.0, -30.0, 40.0, 5.0, -3.0])
+    Iw = B @ true + rng.normal(0, 1.0, n).astype(np.float32)
+    occ = np.flatnonzero(x > 0.6)  # one side, a fifth of the samples
+    Iw[occ] = rng.choice([0.0, 255.0], occ.size).astype(np.float32)
+    plain = lsq(B, Iw)
+    start = _least_median_start(B, Iw, plain, 16)
+    ok = np.setdiff1d(np.arange(n), occ)
+    assert np.median(np.abs(Iw[ok] - B[ok] @ start)) < 2.0 < np.median(np.abs(Iw[ok] - B[ok] @ plain))
+    assert np.array_equal(_least_median_start(B, Iw, plain, 0), plain)
+    assert np.array_equal(_least_median_start(B, Iw, plain, 16), start)  # seeded: the same every time
+    with pytest.raises(InputError, match="prefit_subsets"):
+        RefineConfig(prefit_subsets=-1)
+
+
 # ----------------------------------------------------------------------------- occluders, screen
 def _occluded(frame: np.ndarray, true: np.ndarray, frac: float, seed: int) -> np.ndarray:
     """``frame`` with a flat bright rectangle over the lower right ``frac`` of the quad's box

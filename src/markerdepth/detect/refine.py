@@ -102,6 +102,10 @@ class RefineConfig:
     tukey: float = 4.0             # Tukey biweight threshold afterwards (0: Huber throughout)
     huber_iters: int = 1
     prefit_iters: int = 3          # robust appearance-only fits at the start geometry (weights for the first step)
+    prefit_subsets: int = 0        # ... started from the best of this many random pixel subsets' fits (least median
+    # of absolute residuals) instead of the plain least squares, whose fit a high-contrast occluder drags so that the
+    # scale the weights are judged by swamps it (0: the plain start). Off by default: measured (round 20, 300 held-out
+    # scenes) 286 -> 288 found at 16, two occluded markers more, about 0.5 ms per pre-fit; false alarms not measured
     weighted_ecc: bool = True      # the correlation weighted by the final robust weights (occluders left out)
     deblur: bool = True            # estimate the frame's blur (Gaussian or linear streak) and match it
     deblur_after_fine: bool = False  # estimate it after the fine stage and refit (else before it: faster)
@@ -126,6 +130,8 @@ class RefineConfig:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise InputError(f"RefineConfig.{name}: must be a finite number >= 0, got {v!r}")
+        if not (isinstance(self.prefit_subsets, int) and self.prefit_subsets >= 0):
+            raise InputError(f"RefineConfig.prefit_subsets: must be a whole number >= 0, got {self.prefit_subsets!r}")
 
     @classmethod
     def coarse_start(cls, **overrides) -> "RefineConfig":
@@ -630,6 +636,8 @@ class QuadRefiner:
         0 before the first geometric step."""
         m = len(Iw)
         coef, w = lsq(B, Iw), np.ones((m, 1), np.float32)
+        if iters and self.config.prefit_subsets:
+            coef = _least_median_start(B, Iw, coef, self.config.prefit_subsets)
         for k in range(iters):
             w = self._weights(np.abs(Iw - B @ coef), huber=k == 0)
             Bw = B * w
@@ -782,6 +790,30 @@ def _warp_jacobian(coef, C: int, Gx, Gy, GxT, GyT, X1, X2, xy=None) -> np.ndarra
         gain = xy[0] * coef[2 * C:3 * C] + xy[1] * coef[3 * C:4 * C]
         gx, gy = gx + np.sum(Gx * gain, axis=1), gy + np.sum(Gy * gain, axis=1)
     return gx[:, None] * X1 + gy[:, None] * X2
+
+
+def _least_median_start(B: np.ndarray, Iw: np.ndarray, coef: np.ndarray, n_subsets: int, seed: int = 12345):
+    """The appearance coefficients ``(k,)`` among ``coef`` (the plain fit) and the least-squares
+    fits to ``n_subsets`` random subsets of ``k + 2`` samples (small, so that with a fifth of the
+    samples occluded most subsets miss the occluder; a fixed seed: deterministic) whose
+    absolute residuals over all of ``B (n, k)``, ``Iw (n,)`` have the smallest median (LMedS):
+    with a fifth of the marker under an occluder, some subsets miss it and their fit explains the
+    rest, so the robust weights that follow can see the occluder."""
+    m, k = B.shape
+    size = k + 2
+    if m <= 3 * size:
+        return coef
+    rng = np.random.default_rng(seed)
+    best, best_med = coef, float(np.median(np.abs(Iw - B @ coef)))
+    for _ in range(n_subsets):
+        sel = rng.choice(m, size=size, replace=False)
+        c = lsq(B[sel], Iw[sel])
+        if not np.all(np.isfinite(c)):
+            continue
+        med = float(np.median(np.abs(Iw - B @ c)))
+        if med < best_med:
+            best, best_med = c.astype(coef.dtype, copy=False), med
+    return best
 
 
 def _correlation(B: np.ndarray, Iw: np.ndarray, C: int, w: np.ndarray | None = None) -> float:
