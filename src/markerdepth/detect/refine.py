@@ -105,8 +105,8 @@ class RefineConfig:
     prefit_subsets: int = 0        # ... started from the best of this many random pixel subsets' fits (least median
     # of absolute residuals) instead of the plain least squares, whose fit a high-contrast occluder drags so that the
     # scale the weights are judged by swamps it (0: the plain start). Off by default: measured (round 20, 300 held-out
-    # scenes) 286 -> 288 found at 16, about 0.5 ms per pre-fit; 5000 hard absent scenes (seed 1): the same 2 false
-    # alarms, present 95.0 -> 96.0 %; seed 0, real photos and tags not yet measured (docs/detector.md)
+    # scenes) 286 -> 288 found at 16, about 0.5 ms per pre-fit; 2 x 5000 hard absent scenes: the same false alarms,
+    # present 95.0 -> 96.0 %; real photos, tags and the time per frame not yet measured (docs/detector.md)
     weighted_ecc: bool = True      # the correlation weighted by the final robust weights (occluders left out)
     deblur: bool = True            # estimate the frame's blur (Gaussian or linear streak) and match it
     deblur_after_fine: bool = False  # estimate it after the fine stage and refit (else before it: faster)
