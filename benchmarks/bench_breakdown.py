@@ -128,7 +128,7 @@ def training_split(report_path: str) -> dict:
     # trained in its own process while the proposer trained (round 20 on): its wall-time share is the wait after it
     patch = pn.get("seconds_after_proposer") if pn.get("concurrent") else pn.get("seconds")
     parts = {"render proposer scenes": p.get("seconds_render"), "train proposer": p.get("seconds_train"),
-             ("train patch network (beyond the proposer's time: trained beside it, " + f"{pn.get('seconds')} s in all)"
+             (f"train patch network (beyond the proposer's time: trained beside it, {pn.get('seconds')} s in all)"
               if pn.get("concurrent") else "train patch network"): patch}
     known = sum(v for v in parts.values() if v)
     parts["the rest (range model's scenes through the detector, its fit, export)"] = total - known

@@ -67,10 +67,7 @@ class Detection:
     None; ``model``: how it was found (``homography``, ``affine+ecc``, ``learned/direct``,
     ``learned/turned``, ``learned/keypoints``, ``learned/track``, ...); ``copies``: the copies of
     the marker that passed every gate, ``others`` the corners of the ones not returned;
-    ``downscaled``: the scale a large frame was searched at (keypoints), None when it was not;
-    ``gated_ideal``: the ideal corners the detector's gates judged when the corners returned were
-    polished after them (``QuadRefiner.polish``), else None: what a later gate on the quad's
-    shape judges (a polish must not carry a wrong fit past it)."""
+    ``downscaled``: the scale a large frame was searched at (keypoints), None when it was not."""
 
     found: bool
     corners: np.ndarray | None = None
@@ -87,7 +84,6 @@ class Detection:
     copies: int = 1
     others: list = field(default_factory=list)
     downscaled: float | None = None
-    gated_ideal: np.ndarray | None = None
 
 
 def _search_region(gray: np.ndarray, roi):

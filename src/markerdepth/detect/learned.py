@@ -135,7 +135,7 @@ class LearnedDetector:
     With a ``shape_check`` (the Ranger's: the quad must be a view of the marker for this camera,
     ``Ranger.shape_problem``) every refined candidate must also pass it; a quad refined onto the
     wrong place (a small marker's fit slipped by pixels) then lets the other ways be tried instead
-    of ending the search.
+    of ending the search. A keypoint quad kept unrefined meets it before it is returned.
 
     With a ``lens`` (a :class:`~markerdepth.geometry.camera.Camera` with distortion) the networks run
     on the raw frame and the refiner in the ideal camera's pixels, sampling the frame through
@@ -444,21 +444,23 @@ class LearnedDetector:
 
     def _found(self, gray: np.ndarray, lens, fit: Fit, score, others, t0, mode) -> Detection:
         """The detection of the fit kept, its corners polished (``QuadRefiner.polish``; the
-        correlation and every gate are the fit's own)."""
-        gated = None
+        correlation and every gate are the fit's own). A keypoint quad kept unrefined meets the
+        ``shape_check`` here (the refined ones met it among their gates)."""
+        if fit.refined is None and self.shape_check is not None:
+            why = self.shape_check(fit.ideal, (gray.shape[1], gray.shape[0]))
+            if why:
+                return Detection(False, reason=why, ecc=fit.ecc, ms=(time.perf_counter() - t0) * 1000)
         if fit.refined is not None:
             res = self.refiner.polish(gray, fit.refined, lens)
             if res is not fit.refined:
                 cov = _cov_to_raw(res.corner_cov, res.corners, lens)
-                gated = fit.ideal
                 fit = Fit(_to_raw(res.corners, lens), fit.ecc, "", cov, res.corners, res.corner_cov, res)
         ecc = float(fit.ecc)
         conf = float(score) * float(np.clip((ecc - 0.3) / 0.6, 0.0, 1.0))
         return Detection(True, corners=np.asarray(fit.corners, np.float64), score=conf, ecc=ecc,
                          ms=(time.perf_counter() - t0) * 1000, model=f"learned/{mode}", ideal_corners=fit.ideal,
                          corner_cov=fit.cov, ideal_corner_cov=fit.ideal_cov if fit.cov is not None else None,
-                         copies=1 + len(others), others=[np.round(o, 3).tolist() for o in others],
-                         gated_ideal=gated)
+                         copies=1 + len(others), others=[np.round(o, 3).tolist() for o in others])
 
 
 def grey_view(bgr: np.ndarray) -> np.ndarray:

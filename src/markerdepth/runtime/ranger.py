@@ -226,22 +226,19 @@ class Ranger:
         """Detect the marker in a grey or BGR array (tracking hint first, if set).
         ``Detection.ideal_corners`` holds the corners in the ideal camera's pixels. A quad that is
         no view of the marker for this camera (:meth:`shape_problem`) is not found, whichever
-        detector gave it (the learned one tests its candidates itself, before choosing)."""
+        detector gave it (the learned one applies it itself, among each candidate's gates, on the
+        quad its gates judged: before a polish, which must not carry a wrong fit past it)."""
         img = np.asarray(image)
         size = (img.shape[1], img.shape[0])
         if self.learned is not None:
             if not (img.dtype == np.uint8 and (img.ndim == 2 or (img.ndim == 3 and img.shape[2] == 3))):
                 img = to_bgr_u8(img)
-            det = self.learned.detect(np.ascontiguousarray(img), hint=self._hint, lens=self._lens(*size))
-        else:
-            det = self._detect_classical(img)
-            if det.found:  # keypoints and ECC on the raw frame; the geometry wants ideal px
-                lens = self._lens(*size)
-                det.ideal_corners = det.corners if lens is None else lens.undistort_points(det.corners)
-        if det.found:
-            # the quad the detector's gates judged (before a polish: the polish must not carry a wrong fit
-            # past this gate, measured: 2 of 5000 hard absent scenes)
-            why = self.shape_problem(det.ideal_corners if det.gated_ideal is None else det.gated_ideal, size)
+            return self.learned.detect(np.ascontiguousarray(img), hint=self._hint, lens=self._lens(*size))
+        det = self._detect_classical(img)
+        if det.found:  # keypoints and ECC on the raw frame; the geometry wants ideal px
+            lens = self._lens(*size)
+            det.ideal_corners = det.corners if lens is None else lens.undistort_points(det.corners)
+            why = self.shape_problem(det.ideal_corners, size)
             if why:
                 return Detection(False, reason=why, ecc=det.ecc, ms=det.ms)
         return det
