@@ -510,7 +510,8 @@ def test_antialiased_levels_remove_the_keystone_bias_of_a_small_marker():
     """The default marker 58 px wide, drawn camera-like at random sub-pixel offsets, refined from
     its corners (+0.5 px) and polished: with plain area-averaged levels its top edge comes out
     longer than its bottom one on average (the content's aliasing: about 0.12 px); with
-    anti-aliased levels and the interpolation variance the mean is near 0 (paired, frame by frame)."""
+    anti-aliased levels and the interpolation variance the mean is near 0 (paired, frame by
+    frame), in every stage or in the polish alone (whose gated fit is the plain one's)."""
     tpl = default_template()
     rng = np.random.default_rng(11)
     frames = [_camera_like(tpl, 58.0, 320 + rng.uniform(-8, 8), 240 + rng.uniform(-8, 8), rng) for _ in range(24)]
@@ -518,21 +519,29 @@ def test_antialiased_levels_remove_the_keystone_bias_of_a_small_marker():
 
     def keystone_errors(cfg):
         r = QuadRefiner(tpl, cfg)
-        out = []
+        out, fits = [], []
         for (frame, q), c0 in zip(frames, starts):
             fit = r.refine(frame, c0)
             assert fit.ok, fit.reason
             c = r.polish(frame, fit).corners
             out.append((np.linalg.norm(c[1] - c[0]) - np.linalg.norm(c[2] - c[3]))
                        - (np.linalg.norm(q[1] - q[0]) - np.linalg.norm(q[2] - q[3])))
-        return np.asarray(out)
+            fits.append(fit)
+        return np.asarray(out), fits
 
-    plain = keystone_errors(RefineConfig())
-    aa = keystone_errors(RefineConfig(level_antialias=0.5, interp_var=1.0 / 6.0))
-    d = plain - aa
+    plain, plain_fits = keystone_errors(RefineConfig(polish_level_antialias=0.0, polish_interp_var=0.0))
+    camera_like = dict(level_antialias=0.5, interp_var=1.0 / 6.0)
+    polish_only = dict(polish_level_antialias=0.5, polish_interp_var=1.0 / 6.0)
+    aa = keystone_errors(RefineConfig(**camera_like, **polish_only))[0]
+    pol, pol_fits = keystone_errors(RefineConfig(**polish_only))
     assert plain.mean() > 0.08, plain.mean()
-    assert d.mean() > 5 * d.std(ddof=1) / np.sqrt(len(d)), (plain.mean(), aa.mean())
-    assert abs(aa.mean()) < 0.5 * plain.mean(), (plain.mean(), aa.mean())
+    for better in (aa, pol):
+        d = plain - better
+        assert d.mean() > 5 * d.std(ddof=1) / np.sqrt(len(d)), (plain.mean(), better.mean())
+        assert abs(better.mean()) < 0.5 * plain.mean(), (plain.mean(), better.mean())
+    # the polish's own settings change the corners kept, never the gated fit (its corners, its correlation)
+    for a, b in zip(plain_fits, pol_fits):
+        assert np.array_equal(a.corners, b.corners) and a.ecc == b.ecc
 
 
 def test_candidate_order_takes_its_share_of_edge_pixels():

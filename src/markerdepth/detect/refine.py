@@ -20,7 +20,8 @@ Method: inverse-compositional Gauss-Newton (Baker & Matthews) on the template, c
   template's channels (grey, or BGR so that a colour cast cannot bias the fit), i.e. gain, tone
   curve and a linear illumination gradient, solved jointly with the geometry each iteration
   (appearance cannot leak into the geometry); Huber, then Tukey weights (occluders, glare),
-  optionally fitted on the appearance alone before the first step (``prefit_iters``) and used
+  optionally fitted on the appearance alone before the first step (``prefit_iters``, started
+  from the least median of random subsets' fits: ``prefit_subsets``) and used
   to weight the final correlation (``weighted_ecc``): the learned detector's settings;
 * blur: after the fine stage the frame's blur is estimated (a Gaussian of continuous sigma,
   folded into the template's smoothing, or a linear motion streak from a small bank) by the
@@ -35,7 +36,9 @@ Method: inverse-compositional Gauss-Newton (Baker & Matthews) on the template, c
   600 pixels leave a sampling error of about 0.25 px RMS on the corners of held-out sequences,
   2000 about 0.13 px. The learned detector polishes only the fit it returns; its correlation
   and gates are the unpolished fit's (a gain gradient in the gated stages let 3 more of 5000
-  hard absent scenes through).
+  hard absent scenes through). Its template levels are anti-aliased and the frame's bilinear
+  sampling modelled (``polish_level_antialias``, ``polish_interp_var``): the plain area-averaged
+  levels leave a keystone bias of 0.1-0.3 px on markers under about 60 px, a tilt of degrees.
 
 :meth:`QuadRefiner.screen` scores corners as given (no alignment), for a cheap look at a weak
 candidate or at the turns of a self-similar marker.
@@ -46,6 +49,7 @@ frame by the homography; corners are TL, TR, BR, BL, ``(4, 2)`` float pixels.
 """
 from __future__ import annotations
 
+import functools
 import math
 import time
 from dataclasses import asdict, dataclass
@@ -93,6 +97,12 @@ class RefineConfig:
     # renderer 94.7 -> 94.0 % detected)
     interp_var: float = 0.0
     level_antialias: float = 0.0
+    # The polish's own values of the two, on by default: the polish refits the one fit kept after
+    # every gate, so they change its corners, never what is detected (round 21, docs/detector.md:
+    # the keystone bias of 53-59 px markers 0.23-0.32 -> 0.11-0.22 px, issue 14's 3 m paths
+    # 4.8-8.1 -> 3.9-7.2 %, held-out corners 0.19 -> 0.18 px, detection unchanged)
+    polish_interp_var: float = 1.0 / 6.0
+    polish_level_antialias: float = 0.5
     coarse_iters: int = 4
     fine_iters: int = 6
     coarse_eps_px: float = 0.05    # a stage stops when no corner moves more than this (stage px)
@@ -102,11 +112,11 @@ class RefineConfig:
     tukey: float = 4.0             # Tukey biweight threshold afterwards (0: Huber throughout)
     huber_iters: int = 1
     prefit_iters: int = 3          # robust appearance-only fits at the start geometry (weights for the first step)
-    prefit_subsets: int = 0        # ... started from the best of this many random pixel subsets' fits (least median
-    # of absolute residuals) instead of the plain least squares, whose fit a high-contrast occluder drags so that the
-    # scale the weights are judged by swamps it (0: the plain start). Off by default: measured (round 20, 300 held-out
-    # scenes) 286 -> 288 found at 16, about 0.5 ms per pre-fit; 2 x 5000 hard absent scenes: the same false alarms,
-    # present 95.0 -> 96.0 %; real photos, tags and the time per frame not yet measured (docs/detector.md)
+    prefit_subsets: int = 16       # ... started from the best of this many random pixel subsets' fits (least median
+    # of absolute residuals) or the plain least squares, whose fit a high-contrast occluder drags so that the scale
+    # the weights are judged by swamps it (0: the plain start). Measured (docs/detector.md): 300 held-out scenes
+    # 285 -> 287 found (round 21; round 20: 286 -> 288), 2 x 5000 hard absent scenes the same false alarms
+    # (present 95.0 -> 96.0 %), real photos and rendered tags unchanged
     weighted_ecc: bool = True      # the correlation weighted by the final robust weights (occluders left out)
     deblur: bool = True            # estimate the frame's blur (Gaussian or linear streak) and match it
     deblur_after_fine: bool = False  # estimate it after the fine stage and refit (else before it: faster)
@@ -127,7 +137,7 @@ class RefineConfig:
     # the median Mahalanobis distance of the learned detector's corners on 2 x 300 held-out scenes: 2.64 and 2.30)
 
     def __post_init__(self):
-        for name in ("match_blur", "interp_var", "level_antialias"):
+        for name in ("match_blur", "interp_var", "level_antialias", "polish_interp_var", "polish_level_antialias"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise InputError(f"RefineConfig.{name}: must be a finite number >= 0, got {v!r}")
@@ -269,28 +279,36 @@ class QuadRefiner:
             t = t[..., 0]  # a grey template stored as BGR: one channel (three equal ones make the fit singular)
         self.th, self.tw = t.shape[:2]
         self.outline = outline(self.tw, self.th)
-        self.levels: list[Level] = []
         # a two-level template (a tag, a chessboard) gets no tone curve (not identifiable) and
         # samples its edges (a uniform sample is mostly flat cells)
         self.two_level = two_level(t)
         self.tone = not self.two_level
-        k = 0
-        while True:
-            f = 2.0 ** (-k / 2)
-            lw, lh = max(round(self.tw * f), 1), max(round(self.th * f), 1)
-            if k and min(lw, lh) < 6:
-                break
-            aa = 0.0 if k == 0 else self.config.level_antialias
-            img = t if k == 0 else (antialiased_level(t, lw, lh, aa) if aa > 0 else
-                                    cv2.resize(t, (lw, lh), interpolation=cv2.INTER_AREA))
-            self.levels.append(Level(img, self.tw, self.th, 2 * max(self.config.max_pixels, self.config.polish_pixels),
-                                     tone=self.tone, blur=aa, edge_share=EDGE_SHARE if self.two_level else 0.0))
-            k += 1
+        cfg = self.config
+        self.levels = self._pyramid(t, cfg.level_antialias)
+        self.polish_levels = (self.levels if cfg.polish_level_antialias == cfg.level_antialias
+                              else self._pyramid(t, cfg.polish_level_antialias))
         self._bank = blur_bank()  # linear streaks
         self._max_reach = max(max(r for _, _, r in self._bank), 3.6)
         self._first_round = [k for k, (n, _, _) in enumerate(self._bank) if "5.5@" in n]
         self._neighbours = {k: [j for j, (m, _, _) in enumerate(self._bank) if m.split("@")[1] == n.split("@")[1] and j != k]
                             for k, (n, _, _) in enumerate(self._bank)}
+
+    def _pyramid(self, t: np.ndarray, aa: float) -> list[Level]:
+        """The template's levels, each side 2^-1/2 of the previous one's down to 6 px, those
+        below the full template area-averaged after an anti-aliasing Gaussian of ``aa`` level px
+        (0: plain area averages)."""
+        levels, k = [], 0
+        while True:
+            f = 2.0 ** (-k / 2)
+            lw, lh = max(round(self.tw * f), 1), max(round(self.th * f), 1)
+            if k and min(lw, lh) < 6:
+                return levels
+            a = 0.0 if k == 0 else aa
+            img = t if k == 0 else (antialiased_level(t, lw, lh, a) if a > 0 else
+                                    cv2.resize(t, (lw, lh), interpolation=cv2.INTER_AREA))
+            levels.append(Level(img, self.tw, self.th, 2 * max(self.config.max_pixels, self.config.polish_pixels),
+                                tone=self.tone, blur=a, edge_share=EDGE_SHARE if self.two_level else 0.0))
+            k += 1
 
     # ------------------------------------------------------------------ public
     def refine(self, gray: np.ndarray, corners: np.ndarray, lens=None) -> RefineResult:
@@ -352,7 +370,7 @@ class QuadRefiner:
         work, to_work, H_w, size = self._setup(gray, c0, lens)
         rim = cfg.rim_px * float(to_work[0, 0])
         sig = cfg.polish_sigma
-        lvl, ratio, stage, H_s, sig_t = self._full_res(work, H_w, size, sig)
+        lvl, ratio, stage, H_s, sig_t = self._full_res(work, H_w, size, sig, polish=True)
         kname, kernel, reach, sig_t = self._blur_model(res.blur, sig_t)
         H_s, n, why, (_, inliers, cov) = self._stage(stage, H_s, lvl, sig, sig_t, rim + reach / ratio,
                                                      cfg.polish_iters, cfg.fine_eps_px, kname, kernel,
@@ -435,11 +453,11 @@ class QuadRefiner:
             return H_w, n, why
         return np.linalg.inv(to_img) @ H_s @ lvl.to_level, n, ""
 
-    def _full_res(self, work: np.ndarray, H_w: np.ndarray, size: float, sigma: float):
-        """The full-resolution stage (the fine stages', the polish's) smoothed by ``sigma``
-        template px: ``(level, level / frame scale, stage, working homography in level px,
-        template smoothing)``."""
-        lvl, extra, ratio = self._level_for(size)
+    def _full_res(self, work: np.ndarray, H_w: np.ndarray, size: float, sigma: float, polish: bool = False):
+        """The full-resolution stage (the fine stages', the polish's: ``polish``) smoothed by
+        ``sigma`` template px: ``(level, level / frame scale, stage, working homography in level
+        px, template smoothing)``."""
+        lvl, extra, ratio = self._level_for(size, polish)
         stage = _Stage(cv2.GaussianBlur(work, (0, 0), sigma / ratio), np.eye(3))
         return lvl, ratio, stage, H_w @ np.linalg.inv(lvl.to_level), math.hypot(sigma, extra)
 
@@ -502,20 +520,23 @@ class QuadRefiner:
         work = cv2.resize(crop, ((x1 - x0) // d, (y1 - y0) // d), interpolation=cv2.INTER_AREA)
         return work, scale_px(1.0 / d, 1.0 / d) @ shift
 
-    def _level_for(self, size: float) -> tuple[Level, float, float]:
+    def _level_for(self, size: float, polish: bool = False) -> tuple[Level, float, float]:
         """``(level, extra, ratio)``: the smallest template level whose geometric-mean side is at
         least ``size`` px (the frame is then interpolated, never aliased), the template smoothing
         (px) matching its extra sharpness (``match_blur`` per ``ratio^2 - 1``, and the frame's
-        bilinear sampling: ``interp_var``), and template px per frame px."""
-        lvl = self.levels[0]
-        for cand in reversed(self.levels):
+        bilinear sampling: ``interp_var``), and template px per frame px. ``polish``: from the
+        polish's levels, with its ``polish_interp_var``."""
+        cfg = self.config
+        levels = self.polish_levels if polish else self.levels
+        lvl = levels[0]
+        for cand in reversed(levels):
             if math.sqrt(cand.w * cand.h) >= size:
                 lvl = cand
                 break
         ratio = math.sqrt(lvl.w * lvl.h) / max(size, 1e-6)
         r2 = ratio * ratio
-        cfg = self.config
-        return lvl, math.sqrt(max(r2 - 1.0, 0.0) * cfg.match_blur + cfg.interp_var * min(r2, 1.0)), ratio
+        iv = cfg.polish_interp_var if polish else cfg.interp_var
+        return lvl, math.sqrt(max(r2 - 1.0, 0.0) * cfg.match_blur + iv * min(r2, 1.0)), ratio
 
     def _pixels(self, H_s: np.ndarray, lvl: Level, shape, rim: float, sig_t: float,
                 budget: int | None = None) -> np.ndarray:
@@ -802,19 +823,38 @@ def _least_median_start(B: np.ndarray, Iw: np.ndarray, coef: np.ndarray, n_subse
     rest, so the robust weights that follow can see the occluder."""
     m, k = B.shape
     size = k + 2
-    if m <= 3 * size:
+    if m <= 3 * size or n_subsets < 1:
         return coef
+    sel = _subsets(m, size, n_subsets, seed)  # (N, k + 2)
+    Bs, ys = B[sel].astype(np.float64), Iw[sel].astype(np.float64)  # (N, k + 2, k), (N, k + 2)
+    M = np.swapaxes(Bs, 1, 2) @ Bs  # the subsets' normal equations, solved at once (lsq_normal's ridge)
+    tr = np.trace(M, axis1=1, axis2=2)
+    M[:, np.arange(k), np.arange(k)] += 1e-9 * (tr[:, None] + 1.0)
+    c = np.linalg.solve(M, np.einsum("nsk,ns->nk", Bs, ys)[..., None])[..., 0].astype(np.float32)  # (N, k)
+    med = _medians(np.abs(np.concatenate([(B @ coef)[None], c @ B.T]) - Iw[None, :]))  # (1 + N,): the plain fit's first
+    med[1:][~np.all(np.isfinite(c), axis=1)] = np.inf
+    j = int(np.argmin(med))  # the first of the smallest: the plain fit unless a subset's is smaller
+    return coef if j == 0 else c[j - 1].astype(coef.dtype, copy=False)
+
+
+@functools.lru_cache(maxsize=64)
+def _subsets(m: int, size: int, n: int, seed: int) -> np.ndarray:
+    """``n`` random subsets ``(n, size)`` of ``range(m)`` without replacement (the same for the
+    same arguments: a fresh generator of ``seed``; cached, read-only)."""
     rng = np.random.default_rng(seed)
-    best, best_med = coef, float(np.median(np.abs(Iw - B @ coef)))
-    for _ in range(n_subsets):
-        sel = rng.choice(m, size=size, replace=False)
-        c = lsq(B[sel], Iw[sel])
-        if not np.all(np.isfinite(c)):
-            continue
-        med = float(np.median(np.abs(Iw - B @ c)))
-        if med < best_med:
-            best, best_med = c.astype(coef.dtype, copy=False), med
-    return best
+    out = np.stack([rng.choice(m, size=size, replace=False) for _ in range(n)])
+    out.flags.writeable = False
+    return out
+
+
+def _medians(a: np.ndarray) -> np.ndarray:
+    """``np.median(a, axis=1)`` of ``a (N, m)`` by one partition (the mean of the two middle values when ``m`` is even)."""
+    m = a.shape[1]
+    h = m // 2
+    if m % 2:
+        return np.partition(a, h, axis=1)[:, h].astype(np.float64)
+    p = np.partition(a, (h - 1, h), axis=1)
+    return 0.5 * (p[:, h - 1].astype(np.float64) + p[:, h].astype(np.float64))
 
 
 def _correlation(B: np.ndarray, Iw: np.ndarray, C: int, w: np.ndarray | None = None) -> float:
