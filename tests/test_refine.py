@@ -506,6 +506,35 @@ def _camera_like(tpl: np.ndarray, width: float, cx: float, cy: float, rng):
 
 
 @pytest.mark.slow  # 48 refinements of camera-like frames
+def test_least_median_start_batched_is_the_plain_loop():
+    """The batched subsets' fits choose what one least-squares fit per subset, scored by its
+    median absolute residual, chooses (the same subsets: one seeded generator), on random
+    problems with and without an occluder; the cached subsets are read-only."""
+    from markerdepth.detect._refine_core import lsq
+    from markerdepth.detect.refine import _least_median_start, _subsets
+
+    def loop(B, Iw, coef, n, seed=12345):
+        rng = np.random.default_rng(seed)
+        best, best_med = coef, float(np.median(np.abs(Iw - B @ coef)))
+        for _ in range(n):
+            c = lsq(B[(sel := rng.choice(len(B), size=B.shape[1] + 2, replace=False))], Iw[sel])
+            med = float(np.median(np.abs(Iw - B @ c)))
+            if med < best_med:
+                best, best_med = c, med
+        return best
+
+    rng = np.random.default_rng(7)
+    for _ in range(40):
+        m, k = int(rng.integers(40, 601)), int(rng.integers(3, 10))
+        B = rng.normal(size=(m, k)).astype(np.float32)
+        Iw = (B @ rng.normal(size=k) + rng.normal(0, 0.1, m)).astype(np.float32)
+        Iw[:int(m * rng.uniform(0, 0.4))] += rng.uniform(0, 5)
+        plain = lsq(B, Iw)
+        np.testing.assert_allclose(_least_median_start(B, Iw, plain, 16), loop(B, Iw, plain, 16), atol=1e-4)
+    with pytest.raises(ValueError):
+        _subsets(600, 11, 16, 12345)[0, 0] = 1
+
+
 def test_antialiased_levels_remove_the_keystone_bias_of_a_small_marker():
     """The default marker 58 px wide, drawn camera-like at random sub-pixel offsets, refined from
     its corners (+0.5 px) and polished: with plain area-averaged levels its top edge comes out
