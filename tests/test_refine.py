@@ -326,6 +326,33 @@ def test_corner_covariance_grows_where_a_corner_is_covered():
     assert np.all(sig(_noisy(frame, 9.0, 1)) > 1.5 * clean)
 
 
+def test_corner_prior_weighs_the_start_against_the_data():
+    """``corner_prior_frac``: the gated stages' corners held to their start by a Gaussian prior
+    (MAP against the residuals' robust scale). A prior far tighter than the data pins the corners
+    to the start; one far looser gives the fit without a prior; the default-sized one (5 % of the
+    side) on a clean marker moves the fit by less than 0.05 px and leaves the corner covariance the
+    data's (the sigma gate must still see a corner the template does not pin down)."""
+    frame, true = _noisy(pasted(120)[0], 3.0, 2), pasted(120)[1]
+    base = {**RefineConfig().to_dict(), "deblur": False}
+    c0 = perturb(true, np.random.default_rng(3), 1.5, 0.01)
+
+    def fit(**kw):
+        r = QuadRefiner(default_template(), RefineConfig(**{**base, **kw})).refine(frame, c0)
+        assert r.ok, r.reason
+        return r
+
+    free = fit()
+    assert rms(free.corners, true) < 0.1
+    assert rms(fit(corner_prior_frac=1e-9, corner_prior_px=1e-4).corners, c0) < 0.01
+    assert rms(fit(corner_prior_frac=1e6).corners, free.corners) < 1e-3
+    mid = fit(corner_prior_frac=0.05)
+    assert rms(mid.corners, free.corners) < 0.05
+    ratio = np.sqrt(np.diag(mid.corner_cov) / np.diag(free.corner_cov))
+    assert np.all((ratio > 0.8) & (ratio < 1.25)), ratio
+    with pytest.raises(InputError, match="corner_prior"):
+        RefineConfig(corner_prior_frac=-0.1)
+
+
 def test_refused_refinements_carry_no_covariance(refiner):
     frame, true = pasted(170)
     r = refiner.refine(frame, true + 1000)

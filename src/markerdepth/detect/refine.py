@@ -104,6 +104,12 @@ class RefineConfig:
     polish_interp_var: float = 1.0 / 6.0
     polish_level_antialias: float = 0.5
     coarse_iters: int = 4
+    corner_prior_frac: float = 0.0  # the gated stages' corners held to their start by a Gaussian prior whose sigma is
+    corner_prior_px: float = 1.0    # ... this share of the start quad's shortest side, at least this many px (frac 0:
+    # none). Off by default. Measured at 0.05 (round 21, docs/detector.md): 300 held-out scenes 287 -> 291 found (the
+    # runaway fits of occluded small markers), 2 x 5000 hard absent scenes 1 + 2 -> 0 + 1 false alarms, real photos and
+    # tags as before, ~5 % per frame; but under a 30 % gain ramp one start's gated fit ends 4.6 px off (2.5 without) and
+    # the polish leaves it 0.53 px off (0.05 without): test_polish_with_a_gain_gradient_removes_its_bias
     fine_iters: int = 6
     coarse_eps_px: float = 0.05    # a stage stops when no corner moves more than this (stage px)
     fine_eps_px: float = 0.01
@@ -137,7 +143,8 @@ class RefineConfig:
     # the median Mahalanobis distance of the learned detector's corners on 2 x 300 held-out scenes: 2.64 and 2.30)
 
     def __post_init__(self):
-        for name in ("match_blur", "interp_var", "level_antialias", "polish_interp_var", "polish_level_antialias"):
+        for name in ("match_blur", "interp_var", "level_antialias", "polish_interp_var", "polish_level_antialias",
+                     "corner_prior_frac", "corner_prior_px"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise InputError(f"RefineConfig.{name}: must be a finite number >= 0, got {v!r}")
@@ -149,10 +156,11 @@ class RefineConfig:
         """Settings for corners that start far off (the keypoint detector's, a perturbed truth):
         a half-resolution stage first for markers of 40 px and more, 1000 sampled pixels, 8 + 8
         iterations, three Huber iterations, the blur matched after the fine stage, no robust
-        pre-fit or weighted correlation, corners allowed to move 15 % of the shortest side."""
+        pre-fit or weighted correlation, corners allowed to move 15 % of the shortest side, no corner
+        prior."""
         base = dict(coarse_min_side_px=40.0, deblur_after_fine=True, max_pixels=1000, prefit_iters=0,
                     weighted_ecc=False, huber_iters=3, max_shift_frac=0.15, motion_below=1.0, coarse_iters=8,
-                    fine_iters=8)
+                    fine_iters=8, corner_prior_frac=0.0)
         return cls(**{**base, **overrides})
 
     @classmethod
@@ -405,7 +413,8 @@ class QuadRefiner:
             return RefineResult(None, None, False, "initial quad outside the frame")
         work, to_work, H_w, size = self._setup(gray, c0, lens)
         rim = cfg.rim_px * float(to_work[0, 0])  # frame px -> working px
-        H_w, iters, why = self._coarse(work, H_w, size, rim)
+        prior = self._prior(H_w)
+        H_w, iters, why = self._coarse(work, H_w, size, rim, prior)
         if why:
             return RefineResult(None, None, False, "coarse: " + why, iters)
         # fine, with the frame's blur matched
@@ -417,7 +426,7 @@ class QuadRefiner:
             kname, kernel, reach = "", None, 0.0
         H_s, n, why, (score, inliers, cov) = self._stage(stage, H_s, lvl, sig, sig_t, rim + reach / ratio,
                                                          cfg.fine_iters, cfg.fine_eps_px, kname, kernel,
-                                                         want_cov=True)
+                                                         want_cov=True, prior=prior)
         iters += n
         if why:
             return RefineResult(None, None, False, "fine: " + why, iters)
@@ -426,7 +435,7 @@ class QuadRefiner:
             if kname:  # again with the frame's blur matched and the rim widened by its reach
                 H_b, n, why_b, (s_b, i_b, c_b) = self._stage(stage, H_s, lvl, sig, sig_b, rim + reach / ratio,
                                                               cfg.refit_iters, cfg.fine_eps_px, kname, kernel,
-                                                              want_cov=True)
+                                                              want_cov=True, prior=prior)
                 iters += n
                 if why_b:
                     kname = ""
@@ -434,7 +443,15 @@ class QuadRefiner:
                     H_s, score, inliers, cov = H_b, s_b, i_b, c_b
         return self._checked(H_s, lvl, to_work, c0, score, iters, kname, inliers, cov)
 
-    def _coarse(self, work: np.ndarray, H_w: np.ndarray, size: float, rim: float):
+    def _prior(self, H_w: np.ndarray):
+        """``(start corners (4, 2) working px, prior sigma px)`` of the corner prior, or None."""
+        cfg = self.config
+        if cfg.corner_prior_frac <= 0:
+            return None
+        c = apply_h(H_w, self.outline)
+        return c, max(cfg.corner_prior_px, cfg.corner_prior_frac * float(edge_lengths(c).min()))
+
+    def _coarse(self, work: np.ndarray, H_w: np.ndarray, size: float, rim: float, prior=None):
         """The coarse stage: at half resolution for markers of ``coarse_min_side_px`` and more,
         else at full resolution with more smoothing. ``(H_w, iterations, why it failed or '')``."""
         cfg = self.config
@@ -448,7 +465,7 @@ class QuadRefiner:
         stage = _Stage(cv2.GaussianBlur(base, (0, 0), sig_c / ratio), to_img)
         H_s, n, why, _ = self._stage(stage, to_img @ H_w @ np.linalg.inv(lvl.to_level), lvl, sig_c,
                                      math.hypot(sig_c, extra), rim_c, cfg.coarse_iters, cfg.coarse_eps_px,
-                                     budget=cfg.coarse_pixels)
+                                     budget=cfg.coarse_pixels, prior=prior)
         if why:
             return H_w, n, why
         return np.linalg.inv(to_img) @ H_s @ lvl.to_level, n, ""
@@ -561,7 +578,7 @@ class QuadRefiner:
 
     def _stage(self, stage: _Stage, H_s, lvl: Level, sigma: float, sig_t: float, rim: float, iters: int,
                eps: float, kname: str = "", kernel: np.ndarray | None = None, budget: int | None = None,
-               want_cov: bool = False, gain_gradient: bool = False, correlate: bool = True):
+               want_cov: bool = False, gain_gradient: bool = False, correlate: bool = True, prior=None):
         """Gauss-Newton iterations (``sigma``: smoothing of the frame, ``sig_t``: of the template,
         template px; ``rim``: stage px); ``(H_s, iterations, '' or why it failed, (correlation,
         mean robust weight, corner covariance (8, 8) stage px^2 or None))`` (the correlation of
@@ -598,7 +615,16 @@ class QuadRefiner:
             J[:, :8] = _warp_jacobian(coef, C, Gx, Gy, GxT, GyT, X1, X2, xy)
             Jw = J * w
             M, rhs = (Jw.T @ J).astype(np.float64), (Jw.T @ Iw).astype(np.float64)
-            sol = _solve_normal(M, rhs)
+            M_fit = M
+            if prior is not None:  # MAP: |corners - start|^2 / sigma_p^2 against the residuals / their scale^2
+                c0 = apply_h(stage.to_img, prior[0])
+                r0 = np.abs(Iw - J[:, 8:] @ coef)
+                lam = (float(np.partition(r0, m // 2)[m // 2]) * 1.4826) ** 2 / (prior[1] * stage.to_img[0, 0]) ** 2
+                Jc = self._corner_jacobian(H_s, lvl, corners_l)
+                M_fit = M.copy()
+                M_fit[:8, :8] += lam * (Jc.T @ Jc)
+                rhs[:8] += lam * (Jc.T @ (c0 - q_old).ravel())
+            sol = _solve_normal(M_fit, rhs)
             if sol is None:
                 return H_s, n, "singular normal equations (flat region)", (None, 0.0, None)
             sol32 = sol.astype(np.float32)
