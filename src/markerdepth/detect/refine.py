@@ -294,18 +294,19 @@ class QuadRefiner:
         cfg = self.config
         self.levels = self._pyramid(t, cfg.level_antialias)
         self.polish_levels = (self.levels if cfg.polish_level_antialias == cfg.level_antialias
-                              else self._pyramid(t, cfg.polish_level_antialias))
+                              else self._pyramid(t, cfg.polish_level_antialias, self.levels[0]))
         self._bank = blur_bank()  # linear streaks
         self._max_reach = max(max(r for _, _, r in self._bank), 3.6)
         self._first_round = [k for k, (n, _, _) in enumerate(self._bank) if "5.5@" in n]
         self._neighbours = {k: [j for j, (m, _, _) in enumerate(self._bank) if m.split("@")[1] == n.split("@")[1] and j != k]
                             for k, (n, _, _) in enumerate(self._bank)}
 
-    def _pyramid(self, t: np.ndarray, aa: float) -> list[Level]:
+    def _pyramid(self, t: np.ndarray, aa: float, full: Level | None = None) -> list[Level]:
         """The template's levels, each side 2^-1/2 of the previous one's down to 6 px, those
         below the full template area-averaged after an anti-aliasing Gaussian of ``aa`` level px
-        (0: plain area averages)."""
-        levels, k = [], 0
+        (0: plain area averages). ``full``: the full-template level, already built (no
+        anti-aliasing there: the same for every ``aa``)."""
+        levels, k = ([full], 1) if full is not None else ([], 0)
         while True:
             f = 2.0 ** (-k / 2)
             lw, lh = max(round(self.tw * f), 1), max(round(self.th * f), 1)
@@ -610,6 +611,7 @@ class QuadRefiner:
         coef, w = self._start_appearance(lvl.basis(T, idx), B.shape[1], Iw, C)
         q_old = apply_h(H_s, corners_l)
         max_step = cfg.max_step_frac * max(lvl.w, lvl.h)
+        c0 = None if prior is None else apply_h(stage.to_img, prior[0])  # the prior's centre in stage px
         n = 0
         for n in range(1, iters + 1):
             J[:, :8] = _warp_jacobian(coef, C, Gx, Gy, GxT, GyT, X1, X2, xy)
@@ -617,9 +619,7 @@ class QuadRefiner:
             M, rhs = (Jw.T @ J).astype(np.float64), (Jw.T @ Iw).astype(np.float64)
             M_fit = M
             if prior is not None:  # MAP: |corners - start|^2 / sigma_p^2 against the residuals / their scale^2
-                c0 = apply_h(stage.to_img, prior[0])
-                r0 = np.abs(Iw - J[:, 8:] @ coef)
-                lam = (float(np.partition(r0, m // 2)[m // 2]) * 1.4826) ** 2 / (prior[1] * stage.to_img[0, 0]) ** 2
+                lam = _robust_scale(np.abs(Iw - J[:, 8:] @ coef)) ** 2 / (prior[1] * stage.to_img[0, 0]) ** 2
                 Jc = self._corner_jacobian(H_s, lvl, corners_l)
                 M_fit = M.copy()
                 M_fit[:8, :8] += lam * (Jc.T @ Jc)
@@ -697,8 +697,7 @@ class QuadRefiner:
         standard deviation (1.4826 x the median): Huber at ``huber`` (or when ``tukey`` is 0), else
         Tukey's biweight."""
         cfg = self.config
-        m = len(ae)
-        scale = float(np.partition(ae, m // 2)[m // 2]) * 1.4826 + 1e-6
+        scale = _robust_scale(ae) + 1e-6
         if huber or cfg.tukey <= 0:
             return (1.0 / np.maximum(ae * np.float32(1.0 / (cfg.huber * scale)), 1.0))[:, None]
         r = np.minimum(ae * np.float32(1.0 / (cfg.tukey * scale)), 1.0)
@@ -871,6 +870,12 @@ def _subsets(m: int, size: int, n: int, seed: int) -> np.ndarray:
     out = np.stack([rng.choice(m, size=size, replace=False) for _ in range(n)])
     out.flags.writeable = False
     return out
+
+
+def _robust_scale(ae: np.ndarray) -> float:
+    """The robust standard deviation of absolute residuals ``ae (n,)``: 1.4826 x their (upper) median."""
+    m = len(ae)
+    return float(np.partition(ae, m // 2)[m // 2]) * 1.4826
 
 
 def _medians(a: np.ndarray) -> np.ndarray:
