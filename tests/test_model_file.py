@@ -182,6 +182,27 @@ def test_version_4_geometry_moves_from_the_proposer_settings_to_networks():
     assert (g.stride, g.size_norm, g.work_pixels, g.patch, g.patch_inner) == (8, 32.0, 76800, 64, 12)
 
 
+def test_refine_settings_an_older_file_lacks_keep_its_behaviour():
+    """A file keeps the refiner settings it stores; a key it lacks gets the current default, but
+    a setting added later whose default changes what is detected (``LEGACY_REFINE``: the corner
+    prior) gets the value the file was measured with; a mistyped one is an error naming it."""
+    from markerdepth.detect.refine import RefineConfig
+    from markerdepth.runtime.model_file import model_info
+
+    tpl = encode_template(np.full((30, 40, 3), 128, np.uint8))
+    meta = {**_learned_io(), "template": tpl}
+    meta["detector"]["refine"] = {"polish_iters": 2, "max_pixels": 500}
+    got = model_info(meta).refine_config
+    assert (got.polish_iters, got.max_pixels, got.corner_prior_frac) == (2, 500, 0.0)
+    assert got.fine_iters == RefineConfig().fine_iters and RefineConfig().corner_prior_frac == 0.05
+    meta = {**_learned_io(), "template": tpl}
+    meta["detector"]["refine"] = {**RefineConfig().to_dict()}
+    assert model_info(meta).refine_config == RefineConfig()
+    meta["detector"]["refine"]["corner_prior_frac"] = "0.05"
+    with pytest.raises(ModelFileError, match="detector.refine.*corner_prior_frac"):
+        model_info(meta)
+
+
 @pytest.mark.parametrize("over, msg", [
     ({"idle_inputs": {"corners": [0, 4, 2]}}, "idle_inputs"),
     ({"idle_inputs": {"corners": [0, 4, -2], "intrinsics": [0, 4], "image": [1, 8, 8, 3], "patch": [0, 64, 64, 3]}},

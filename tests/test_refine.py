@@ -331,9 +331,10 @@ def test_corner_prior_weighs_the_start_against_the_data():
     (MAP against the residuals' robust scale). A prior far tighter than the data pins the corners
     to the start; one far looser gives the fit without a prior; the default-sized one (5 % of the
     side) on a clean marker moves the fit by less than 0.05 px and leaves the corner covariance the
-    data's (the sigma gate must still see a corner the template does not pin down)."""
+    data's (the sigma gate must still see a corner the template does not pin down). It is on by
+    default; ``coarse_start`` (far-off starts) has none."""
     frame, true = _noisy(pasted(120)[0], 3.0, 2), pasted(120)[1]
-    base = {**RefineConfig().to_dict(), "deblur": False}
+    base = {**RefineConfig().to_dict(), "deblur": False, "corner_prior_frac": 0.0}
     c0 = perturb(true, np.random.default_rng(3), 1.5, 0.01)
 
     def fit(**kw):
@@ -349,6 +350,7 @@ def test_corner_prior_weighs_the_start_against_the_data():
     assert rms(mid.corners, free.corners) < 0.05
     ratio = np.sqrt(np.diag(mid.corner_cov) / np.diag(free.corner_cov))
     assert np.all((ratio > 0.8) & (ratio < 1.25)), ratio
+    assert RefineConfig().corner_prior_frac == 0.05 and RefineConfig.coarse_start().corner_prior_frac == 0.0
     with pytest.raises(InputError, match="corner_prior"):
         RefineConfig(corner_prior_frac=-0.1)
 
@@ -385,7 +387,8 @@ def test_polish_with_a_gain_gradient_removes_its_bias(gx, gy):
     """Light that falls off across the marker multiplies its reflectance: a 30 % gain ramp over
     the paste leaves the stages' fit (an additive gradient only) 0.1-2.7 px off; the polish
     with the gain gradient in its appearance model (the default) brings it within 0.1 px, the
-    polish without it only to 0.14-1.2 px."""
+    polish without it only to 0.14-1.2 px. With the corner prior (the default) one start's gated
+    fit ends 4.6 px off: the polish has no prior and enough iterations to come back."""
     frame, true = pasted(170)
     h, w = frame.shape
     gain = 1.0 + gx * ((np.arange(w) - 185) / 85.0)[None, :] + gy * ((np.arange(h) - 144) / 64.0)[:, None]
@@ -565,7 +568,8 @@ def test_least_median_start_batched_is_the_plain_loop():
 def test_antialiased_levels_remove_the_keystone_bias_of_a_small_marker():
     """The default marker 58 px wide, drawn camera-like at random sub-pixel offsets, refined from
     its corners (+0.5 px) and polished: with plain area-averaged levels its top edge comes out
-    longer than its bottom one on average (the content's aliasing: about 0.12 px); with
+    longer than its bottom one on average (the content's aliasing: about 0.08 px; 0.12 with two
+    polish iterations); with
     anti-aliased levels and the interpolation variance the mean is near 0 (paired, frame by
     frame), in every stage or in the polish alone (whose gated fit is the plain one's)."""
     tpl = default_template()
@@ -590,7 +594,7 @@ def test_antialiased_levels_remove_the_keystone_bias_of_a_small_marker():
     polish_only = dict(polish_level_antialias=0.5, polish_interp_var=1.0 / 6.0)
     aa = keystone_errors(RefineConfig(**camera_like, **polish_only))[0]
     pol, pol_fits = keystone_errors(RefineConfig(**polish_only))
-    assert plain.mean() > 0.08, plain.mean()
+    assert plain.mean() > 0.06, plain.mean()
     for better in (aa, pol):
         d = plain - better
         assert d.mean() > 5 * d.std(ddof=1) / np.sqrt(len(d)), (plain.mean(), better.mean())

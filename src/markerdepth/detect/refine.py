@@ -29,8 +29,13 @@ Method: inverse-compositional Gauss-Newton (Baker & Matthews) on the template, c
   widened by the blur's reach (a symmetric blur mismatch otherwise biases the fit at the mask's
   border, and the motion-blurred edge is contaminated over half the streak).
 
-* :meth:`QuadRefiner.polish`: the one fit a detector keeps is fitted once more on
-  ``polish_pixels`` (2000) template pixels, its gain allowed to vary linearly over the marker
+* the gated stages' corners are held to their start by a weak Gaussian prior (MAP,
+  ``corner_prior_frac``: 5 % of the start's shortest side, weighed by the residuals' robust
+  scale; the corner covariance stays the data's): a corner that no pixel pins down (under an
+  occluder) stays near the proposal instead of running off with the occluder's texture;
+
+* :meth:`QuadRefiner.polish`: the one fit a detector keeps is fitted once more, without the
+  prior, on ``polish_pixels`` (2000) template pixels, its gain allowed to vary linearly over the marker
   (``gain_gradient``: light falls off across a surface and multiplies its reflectance; the
   additive gradient alone leaves 0.1-2.7 px of corner error under a 30 % gain ramp). The stages'
   600 pixels leave a sampling error of about 0.25 px RMS on the corners of held-out sequences,
@@ -72,9 +77,11 @@ class RefineConfig:
 
     The defaults: a short smoothed first stage at full resolution (no half-resolution step), the
     frame's blur matched before the fine stage (motion streaks only when no Gaussian explains it
-    to 0.97), 600 sampled pixels. Occluders: robust appearance weights before the first step and
-    a correlation weighted by them; corners may move up to half the shortest side (proposals of
-    foreshortened markers are that far off). Measured on 300 held-out scenes (``docs/detector.md``).
+    to 0.97), 600 sampled pixels. Occluders: robust appearance weights before the first step, a
+    correlation weighted by them, and a weak prior holding each corner to its start (a corner no
+    pixel pins down cannot run off with an occluder's texture); corners may move up to half the
+    shortest side (proposals of foreshortened markers are that far off). Measured on 300 held-out
+    scenes (``docs/detector.md``).
     """
 
     max_side_px: int = 160         # larger markers are fitted area-downscaled by round(longer side / this)
@@ -104,12 +111,12 @@ class RefineConfig:
     polish_interp_var: float = 1.0 / 6.0
     polish_level_antialias: float = 0.5
     coarse_iters: int = 4
-    corner_prior_frac: float = 0.0  # the gated stages' corners held to their start by a Gaussian prior whose sigma is
-    corner_prior_px: float = 1.0    # ... this share of the start quad's shortest side, at least this many px (frac 0:
-    # none). Off by default. Measured at 0.05 (round 21, docs/detector.md): 300 held-out scenes 287 -> 291 found (the
-    # runaway fits of occluded small markers), 2 x 5000 hard absent scenes 1 + 2 -> 0 + 1 false alarms, real photos and
-    # tags as before, ~5 % per frame; but under a 30 % gain ramp one start's gated fit ends 4.6 px off (2.5 without) and
-    # the polish leaves it 0.53 px off (0.05 without): test_polish_with_a_gain_gradient_removes_its_bias
+    corner_prior_frac: float = 0.05  # the gated stages' corners held to their start by a Gaussian prior whose sigma is
+    corner_prior_px: float = 1.0     # ... this share of the start quad's shortest side, at least this many px (frac 0:
+    # none). Measured (rounds 21-22, docs/detector.md): 300 held-out scenes 287 -> 291 found (the runaway fits of
+    # occluded small markers), 2 x 5000 hard absent scenes 1 + 2 -> 0 + 1 false alarms, real photos and tags as before,
+    # ~5 % per frame. Where the appearance model misses the light (a 30 % gain ramp) the prior holds a gated fit up to
+    # 4.6 px off (2.5 without): the polish (no prior, a gain gradient, polish_iters 4) takes it back within 0.08 px
     fine_iters: int = 6
     coarse_eps_px: float = 0.05    # a stage stops when no corner moves more than this (stage px)
     fine_eps_px: float = 0.01
@@ -128,7 +135,10 @@ class RefineConfig:
     deblur_after_fine: bool = False  # estimate it after the fine stage and refit (else before it: faster)
     refit_iters: int = 4           # iterations of that refit
     polish_pixels: int = 2000      # the fit kept, once more on this many template pixels (0: not); the stages' 600
-    polish_iters: int = 2          # ... leave about 0.25 px of sampling error on held-out corners, 2000 about 0.13 px
+    polish_iters: int = 4          # ... leave about 0.25 px of sampling error on held-out corners, 2000 about 0.13 px.
+    # Iterations: the Tukey weights' re-estimation makes the polish converge slowly (each step about half the last;
+    # held-out median steps 0.21, 0.11, 0.06, 0.03 px): 2 leave a gated fit 4.6 px off under a gain ramp 0.53 px off,
+    # 4 leave it 0.07 px off (round 22: held-out range p90 0.51 -> 0.45 %, +1.7 ms per polish)
     polish_sigma: float = 0.6      # smoothing (template px) of that polish
     gain_gradient: bool = True     # ... whose gain may vary linearly over the marker (light x reflectance)
     deblur_min_sigma: float = 0.4  # a Gaussian blur below this (template px) is not refitted
