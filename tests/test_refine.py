@@ -535,7 +535,6 @@ def _camera_like(tpl: np.ndarray, width: float, cx: float, cy: float, rng):
     return (cv2.cvtColor(img, cv2.COLOR_BGR2GRAY) if img.ndim == 3 else img), q
 
 
-@pytest.mark.slow  # 48 refinements of camera-like frames
 def test_least_median_start_batched_is_the_plain_loop():
     """The batched subsets' fits choose what one least-squares fit per subset, scored by its
     median absolute residual, chooses (the same subsets: one seeded generator), on random
@@ -565,13 +564,14 @@ def test_least_median_start_batched_is_the_plain_loop():
         _subsets(600, 11, 16, 12345)[0, 0] = 1
 
 
+@pytest.mark.slow  # 72 refinements of camera-like frames
 def test_antialiased_levels_remove_the_keystone_bias_of_a_small_marker():
     """The default marker 58 px wide, drawn camera-like at random sub-pixel offsets, refined from
     its corners (+0.5 px) and polished: with plain area-averaged levels its top edge comes out
     longer than its bottom one on average (the content's aliasing: about 0.08 px; 0.12 with two
-    polish iterations); with
-    anti-aliased levels and the interpolation variance the mean is near 0 (paired, frame by
-    frame), in every stage or in the polish alone (whose gated fit is the plain one's)."""
+    polish iterations); with anti-aliased levels and the interpolation variance the mean is near
+    0 (paired, frame by frame), in every stage or in the polish alone (whose gated fit is the
+    plain one's)."""
     tpl = default_template()
     rng = np.random.default_rng(11)
     frames = [_camera_like(tpl, 58.0, 320 + rng.uniform(-8, 8), 240 + rng.uniform(-8, 8), rng) for _ in range(24)]

@@ -29,10 +29,12 @@ def edge_distance(quad: np.ndarray, pts: np.ndarray) -> np.ndarray:
 
 
 def lsq_normal(M: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Solution (float32) of the normal equations ``M (k, k) x = b (k,)``, slightly ridged."""
+    """Solution (float32) of the normal equations ``M (..., k, k) x = b (..., k)``, slightly
+    ridged; a stack of systems is solved at once."""
     M = M.astype(np.float64)
-    M.flat[::M.shape[0] + 1] += 1e-9 * (np.trace(M) + 1.0)
-    return np.linalg.solve(M, b.astype(np.float64)).astype(np.float32)
+    k = M.shape[-1]
+    M[..., np.arange(k), np.arange(k)] += 1e-9 * (np.trace(M, axis1=-2, axis2=-1)[..., None] + 1.0)
+    return np.linalg.solve(M, b.astype(np.float64)[..., None])[..., 0].astype(np.float32)
 
 
 def lsq(A: np.ndarray, y: np.ndarray) -> np.ndarray:

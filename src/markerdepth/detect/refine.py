@@ -862,10 +862,7 @@ def _least_median_start(B: np.ndarray, Iw: np.ndarray, coef: np.ndarray, n_subse
         return coef
     sel = _subsets(m, size, n_subsets, seed)  # (N, k + 2)
     Bs, ys = B[sel].astype(np.float64), Iw[sel].astype(np.float64)  # (N, k + 2, k), (N, k + 2)
-    M = np.swapaxes(Bs, 1, 2) @ Bs  # the subsets' normal equations, solved at once (lsq_normal's ridge)
-    tr = np.trace(M, axis1=1, axis2=2)
-    M[:, np.arange(k), np.arange(k)] += 1e-9 * (tr[:, None] + 1.0)
-    c = np.linalg.solve(M, np.einsum("nsk,ns->nk", Bs, ys)[..., None])[..., 0].astype(np.float32)  # (N, k)
+    c = lsq_normal(np.swapaxes(Bs, 1, 2) @ Bs, np.einsum("nsk,ns->nk", Bs, ys))  # (N, k): the subsets' fits at once
     med = _medians(np.abs(np.concatenate([(B @ coef)[None], c @ B.T]) - Iw[None, :]))  # (1 + N,): the plain fit's first
     med[1:][~np.all(np.isfinite(c), axis=1)] = np.inf
     j = int(np.argmin(med))  # the first of the smallest: the plain fit unless a subset's is smaller

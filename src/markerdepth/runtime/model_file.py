@@ -378,9 +378,7 @@ def _refine_settings(det: dict, source: str):
     lacks, but ``LEGACY_REFINE``'s value for a key added after it was written (its behaviour)."""
     from ..detect.refine import RefineConfig
 
-    stored = det.get("refine") or {}
-    d = {**RefineConfig().to_dict(), **{k: v for k, v in LEGACY_REFINE.items() if k not in stored}, **stored}
-    return _settings(RefineConfig, {"refine": d}, "refine", source)
+    return _settings(RefineConfig, {"refine": {**LEGACY_REFINE, **(det.get("refine") or {})}}, "refine", source)
 
 
 def model_info(meta: dict, source: str = "model", validated: bool = False) -> ModelInfo:
