@@ -369,7 +369,7 @@ def test_corner_jacobian_matches_finite_differences(refiner):
     lvl = refiner.levels[1]
     corners_l = picture_outline(lvl.w, lvl.h)
     H = np.array([[1.3, 0.2, 40.0], [-0.1, 0.9, 25.0], [4e-4, -6e-4, 1.0]])
-    G = QuadRefiner._corner_jacobian(H, lvl, corners_l)
+    G = QuadRefiner._corner_jacobian(H, lvl)
     q = QuadRefiner._compose(H, np.zeros(8), lvl, corners_l, np.zeros((4, 2)))[1]
     num = np.empty((8, 8))
     for k in range(8):

@@ -3,9 +3,12 @@ the blur-kernel bank, and the template pyramid levels with their cached appearan
 bases and steepest-descent images."""
 from __future__ import annotations
 
+import math
+
 import cv2
 import numpy as np
 
+from ..geometry.planar import picture_outline
 from .kernels import motion_kernel
 
 _CACHE_PER_LEVEL = 40  # prepared (smoothing, kernel) versions kept per pyramid level
@@ -16,15 +19,17 @@ def scale_px(sx: float, sy: float) -> np.ndarray:
     return np.array([[sx, 0.0, 0.5 * sx - 0.5], [0.0, sy, 0.5 * sy - 0.5], [0.0, 0.0, 1.0]])
 
 
-def edge_distance(quad: np.ndarray, pts: np.ndarray) -> np.ndarray:
-    """Distance ``(N,)`` of points ``(N, 2)`` inside the convex, clockwise-on-screen (y down)
-    ``quad (4, 2)`` to its nearest edge line (negative outside)."""
-    d = np.full(len(pts), np.inf)
+def edge_distance(quad: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Distance ``(N,)`` of points ``(x, y)`` (each ``(N,)``) inside the convex, clockwise-on-screen
+    (y down) ``quad (4, 2)`` to its nearest edge line (negative outside)."""
+    d = None
     for k in range(4):
-        a, b = quad[k], quad[(k + 1) % 4]
-        e = b - a
-        n = np.array([-e[1], e[0]]) / max(float(np.hypot(*e)), 1e-12)  # inward normal
-        d = np.minimum(d, (pts - a) @ n)
+        (ax, ay), (bx, by) = quad[k], quad[(k + 1) % 4]
+        ex, ey = float(bx - ax), float(by - ay)
+        s = 1.0 / max(math.hypot(ex, ey), 1e-12)
+        nx, ny = -ey * s, ex * s  # the inward normal
+        dk = x * nx + y * ny - (ax * nx + ay * ny)
+        d = dk if d is None else np.minimum(d, dk, out=d)
     return d
 
 
@@ -33,6 +38,9 @@ def lsq_normal(M: np.ndarray, b: np.ndarray) -> np.ndarray:
     ridged; a stack of systems is solved at once."""
     M = M.astype(np.float64)
     k = M.shape[-1]
+    if M.ndim == 2:  # one system (the common case: no index arrays)
+        M.flat[::k + 1] += 1e-9 * (np.trace(M) + 1.0)
+        return np.linalg.solve(M, b.astype(np.float64)).astype(np.float32)
     M[..., np.arange(k), np.arange(k)] += 1e-9 * (np.trace(M, axis1=-2, axis2=-1)[..., None] + 1.0)
     return np.linalg.solve(M, b.astype(np.float64)[..., None])[..., 0].astype(np.float32)
 
@@ -165,6 +173,8 @@ class Level:
         self.s = s
         self.N = np.array([[1 / s, 0, -cx / s], [0, 1 / s, -cy / s], [0, 0, 1.0]])
         self.N_inv = np.linalg.inv(self.N)
+        self.outline = picture_outline(self.w, self.h)  # (4, 2) level px
+        self.outline_h = self.N @ np.vstack([self.outline.T, np.ones(4)])  # (3, 4): normalised, homogeneous
         self.xn = ((x - cx) / s).astype(np.float32)
         self.yn = ((y - cy) / s).astype(np.float32)
         self.border = np.minimum(np.minimum(x + 0.5, self.w - 0.5 - x), np.minimum(y + 0.5, self.h - 0.5 - y))

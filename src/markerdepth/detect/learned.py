@@ -192,7 +192,7 @@ class LearnedDetector:
             small, scale = self._working(bgr)
         else:
             small, scale = small
-        view = np.ascontiguousarray(np.rot90(small, turn)) if turn else small
+        view = cv2.rotate(small, _CV_TURN[turn]) if turn else small  # np.rot90's turn, 10x faster
         out = self.run_proposer(view[None].astype(np.float32))
         props = decode_proposals(out, self.geometry.stride, self.geometry.size_norm, cfg.min_score,
                                  cfg.max_candidates)
@@ -561,6 +561,9 @@ def _vertex(a: float, b: float, c: float) -> float:
     """Offset (-0.5..0.5) of the vertex of the parabola through ``(-1, a), (0, b), (1, c)``."""
     den = a - 2.0 * b + c
     return float(np.clip(0.5 * (a - c) / den, -0.5, 0.5)) if den < 0 else 0.0
+
+
+_CV_TURN = {1: cv2.ROTATE_90_COUNTERCLOCKWISE, 2: cv2.ROTATE_180, 3: cv2.ROTATE_90_CLOCKWISE}  # np.rot90(img, k)
 
 
 @functools.lru_cache(maxsize=32)

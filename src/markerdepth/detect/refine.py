@@ -368,7 +368,7 @@ class QuadRefiner:
         if idx.size < cfg.min_pixels:
             return None
         B = lvl.basis(lvl.prepared(sig_t)[0][idx], idx)
-        Iw = self._sample(_Stage(img, np.eye(3)), H_s, lvl, idx)
+        Iw = self._sample(_Stage(img, np.eye(3)), H_s, lvl.pts32[idx][:, None])
         if not weighted:
             return _correlation(B, Iw, lvl.C)
         w = self._robust_appearance(B, Iw, max(cfg.prefit_iters, 2))[1]
@@ -574,17 +574,18 @@ class QuadRefiner:
         of the first ``2 max(budget, max_pixels)`` candidates (what the level held before the
         polish's larger budget made it keep more: the gated stages' pixels do not depend on it)."""
         n = 2 * max(budget or 0, self.config.max_pixels)
-        pts = apply_h(H_s, lvl.pts[:n])
-        quad = apply_h(H_s, outline(lvl.w, lvl.h))
+        x, y = cv2.perspectiveTransform(lvl.pts[:n, None], H_s)[:, 0].T.copy()  # (n,) each, contiguous
         h, w = shape
-        ok = (pts[:, 0] >= 0) & (pts[:, 1] >= 0) & (pts[:, 0] <= w - 1) & (pts[:, 1] <= h - 1)
-        ok &= edge_distance(quad, pts) >= rim
+        ok = (x >= 0) & (y >= 0) & (x <= w - 1) & (y <= h - 1)
+        ok &= edge_distance(apply_h(H_s, lvl.outline), x, y) >= rim
         ok &= lvl.border[:n] >= 2.0 * sig_t + 0.5
         return np.flatnonzero(ok)[:budget or self.config.max_pixels]  # candidates are in a shuffled order
 
-    def _sample(self, stage: _Stage, H_s: np.ndarray, lvl: Level, idx: np.ndarray) -> np.ndarray:
-        """The stage image at the template pixels ``idx`` mapped by ``H_s`` (bilinear), ``(n,)``."""
-        p = cv2.perspectiveTransform(lvl.pts32[idx][:, None, :], H_s)
+    @staticmethod
+    def _sample(stage: _Stage, H_s: np.ndarray, pts: np.ndarray) -> np.ndarray:
+        """The stage image at template pixels ``pts (n, 1, 2)`` float32 (``Level.pts32[idx][:, None]``)
+        mapped by ``H_s`` (bilinear), ``(n,)``."""
+        p = cv2.perspectiveTransform(pts, H_s)
         return cv2.remap(stage.img, p, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).ravel()
 
     def _stage(self, stage: _Stage, H_s, lvl: Level, sigma: float, sig_t: float, rim: float, iters: int,
@@ -606,31 +607,30 @@ class QuadRefiner:
         idx = self._pixels(H_s, lvl, stage.img.shape, rim + 2.0 * sigma, sig_t, budget)
         if idx.size < cfg.min_pixels:
             return H_s, 0, f"too few usable pixels ({idx.size})", (None, 0.0, None)
-        T, Gx, Gy = T_all[idx], Gx_all[idx], Gy_all[idx]
-        GxT, GyT = Gx * T * 2.0, Gy * T * 2.0
-        X1, X2 = lvl.X1[idx], lvl.X2[idx]
+        T = T_all[idx]
         B = lvl.basis(T, idx, gain_gradient)
         C, m = lvl.C, idx.size
-        xy = (lvl.xn[idx, None], lvl.yn[idx, None]) if gain_gradient else None
-        corners_l = outline(lvl.w, lvl.h)
+        Kx, Ky = _gradient_basis(T, Gx_all[idx], Gy_all[idx], B, gain_gradient)
+        X1, X2 = lvl.X1[idx], lvl.X2[idx]
+        pts = lvl.pts32[idx][:, None]
+        corners_l = lvl.outline
         J = np.empty((m, 8 + B.shape[1]), np.float32)
         J[:, 8:] = B
-        w = np.ones((m, 1), np.float32)
         M = res = w_used = None
-        Iw = self._sample(stage, H_s, lvl, idx)
+        Iw = self._sample(stage, H_s, pts)
         coef, w = self._start_appearance(lvl.basis(T, idx), B.shape[1], Iw, C)
         q_old = apply_h(H_s, corners_l)
         max_step = cfg.max_step_frac * max(lvl.w, lvl.h)
         c0 = None if prior is None else apply_h(stage.to_img, prior[0])  # the prior's centre in stage px
         n = 0
         for n in range(1, iters + 1):
-            J[:, :8] = _warp_jacobian(coef, C, Gx, Gy, GxT, GyT, X1, X2, xy)
+            _warp_jacobian(coef, Kx, Ky, X1, X2, J[:, :8])
             Jw = J * w
             M, rhs = (Jw.T @ J).astype(np.float64), (Jw.T @ Iw).astype(np.float64)
             M_fit = M
             if prior is not None:  # MAP: |corners - start|^2 / sigma_p^2 against the residuals / their scale^2
                 lam = _robust_scale(np.abs(Iw - J[:, 8:] @ coef)) ** 2 / (prior[1] * stage.to_img[0, 0]) ** 2
-                Jc = self._corner_jacobian(H_s, lvl, corners_l)
+                Jc = self._corner_jacobian(H_s, lvl)
                 M_fit = M.copy()
                 M_fit[:8, :8] += lam * (Jc.T @ Jc)
                 rhs[:8] += lam * (Jc.T @ (c0 - q_old).ravel())
@@ -650,8 +650,8 @@ class QuadRefiner:
             H_s, q_old = H_new, q_new
             if step < eps:
                 break
-            Iw = self._sample(stage, H_s, lvl, idx)
-        cov = None if M is None or not want_cov else self._corner_cov(M, res, w_used, H_s, lvl, corners_l)
+            Iw = self._sample(stage, H_s, pts)
+        cov = None if M is None or not want_cov else self._corner_cov(M, res, w_used, H_s, lvl)
         score = _correlation(B, Iw, C, w[:, 0] if cfg.weighted_ecc else None) if correlate else None
         return H_s, n, "", (score, float(w.mean()), cov)
 
@@ -665,10 +665,9 @@ class QuadRefiner:
         return coef, w
 
     @staticmethod
-    def _corner_cov(M: np.ndarray, res: np.ndarray, w: np.ndarray, H_s: np.ndarray, lvl: Level,
-                    corners_l: np.ndarray) -> np.ndarray | None:
-        """Covariance ``(8, 8)`` (stage px^2) of the corners of ``H_s`` (the level's corners
-        ``corners_l (4, 2)`` mapped) from the last Gauss-Newton iteration: its weighted normal
+    def _corner_cov(M: np.ndarray, res: np.ndarray, w: np.ndarray, H_s: np.ndarray, lvl: Level) -> np.ndarray | None:
+        """Covariance ``(8, 8)`` (stage px^2) of the corners of ``H_s`` (the level's outline
+        mapped) from the last Gauss-Newton iteration: its weighted normal
         matrix ``M`` (warp parameters first, then appearance), residuals ``res (n,)`` and weights
         ``w (n, 1)``. The warp block of ``M^-1`` (appearance marginalised out) times the weighted
         residual variance, mapped to the corners by :meth:`_corner_jacobian`. None when ``M`` is
@@ -682,7 +681,7 @@ class QuadRefiner:
         if cov_p is None:
             return None
         cov_p = s2 * cov_p
-        G = QuadRefiner._corner_jacobian(H_s, lvl, corners_l)
+        G = QuadRefiner._corner_jacobian(H_s, lvl)
         cov = G @ cov_p @ G.T
         cov = 0.5 * (cov + cov.T)
         return cov if np.all(np.isfinite(cov)) else None
@@ -714,12 +713,12 @@ class QuadRefiner:
         return ((1.0 - r * r) ** 2)[:, None]
 
     @staticmethod
-    def _corner_jacobian(H_s: np.ndarray, lvl: Level, corners_l: np.ndarray) -> np.ndarray:
-        """``(8, 8)``: d (corners of :meth:`_compose`'s ``H``, flattened x0, y0, x1, ..., y3) /
+    def _corner_jacobian(H_s: np.ndarray, lvl: Level) -> np.ndarray:
+        """``(8, 8)``: d (corners of :meth:`_compose`'s ``H`` (the level's outline mapped), flattened x0, y0, x1, ..., y3) /
         d ``dp`` at ``dp = 0``. The update is ``H_s N^-1 D^-1 N`` with ``D^-1 = I - Delta(dp)`` to
         first order, so each corner's homogeneous point moves by ``-H_s N^-1 E_k N c``."""
         A = H_s @ lvl.N_inv
-        b = lvl.N @ np.vstack([corners_l.T, np.ones(4)])  # (3, 4)
+        b = lvl.outline_h  # (3, 4): the outline normalised, homogeneous
         h = A @ b
         dh = -A[:, _DP_ROW][:, :, None] * b[_DP_COL][None]  # (3, 8, 4)
         dq = (dh[:2] - (h[:2] / h[2])[:, None, :] * dh[2][None]) / h[2][None, None, :]  # (2, 8, 4)
@@ -747,7 +746,7 @@ class QuadRefiner:
         idx = self._pixels(H_s, lvl, stage.img.shape, rim + 2.0 * sigma + self._max_reach, sig_t)
         if idx.size < cfg.min_pixels:
             return none
-        Iw = self._sample(stage, H_s, lvl, idx)
+        Iw = self._sample(stage, H_s, lvl.pts32[idx][:, None])
         G = lvl.basis(np.zeros((idx.size, 0), np.float32), idx)  # offset and gradient
         Q = np.linalg.qr(G)[0].astype(np.float32)
         res = Iw - Q @ (Q.T @ Iw)
@@ -836,17 +835,29 @@ _DP_COL = np.array([0, 1, 2, 0, 1, 2, 0, 1])  # matrix (see ``QuadRefiner._compo
 _LUMA_BGR = np.array([0.114, 0.587, 0.299], np.float32)  # OpenCV's BGR -> grey weights
 
 
-def _warp_jacobian(coef, C: int, Gx, Gy, GxT, GyT, X1, X2, xy=None) -> np.ndarray:
-    """``(n, 8)`` derivative of the modelled frame w.r.t. the warp: the template gradient seen
-    through the tone curves and the gain, ``sum_c (a_c [+ e_c x + f_c y] + 2 q_c T_c) grad T_c``
-    (``coef``: the appearance coefficients; ``xy``: the normalised coordinates ``(xn, yn)``, each
-    ``(n, 1)``, when the gain varies over the marker), times the warp's ``X1, X2 (n, 8)``."""
-    a, q = coef[:C], coef[C:2 * C]
-    gx, gy = Gx @ a + GxT @ q, Gy @ a + GyT @ q
-    if xy is not None:
-        gain = xy[0] * coef[2 * C:3 * C] + xy[1] * coef[3 * C:4 * C]
-        gx, gy = gx + np.sum(Gx * gain, axis=1), gy + np.sum(Gy * gain, axis=1)
-    return gx[:, None] * X1 + gy[:, None] * X2
+def _gradient_basis(T, Gx, Gy, B, gain_gradient: bool):
+    """``(Kx, Ky)``, each ``(n, k)``: the template gradients ``Gx, Gy (n, C)`` times the derivative
+    of each appearance term (the basis ``B``'s columns before the offset and additive gradient)
+    with respect to the template value: the gain columns ``1``, the tone curve's ``2 T``, the gain
+    gradient's ``xn`` and ``yn``. The modelled frame's gradient is then ``Kx @ coef[:k]``."""
+    parts_x, parts_y = [Gx, Gx * T * 2.0], [Gy, Gy * T * 2.0]
+    if gain_gradient:
+        x, y = B[:, -2:-1], B[:, -1:]  # the normalised coordinates (the basis' last columns)
+        parts_x += [Gx * x, Gx * y]
+        parts_y += [Gy * x, Gy * y]
+    return np.concatenate(parts_x, 1), np.concatenate(parts_y, 1)
+
+
+def _warp_jacobian(coef, Kx, Ky, X1, X2, out: np.ndarray) -> np.ndarray:
+    """``out (n, 8)`` := the derivative of the modelled frame w.r.t. the warp: the template
+    gradient seen through the tone curves and the gain, ``sum_c (a_c [+ e_c x + f_c y] + 2 q_c T_c)
+    grad T_c`` (``coef``: the appearance coefficients; ``Kx, Ky``: :func:`_gradient_basis`), times
+    the warp's ``X1, X2 (n, 8)``."""
+    k = Kx.shape[1]
+    gx, gy = Kx @ coef[:k], Ky @ coef[:k]
+    np.multiply(gx[:, None], X1, out=out)
+    out += gy[:, None] * X2
+    return out
 
 
 def _least_median_start(B: np.ndarray, Iw: np.ndarray, coef: np.ndarray, n_subsets: int, seed: int = 12345):
@@ -869,12 +880,14 @@ def _least_median_start(B: np.ndarray, Iw: np.ndarray, coef: np.ndarray, n_subse
     return coef if j == 0 else c[j - 1].astype(coef.dtype, copy=False)
 
 
-@functools.lru_cache(maxsize=64)
+@functools.lru_cache(maxsize=4096)
 def _subsets(m: int, size: int, n: int, seed: int) -> np.ndarray:
     """``n`` random subsets ``(n, size)`` of ``range(m)`` without replacement (the same for the
-    same arguments: a fresh generator of ``seed``; cached, read-only)."""
+    same arguments: a fresh generator of ``seed``; cached, read-only). Drawing them costs about
+    0.7 ms and the sample count ``m`` varies from fit to fit (40 .. ``polish_pixels``), so the
+    cache holds every count a runtime meets (about 1 KB each; 64 entries missed on most screens)."""
     rng = np.random.default_rng(seed)
-    out = np.stack([rng.choice(m, size=size, replace=False) for _ in range(n)])
+    out = np.stack([rng.choice(m, size=size, replace=False) for _ in range(n)]).astype(np.int32)
     out.flags.writeable = False
     return out
 
@@ -891,8 +904,8 @@ def _medians(a: np.ndarray) -> np.ndarray:
     h = m // 2
     if m % 2:
         return np.partition(a, h, axis=1)[:, h].astype(np.float64)
-    p = np.partition(a, (h - 1, h), axis=1)
-    return 0.5 * (p[:, h - 1].astype(np.float64) + p[:, h].astype(np.float64))
+    p = np.partition(a, h, axis=1)  # one kth: NumPy's partition at two is about 8x slower at 2000 columns
+    return 0.5 * (p[:, :h].max(axis=1).astype(np.float64) + p[:, h].astype(np.float64))  # the lower middle: the largest below
 
 
 def _correlation(B: np.ndarray, Iw: np.ndarray, C: int, w: np.ndarray | None = None) -> float:
