@@ -137,6 +137,36 @@ def test_a_weak_second_peak_is_screened_not_refined():
     assert calls == {0.3: 1, 0.0: 2}
 
 
+def test_a_weak_first_peak_is_screened_before_it_is_refined():
+    """The first peak is refined without the screen (and may get the keypoint search) only when
+    its score reaches ``screen_first_below``: a weak peak on empty background is dropped after the
+    screen alone, a weak peak on the marker screens above ``screen_min`` and is found as before."""
+    q = _quad(300, 220, 160, 120, skew=6)
+    counts = {}
+    for below in (0.7, 0.0):
+        for present in (False, True):
+            det = _detector(PerfectProposer([q], (640, 480), error=1.0, scores=[0.5]), screen_first_below=below)
+            n = {"refine": 0, "screen": 0, "keypoints": 0}
+            for name, obj, attr in (("refine", det.refiner, "refine"), ("screen", det.refiner, "screen"),
+                                    ("keypoints", det.keypoints, "detect_near")):
+                real = getattr(obj, attr)
+
+                def counted(*a, _real=real, _name=name, **kw):
+                    n[_name] += 1
+                    return _real(*a, **kw)
+
+                setattr(obj, attr, counted)
+            out = det.detect(_scene([q] if present else [], seed=4))
+            assert out.found == present, out.reason
+            if present:
+                assert _rms(out.corners, q) < 0.3
+            counts[below, present] = n
+    assert counts[0.7, False] == {"refine": 0, "screen": 1, "keypoints": 0}
+    assert counts[0.0, False] == {"refine": 1, "screen": 0, "keypoints": 1}
+    assert counts[0.7, True]["screen"] == 1 and counts[0.7, True]["refine"] == 1
+    assert counts[0.0, True]["screen"] == 0 and counts[0.0, True]["refine"] == 1
+
+
 def test_a_candidate_failing_the_shape_check_lets_the_next_one_be_tried():
     """``shape_check`` (the Ranger's rigid-pose test) is one of the candidate's gates: a refined
     fit it refuses does not end the search (the next proposal is confirmed instead), every fit is

@@ -182,10 +182,12 @@ def test_version_4_geometry_moves_from_the_proposer_settings_to_networks():
     assert (g.stride, g.size_norm, g.work_pixels, g.patch, g.patch_inner) == (8, 32.0, 76800, 64, 12)
 
 
-def test_refine_settings_an_older_file_lacks_keep_its_behaviour():
-    """A file keeps the refiner settings it stores; a key it lacks gets the current default, but
-    a setting added later whose default changes what is detected (``LEGACY_REFINE``: the corner
-    prior) gets the value the file was measured with; a mistyped one is an error naming it."""
+def test_detector_settings_an_older_file_lacks_keep_its_behaviour():
+    """A file keeps the refiner and proposer settings it stores; a key it lacks gets the current
+    default, but a setting added later whose default changes what is detected (``LEGACY_SETTINGS``:
+    the corner prior, the screened first proposal) gets the value the file was measured with; a
+    mistyped one is an error naming it."""
+    from markerdepth.detect.learned import ProposerConfig
     from markerdepth.detect.refine import RefineConfig
     from markerdepth.runtime.model_file import model_info
 
@@ -201,6 +203,12 @@ def test_refine_settings_an_older_file_lacks_keep_its_behaviour():
     meta["detector"]["refine"]["corner_prior_frac"] = "0.05"
     with pytest.raises(ModelFileError, match="detector.refine.*corner_prior_frac"):
         model_info(meta)
+    meta = {**_learned_io(), "template": tpl}
+    meta["detector"]["proposer"] = {"min_score": 0.4}
+    got = model_info(meta).proposer_config
+    assert (got.min_score, got.screen_first_below) == (0.4, 0.0) and ProposerConfig().screen_first_below > 0
+    meta["detector"]["proposer"] = ProposerConfig().to_dict()
+    assert model_info(meta).proposer_config == ProposerConfig()
 
 
 @pytest.mark.parametrize("over, msg", [

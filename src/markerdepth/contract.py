@@ -70,10 +70,14 @@ class NetworkGeometry:
 # version 5 they are the networks' geometry (``detector.networks``).
 LEGACY_PROPOSER_GEOMETRY = ("stride", "size_norm", "work_pixels")
 
-# Refiner settings added after files began to store ``detector.refine``, whose new default would change
-# an older file's detections: a file without the key gets the value it was measured with. (Settings
-# that only refine the corners kept, or found more without more false alarms, take the new default.)
-LEGACY_REFINE = {"corner_prior_frac": 0.0}  # the prior wants the 4-iteration polish newer files store
+# Detector settings added after files began to store them (``detector.refine``, ``detector.proposer``),
+# whose new default would change an older file's detections: a file without the key gets the value it
+# was measured with. (Settings that only refine the corners kept, or found more without more false
+# alarms, take the new default.)
+LEGACY_SETTINGS = {
+    "refine": {"corner_prior_frac": 0.0},  # the prior wants the 4-iteration polish newer files store
+    "proposer": {"screen_first_below": 0.0},  # a screened first proposal may be one a file found
+}
 
 # ------------------------------------------------------------------------ graph names
 RANGE_INPUTS = ("corners", "intrinsics")  # (B, 4, 2) px TL TR BR BL; (B, 4) fx, fy, cx, cy px

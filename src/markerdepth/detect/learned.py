@@ -65,6 +65,10 @@ class ProposerConfig:
     min_visible_frac: float = 0.5  # a quad mostly outside the frame is refused (extrapolated corners)
     fallback_classical: bool = False  # search the whole frame with keypoints when no proposal is confirmed (slow)
     screen_min: float = 0.3      # proposals after the first are refined only when the quick screen reaches this
+    screen_first_below: float = 0.7  # ... and the first when its score is below this (0: never screened). Measured
+    # (round 23, docs/detector.md): the first upright proposal scores >= 0.7 on 88 % of 300 held-out frames with the
+    # marker and on 2 % of 100 without; screened below it, the same 291 of 300 found, absent frames 15 % faster (the
+    # full refinement and keypoint search of a weak first peak), frames with the marker 1-3 % faster
     region_ecc_fallback: bool = False  # a keypoint quad the refiner refuses gets the keypoint detector's ECC (slow)
     try_rotations: bool = True   # each proposal refined is first screened with its corners relabelled by the
     # quarter turns under which the template looks alike (a tag: its border), see ``self_similar_turns``
@@ -427,7 +431,7 @@ class LearnedDetector:
             first = first_pass and not reasons and not accepted
             # the quick screen needs corners within a fraction of the pattern's period: a repetitive
             # marker's (a chessboard's) proposal half a square off screens near 0 though it refines well
-            if not first and self.config.screen_min > 0 and not self.moves:
+            if (not first or score < self.config.screen_first_below) and self.config.screen_min > 0 and not self.moves:
                 sc = self._screen(gray, corners, lens)
                 if sc < self.config.screen_min:
                     reasons.append(f"screen {max(sc, 0.0):.2f} < {self.config.screen_min:.2f}")

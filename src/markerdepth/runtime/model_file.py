@@ -58,7 +58,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ..contract import (DETECTOR_KINDS, FORMAT, IDLE_INPUTS, LEGACY_PROPOSER_GEOMETRY, LEGACY_REFINE, METADATA_KEY,
+from ..contract import (DETECTOR_KINDS, FORMAT, IDLE_INPUTS, LEGACY_PROPOSER_GEOMETRY, LEGACY_SETTINGS, METADATA_KEY,
                         PART_INPUTS, PARTS, PATCH, PRECISIONS, SCHEMA_VERSION, NetworkGeometry)
 from ..errors import ModelFileError
 
@@ -363,28 +363,23 @@ class ModelInfo:
         return self.detector_kind == "learned"
 
 
-def _settings(cls, det: dict, key: str, source: str, default=None):
-    """``det[key]`` as the typed config ``cls``, strictly (``ModelFileError`` naming the field)."""
+def _settings(cls, det: dict, key: str, source: str):
+    """``det[key]`` as the typed config ``cls``, strictly (``ModelFileError`` naming the field): the
+    file's settings, the current defaults for keys it lacks, but ``LEGACY_SETTINGS``' value for a key
+    added after it was written (its behaviour)."""
     from ..errors import InputError
 
     try:
-        return cls.from_dict(det.get(key) or default, f"{source}: detector.{key}")
+        return cls.from_dict({**LEGACY_SETTINGS.get(key, {}), **(det.get(key) or {})}, f"{source}: detector.{key}")
     except InputError as e:
         raise ModelFileError(str(e)) from None
-
-
-def _refine_settings(det: dict, source: str):
-    """A learned detector's ``RefineConfig``: the file's settings, the current defaults for keys it
-    lacks, but ``LEGACY_REFINE``'s value for a key added after it was written (its behaviour)."""
-    from ..detect.refine import RefineConfig
-
-    return _settings(RefineConfig, {"refine": {**LEGACY_REFINE, **(det.get("refine") or {})}}, "refine", source)
 
 
 def model_info(meta: dict, source: str = "model", validated: bool = False) -> ModelInfo:
     """:class:`ModelInfo` of a metadata dict (validated here first unless ``validated``)."""
     from ..detect.classical import DetectorConfig
     from ..detect.learned import ProposerConfig
+    from ..detect.refine import RefineConfig
     from ..formats.labels import MarkerSpec
     from ..geometry.camera import camera_from_metadata
 
@@ -398,7 +393,7 @@ def model_info(meta: dict, source: str = "model", validated: bool = False) -> Mo
         template=decode_template(meta["template"], source), detector_kind=det["kind"],
         detector_config=_settings(DetectorConfig, det, "config", source),
         proposer_config=_settings(ProposerConfig, det, "proposer", source) if learned else None,
-        refine_config=_refine_settings(det, source) if learned else None,
+        refine_config=_settings(RefineConfig, det, "refine", source) if learned else None,
         networks=network_geometry(meta) if learned else None,
         camera=camera_from_metadata(meta["camera"], source), outputs=tuple(io["outputs"]),
         proposal_output=io.get("proposal_output") if learned else None,
