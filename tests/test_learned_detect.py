@@ -147,7 +147,7 @@ def test_a_weak_first_peak_is_screened_before_it_is_refined():
         for present in (False, True):
             det = _detector(PerfectProposer([q], (640, 480), error=1.0, scores=[0.5]), screen_first_below=below)
             n = {"refine": 0, "screen": 0, "keypoints": 0}
-            for name, obj, attr in (("refine", det.refiner, "refine"), ("screen", det.refiner, "screen"),
+            for name, obj, attr in (("refine", det.refiner, "refine"), ("screen", det.refiner, "screen_turns"),
                                     ("keypoints", det.keypoints, "detect_near")):
                 real = getattr(obj, attr)
 

@@ -279,6 +279,20 @@ def test_screen_scores_without_refining(refiner):
         refiner.screen(frame.astype(np.float32), true)
 
 
+def test_screen_turns_equals_one_screen_per_labelling(refiner):
+    """``screen_turns``: the relabelled corners' screens, sharing the working frame, exactly what
+    one ``screen`` of each ``np.roll(corners, -k)`` gives (weighted and not); the true labelling
+    first; None for an implausible quad; no turns, no screens."""
+    frame, true = pasted(170)
+    c = perturb(true, np.random.default_rng(2), 1.0, 0.01)
+    for weighted in (False, True):
+        got = refiner.screen_turns(frame, c, (0, 1, 2, 3), weighted=weighted)
+        assert got == [refiner.screen(frame, np.roll(c, -k, axis=0), weighted=weighted) for k in range(4)]
+        assert got[0] > max(got[1:]) + 0.3, got
+    assert refiner.screen_turns(frame, true[[1, 0, 3, 2]], (0, 2)) == [None, None]
+    assert refiner.screen_turns(frame, true, ()) == []
+
+
 # ----------------------------------------------------------------------------- corner covariance
 def _noisy(frame: np.ndarray, sigma: float, seed: int) -> np.ndarray:
     rng = np.random.default_rng(seed)

@@ -217,8 +217,13 @@ class LearnedDetector:
 
     def _screen(self, gray: np.ndarray, raw: np.ndarray, lens, weighted: bool = True) -> float:
         """``QuadRefiner.screen`` of raw-px corners (-1 where it gives none)."""
-        sc = self.refiner.screen(gray, _to_ideal(raw, lens), weighted=weighted, lens=lens)
-        return -1.0 if sc is None else float(sc)
+        return self._screens(gray, raw, (0,), lens, weighted)[0]
+
+    def _screens(self, gray: np.ndarray, raw: np.ndarray, turns, lens, weighted: bool = True) -> dict[int, float]:
+        """``{k: screen}`` of raw-px corners relabelled by each quarter turn ``k`` of ``turns``
+        (``QuadRefiner.screen_turns``; -1 where it gives none)."""
+        got = self.refiner.screen_turns(gray, _to_ideal(raw, lens), tuple(turns), weighted=weighted, lens=lens)
+        return {k: -1.0 if sc is None else float(sc) for k, sc in zip(turns, got)}
 
     def _refine_direct(self, gray: np.ndarray, corners: np.ndarray, min_ecc: float, lens=None) -> Fit:
         """Refine raw-px ``corners``; a ``Fit`` with corners when every gate passes."""
@@ -288,10 +293,9 @@ class LearnedDetector:
         turns) explains the frame as well, unweighted: robust weights can drop the few cells that
         tell the turns apart, so a wrong turn may refine to a correlation of 0.99 (seen on a
         pasted tag whose right turn had failed)."""
-        own = self.refiner.screen(gray, fit.ideal, weighted=False, lens=lens)
+        own, *others = self.refiner.screen_turns(gray, fit.ideal, (0, *self.turns), weighted=False, lens=lens)
         own = -1.0 if own is None else own
-        for k in self.turns:
-            sc = self.refiner.screen(gray, np.roll(fit.ideal, -k, axis=0), weighted=False, lens=lens)
+        for k, sc in zip(self.turns, others):
             if sc is not None and sc > own - self.config.slip_margin:
                 return Fit(None, fit.ecc, f"self-similar marker: its outline turned by {90 * k} deg fits as well "
                                           f"(unweighted correlation {sc:.3f} against {own:.3f})")
@@ -330,7 +334,7 @@ class LearnedDetector:
         if cfg.try_rotations and self.turns:
             # relabellings screened without robust weights (with them, a tag's wrong turn refines to
             # a correlation of 0.99: the differing code cells are weighted out); the best two refined
-            sc = {k: self._screen(gray, np.roll(corners, -k, axis=0), lens, weighted=False) for k in (0, *self.turns)}
+            sc = self._screens(gray, corners, (0, *self.turns), lens, weighted=False)
             turns = sorted(sc, key=lambda k: -sc[k])[:2]
         why_direct, ecc = "", None
         for k in turns:
@@ -343,7 +347,7 @@ class LearnedDetector:
             # place with its corners labelled from another corner (a chessboard's half turn then
             # anti-correlates, ecc near -1); the best-screened other labelling is refined once
             rest = [k for k in (1, 2, 3) if k not in turns]
-            sc = {k: self._screen(gray, np.roll(corners, -k, axis=0), lens, weighted=False) for k in rest}
+            sc = self._screens(gray, corners, rest, lens, weighted=False)
             k = max(sc, key=sc.get) if sc else None
             if k is not None and sc[k] >= cfg.screen_min:
                 fit = self._fit(gray, np.roll(corners, -k, axis=0), cfg.min_ecc_direct, lens)

@@ -353,26 +353,43 @@ class QuadRefiner:
         before refining a weak candidate, and (unweighted) the way to tell the turns of a
         self-similar marker apart: robust weights would drop the cells that differ. None when the
         quad is implausible or too few pixels are usable. ``lens`` and input errors as ``refine``."""
+        return self.screen_turns(gray, corners, (0,), weighted, lens)[0]
+
+    def screen_turns(self, gray: np.ndarray, corners: np.ndarray, turns=(0,), weighted: bool = True,
+                     lens=None) -> list[float | None]:
+        """:meth:`screen` of ``corners`` ``(4, 2)`` relabelled by each quarter turn ``k`` of ``turns``
+        (``np.roll(corners, -k, axis=0)``: the same outline, corner ``k`` first), the working frame
+        cut and smoothed once for all of them (a self-similar marker's labellings: the same values
+        as one :meth:`screen` each, about half the time for the second and later)."""
         c0 = _check_inputs(gray, corners)
         cfg = self.config
+        if not turns:
+            return []
         if quad_problem(c0, cfg.min_side_px) or not _overlaps(c0, gray.shape):
-            return None
-        work, to_work, H_w, size = self._setup(gray, c0, lens)
+            return [None] * len(turns)
+        sides = np.linalg.norm(np.roll(c0, -1, axis=0) - c0, axis=1)  # a relabelling permutes them
+        work, to_work = self._working_frame(gray, c0, float(sides.max()), lens)
         sig = 2.0 * cfg.coarse_sigma
-        lvl, extra, ratio = self._level_for(size)
-        img = cv2.GaussianBlur(work, (0, 0), sig / ratio)
-        H_s = H_w @ np.linalg.inv(lvl.to_level)
-        sig_t = math.hypot(sig, extra)
-        idx = self._pixels(H_s, lvl, img.shape, cfg.rim_px * float(to_work[0, 0]) + 2.0 * sig, sig_t,
-                           cfg.coarse_pixels)
-        if idx.size < cfg.min_pixels:
-            return None
-        B = lvl.basis(lvl.prepared(sig_t)[0][idx], idx)
-        Iw = self._sample(_Stage(img, np.eye(3)), H_s, lvl.pts32[idx][:, None])
-        if not weighted:
-            return _correlation(B, Iw, lvl.C)
-        w = self._robust_appearance(B, Iw, max(cfg.prefit_iters, 2))[1]
-        return _correlation(B, Iw, lvl.C, w[:, 0])
+        smoothed: dict[float, np.ndarray] = {}
+        out = []
+        for k in turns:
+            H_w, size = self._placed(to_work, np.roll(c0, -k, axis=0))
+            lvl, extra, ratio = self._level_for(size)
+            if sig / ratio not in smoothed:
+                smoothed[sig / ratio] = cv2.GaussianBlur(work, (0, 0), sig / ratio)
+            img = smoothed[sig / ratio]
+            H_s = H_w @ np.linalg.inv(lvl.to_level)
+            sig_t = math.hypot(sig, extra)
+            idx = self._pixels(H_s, lvl, img.shape, cfg.rim_px * float(to_work[0, 0]) + 2.0 * sig, sig_t,
+                               cfg.coarse_pixels)
+            if idx.size < cfg.min_pixels:
+                out.append(None)
+                continue
+            B = lvl.basis(lvl.prepared(sig_t)[0][idx], idx)
+            Iw = self._sample(_Stage(img, np.eye(3)), H_s, lvl.pts32[idx][:, None])
+            w = self._robust_appearance(B, Iw, max(cfg.prefit_iters, 2))[1] if weighted else None
+            out.append(_correlation(B, Iw, lvl.C, None if w is None else w[:, 0]))
+        return out
 
     def polish(self, gray: np.ndarray, res: RefineResult, lens=None) -> RefineResult:
         """``res`` (an accepted :meth:`refine` result, its blur model kept) fitted once more on
@@ -516,10 +533,15 @@ class QuadRefiner:
         the ideal camera's."""
         sides = np.linalg.norm(np.roll(c0, -1, axis=0) - c0, axis=1)
         work, to_work = self._working_frame(gray, c0, float(sides.max()), lens)
+        return (work, to_work, *self._placed(to_work, c0))
+
+    def _placed(self, to_work: np.ndarray, c0: np.ndarray) -> tuple[np.ndarray, float]:
+        """``(full-template px -> working px (3, 3), the quad's geometric-mean side in working px)``
+        of the corners ``c0 (4, 2)``, given the working frame's map ``to_work``."""
         H_w = to_work @ homography_4pt(self.outline, c0)
         wc = apply_h(H_w, self.outline)
         ws = np.linalg.norm(np.roll(wc, -1, axis=0) - wc, axis=1)
-        return work, to_work, H_w, math.sqrt(0.25 * (ws[0] + ws[2]) * (ws[1] + ws[3]))
+        return H_w, math.sqrt(0.25 * (ws[0] + ws[2]) * (ws[1] + ws[3]))
 
     def _working_frame(self, gray: np.ndarray, c0: np.ndarray, longest: float,
                        lens=None) -> tuple[np.ndarray, np.ndarray]:
