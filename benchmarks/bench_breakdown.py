@@ -78,7 +78,7 @@ def instrumented(model: str, hfov: float):
     L.run_proposer = clk.wrap("proposer", L.run_proposer)
     L.run_patch = clk.wrap("patch network", L.run_patch)
     L.refiner.refine = clk.wrap("refine", L.refiner.refine)
-    L.refiner.screen = clk.wrap("screen", L.refiner.screen)
+    L.refiner.screen_turns = clk.wrap("screen", L.refiner.screen_turns)  # screen() calls it too
     L.refiner.polish = clk.wrap("polish", L.refiner.polish)
     L.keypoints.detect_near = clk.wrap("keypoints near", L.keypoints.detect_near)
     rg.regress = clk.wrap("range model", rg.regress)

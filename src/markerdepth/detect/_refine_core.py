@@ -175,6 +175,7 @@ class Level:
         self.N_inv = np.linalg.inv(self.N)
         self.outline = picture_outline(self.w, self.h)  # (4, 2) level px
         self.outline_h = self.N @ np.vstack([self.outline.T, np.ones(4)])  # (3, 4): normalised, homogeneous
+        self.outline.flags.writeable = self.outline_h.flags.writeable = False  # shared by every fit
         self.xn = ((x - cx) / s).astype(np.float32)
         self.yn = ((y - cy) / s).astype(np.float32)
         self.border = np.minimum(np.minimum(x + 0.5, self.w - 0.5 - x), np.minimum(y + 0.5, self.h - 0.5 - y))

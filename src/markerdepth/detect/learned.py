@@ -128,8 +128,9 @@ class LearnedDetector:
     (``turns``, :func:`self_similar_turns`) are screened first (unweighted) and the best two
     refined. With ``config.any_roll`` a proposal refused as labelled gets its best-screened other
     labelling refined once, and a frame where nothing is confirmed is proposed again turned by
-    quarter turns (the networks know rolls up to their training's 45 deg). Later proposals are
-    screened (``QuadRefiner.screen``) before they are refined (not those of a repetitive marker). A fit is finally checked against
+    quarter turns (the networks know rolls up to their training's 45 deg). Later proposals, and
+    the first when its score is under ``screen_first_below``, are screened (``QuadRefiner.screen``)
+    before they are refined (not those of a repetitive marker). A fit is finally checked against
     the template's own repeats (:func:`self_similar_moves`: a chessboard shifted by two squares,
     a tiled poster by a tile): it must explain the frame better than every such slipped copy of
     itself, or the slip is followed (once) and checked again, or the candidate is refused; and it
@@ -423,11 +424,15 @@ class LearnedDetector:
 
     def _candidates(self, gray: np.ndarray, small: np.ndarray, scale, props, lens, first_pass: bool = True):
         """The proposals confirmed: ``([(ecc * score, Fit, score, how)], reasons of the refused)``.
-        In the ``first_pass`` the first proposal is refined unscreened and may get the keypoint
-        search; later proposals (and every one of a later pass) are screened first."""
+        In the ``first_pass`` the first proposal may get the keypoint search, and is refined
+        unscreened when its score reaches ``screen_first_below``; below it, and for later proposals
+        (and every one of a later pass), the screen as labelled must reach ``screen_min`` first (a
+        weak first peak labelled from the wrong corner is then left to the turned passes of
+        ``any_roll``: measured, the same detections)."""
+        cfg = self.config
         accepted, reasons = [], []
         for score, raw in props:
-            if accepted and score < self.config.copy_min_score:
+            if accepted and score < cfg.copy_min_score:
                 break  # one marker found; weaker peaks are not looked at as copies
             corners = self._corrected(small, scale, raw)
             if any(np.linalg.norm(corners.mean(0) - a[1].corners.mean(0)) < 0.3 * _size(a[1].corners) for a in accepted):
@@ -435,10 +440,10 @@ class LearnedDetector:
             first = first_pass and not reasons and not accepted
             # the quick screen needs corners within a fraction of the pattern's period: a repetitive
             # marker's (a chessboard's) proposal half a square off screens near 0 though it refines well
-            if (not first or score < self.config.screen_first_below) and self.config.screen_min > 0 and not self.moves:
+            if (not first or score < cfg.screen_first_below) and cfg.screen_min > 0 and not self.moves:
                 sc = self._screen(gray, corners, lens)
-                if sc < self.config.screen_min:
-                    reasons.append(f"screen {max(sc, 0.0):.2f} < {self.config.screen_min:.2f}")
+                if sc < cfg.screen_min:
+                    reasons.append(f"screen {max(sc, 0.0):.2f} < {cfg.screen_min:.2f}")
                     continue
             fit, how = self._confirm(gray, corners, keypoints=first, lens=lens)
             if fit.corners is None:

@@ -367,8 +367,7 @@ class QuadRefiner:
             return []
         if quad_problem(c0, cfg.min_side_px) or not _overlaps(c0, gray.shape):
             return [None] * len(turns)
-        sides = np.linalg.norm(np.roll(c0, -1, axis=0) - c0, axis=1)  # a relabelling permutes them
-        work, to_work = self._working_frame(gray, c0, float(sides.max()), lens)
+        work, to_work = self._working_for(gray, c0, lens)  # a relabelling permutes the sides: the same frame
         sig = 2.0 * cfg.coarse_sigma
         smoothed: dict[float, np.ndarray] = {}
         out = []
@@ -531,9 +530,13 @@ class QuadRefiner:
         """``(working frame, frame px -> working px (3, 3), full-template px -> working px
         (3, 3), the quad's geometric-mean side in working px)``; with a ``lens``, frame px are
         the ideal camera's."""
-        sides = np.linalg.norm(np.roll(c0, -1, axis=0) - c0, axis=1)
-        work, to_work = self._working_frame(gray, c0, float(sides.max()), lens)
+        work, to_work = self._working_for(gray, c0, lens)
         return (work, to_work, *self._placed(to_work, c0))
+
+    def _working_for(self, gray: np.ndarray, c0: np.ndarray, lens=None) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`_working_frame` of the corners ``c0 (4, 2)`` (its size set by their longest side)."""
+        sides = np.linalg.norm(np.roll(c0, -1, axis=0) - c0, axis=1)
+        return self._working_frame(gray, c0, float(sides.max()), lens)
 
     def _placed(self, to_work: np.ndarray, c0: np.ndarray) -> tuple[np.ndarray, float]:
         """``(full-template px -> working px (3, 3), the quad's geometric-mean side in working px)``
@@ -632,7 +635,8 @@ class QuadRefiner:
         T = T_all[idx]
         B = lvl.basis(T, idx, gain_gradient)
         C, m = lvl.C, idx.size
-        Kx, Ky = _gradient_basis(T, Gx_all[idx], Gy_all[idx], B, gain_gradient)
+        Kx, Ky = _gradient_basis(T, Gx_all[idx], Gy_all[idx], (lvl.xn[idx, None], lvl.yn[idx, None])
+                                 if gain_gradient else None)
         X1, X2 = lvl.X1[idx], lvl.X2[idx]
         pts = lvl.pts32[idx][:, None]
         corners_l = lvl.outline
@@ -736,7 +740,8 @@ class QuadRefiner:
 
     @staticmethod
     def _corner_jacobian(H_s: np.ndarray, lvl: Level) -> np.ndarray:
-        """``(8, 8)``: d (corners of :meth:`_compose`'s ``H`` (the level's outline mapped), flattened x0, y0, x1, ..., y3) /
+        """``(8, 8)``: d (corners of :meth:`_compose`'s ``H``: the level's outline mapped; flattened
+        x0, y0, x1, ..., y3) /
         d ``dp`` at ``dp = 0``. The update is ``H_s N^-1 D^-1 N`` with ``D^-1 = I - Delta(dp)`` to
         first order, so each corner's homogeneous point moves by ``-H_s N^-1 E_k N c``."""
         A = H_s @ lvl.N_inv
@@ -857,14 +862,15 @@ _DP_COL = np.array([0, 1, 2, 0, 1, 2, 0, 1])  # matrix (see ``QuadRefiner._compo
 _LUMA_BGR = np.array([0.114, 0.587, 0.299], np.float32)  # OpenCV's BGR -> grey weights
 
 
-def _gradient_basis(T, Gx, Gy, B, gain_gradient: bool):
+def _gradient_basis(T, Gx, Gy, xy=None):
     """``(Kx, Ky)``, each ``(n, k)``: the template gradients ``Gx, Gy (n, C)`` times the derivative
-    of each appearance term (the basis ``B``'s columns before the offset and additive gradient)
-    with respect to the template value: the gain columns ``1``, the tone curve's ``2 T``, the gain
-    gradient's ``xn`` and ``yn``. The modelled frame's gradient is then ``Kx @ coef[:k]``."""
+    of each appearance term of :meth:`Level.basis` (before its offset and additive gradient) with
+    respect to the template value ``T (n, C)``: the gains' ``1``, the tone curve's ``2 T`` and, with
+    ``xy`` (the normalised coordinates ``(xn, yn)``, each ``(n, 1)``: a gain gradient), ``xn`` and
+    ``yn``. The modelled frame's gradient is then ``Kx @ coef[:k]``."""
     parts_x, parts_y = [Gx, Gx * T * 2.0], [Gy, Gy * T * 2.0]
-    if gain_gradient:
-        x, y = B[:, -2:-1], B[:, -1:]  # the normalised coordinates (the basis' last columns)
+    if xy is not None:
+        x, y = xy
         parts_x += [Gx * x, Gx * y]
         parts_y += [Gy * x, Gy * y]
     return np.concatenate(parts_x, 1), np.concatenate(parts_y, 1)
@@ -927,7 +933,8 @@ def _medians(a: np.ndarray) -> np.ndarray:
     if m % 2:
         return np.partition(a, h, axis=1)[:, h].astype(np.float64)
     p = np.partition(a, h, axis=1)  # one kth: NumPy's partition at two is about 8x slower at 2000 columns
-    return 0.5 * (p[:, :h].max(axis=1).astype(np.float64) + p[:, h].astype(np.float64))  # the lower middle: the largest below
+    lower = p[:, :h].max(axis=1)  # the lower middle value: the largest below position h
+    return 0.5 * (lower.astype(np.float64) + p[:, h].astype(np.float64))
 
 
 def _correlation(B: np.ndarray, Iw: np.ndarray, C: int, w: np.ndarray | None = None) -> float:
