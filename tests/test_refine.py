@@ -378,19 +378,16 @@ def test_refused_refinements_carry_no_covariance(refiner):
 def test_corner_jacobian_matches_finite_differences(refiner):
     """The analytic d corners / d warp parameters of the inverse-compositional update against
     central differences through ``_compose`` itself, on a foreshortened homography (float64)."""
-    from markerdepth.geometry.planar import picture_outline
-
     lvl = refiner.levels[1]
-    corners_l = picture_outline(lvl.w, lvl.h)
     H = np.array([[1.3, 0.2, 40.0], [-0.1, 0.9, 25.0], [4e-4, -6e-4, 1.0]])
     G = QuadRefiner._corner_jacobian(H, lvl)
-    q = QuadRefiner._compose(H, np.zeros(8), lvl, corners_l, np.zeros((4, 2)))[1]
+    q = QuadRefiner._compose(H, np.zeros(8), lvl, np.zeros((4, 2)))[1]
     num = np.empty((8, 8))
     for k in range(8):
         dp = np.zeros(8)
         dp[k] = 1e-6
-        up = QuadRefiner._compose(H, dp, lvl, corners_l, q)[1]
-        down = QuadRefiner._compose(H, -dp, lvl, corners_l, q)[1]
+        up = QuadRefiner._compose(H, dp, lvl, q)[1]
+        down = QuadRefiner._compose(H, -dp, lvl, q)[1]
         num[:, k] = ((up - down) / 2e-6).ravel()
     assert np.allclose(G, num, rtol=1e-5, atol=1e-6 * np.abs(num).max())
 

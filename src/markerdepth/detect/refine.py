@@ -639,13 +639,12 @@ class QuadRefiner:
                                  if gain_gradient else None)
         X1, X2 = lvl.X1[idx], lvl.X2[idx]
         pts = lvl.pts32[idx][:, None]
-        corners_l = lvl.outline
         J = np.empty((m, 8 + B.shape[1]), np.float32)
         J[:, 8:] = B
         M = res = w_used = None
         Iw = self._sample(stage, H_s, pts)
-        coef, w = self._start_appearance(lvl.basis(T, idx), B.shape[1], Iw, C)
-        q_old = apply_h(H_s, corners_l)
+        coef, w = self._start_appearance(lvl.basis(T, idx) if gain_gradient else B, B.shape[1], Iw, C)
+        q_old = apply_h(H_s, lvl.outline)
         max_step = cfg.max_step_frac * max(lvl.w, lvl.h)
         c0 = None if prior is None else apply_h(stage.to_img, prior[0])  # the prior's centre in stage px
         n = 0
@@ -668,9 +667,9 @@ class QuadRefiner:
             res = Iw - J @ sol32
             w_used = w
             w = self._weights(np.abs(res), huber=n <= cfg.huber_iters)
-            H_new, q_new, step = self._compose(H_s, sol[:8], lvl, corners_l, q_old)
+            H_new, q_new, step = self._compose(H_s, sol[:8], lvl, q_old)
             if step > max_step:  # a damped step (far from the optimum the linearisation overshoots)
-                H_new, q_new, step = self._compose(H_s, sol[:8] * (max_step / step), lvl, corners_l, q_old)
+                H_new, q_new, step = self._compose(H_s, sol[:8] * (max_step / step), lvl, q_old)
             if not np.all(np.isfinite(q_new)):
                 return H_s, n, "diverged", (None, 0.0, None)
             H_s, q_old = H_new, q_new
@@ -752,13 +751,14 @@ class QuadRefiner:
         return dq.transpose(2, 0, 1).reshape(8, 8)
 
     @staticmethod
-    def _compose(H_s: np.ndarray, dp: np.ndarray, lvl: Level, corners_l: np.ndarray, q_old: np.ndarray):
+    def _compose(H_s: np.ndarray, dp: np.ndarray, lvl: Level, q_old: np.ndarray):
         """Inverse-compositional update ``H_s o W(dp)^-1`` (``dp``: 8 parameters, normalised
-        coords): ``(H, its corners (4, 2), largest corner move)``."""
+        coords): ``(H, its corners (4, 2): the level's outline mapped, largest corner move against
+        ``q_old``)``."""
         D = np.array([[1 + dp[0], dp[1], dp[2]], [dp[3], 1 + dp[4], dp[5]], [dp[6], dp[7], 1.0]])
         H = H_s @ (lvl.N_inv @ np.linalg.inv(D) @ lvl.N)
         H /= H[2, 2]
-        q = apply_h(H, corners_l)
+        q = apply_h(H, lvl.outline)
         return H, q, float(np.abs(q - q_old).max())
 
     def _best_blur(self, stage: _Stage, H_s, lvl: Level, sigma: float, sig_t: float, rim: float):
