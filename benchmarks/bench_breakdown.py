@@ -142,22 +142,28 @@ def main() -> int:
     ap.add_argument("--frames", type=int, default=150, help="held-out frames with the marker (default 150)")
     ap.add_argument("--absent", type=int, default=150, help="frames without it (default 150)")
     ap.add_argument("--hfov", type=float, default=62.0)
+    ap.add_argument("--own-marker", action="store_true",
+                    help="render the model file's own template and size (a tag model) instead of the default marker")
     ap.add_argument("--report", help="a training run's report.json: its time split too")
     ap.add_argument("--json", help="also write the numbers as JSON here")
     args = ap.parse_args()
     if args.frames < 1 or args.absent < 0:
         ap.error("--frames must be >= 1 and --absent >= 0")
 
-    tpl, marker = default_marker()
-    cfg = heldout_config(hfov_deg=(args.hfov, args.hfov))
-    present, _ = render_set(tpl, marker.width_m, marker.height_m, cfg, args.frames, SEED_FRAMES, "frames")
     rg, clk = instrumented(args.model, args.hfov)
+    if args.own_marker:
+        tpl, w_m, h_m = rg.info.template, rg.marker.width_m, rg.marker.height_m
+    else:
+        tpl, marker = default_marker()
+        w_m, h_m = marker.width_m, marker.height_m
+    cfg = heldout_config(hfov_deg=(args.hfov, args.hfov))
+    present, _ = render_set(tpl, w_m, h_m, cfg, args.frames, SEED_FRAMES, "frames")
     out = {"benchmark": "bench_breakdown", "model": args.model, "host": host_info(),
            "present": run(rg, clk, present)}
     print(f"## With the marker ({args.frames} held-out frames, {out['present']['found']} found)\n")
     print(table(out["present"]))
     if args.absent:
-        absent, _ = render_set(tpl, marker.width_m, marker.height_m, heldout_config(
+        absent, _ = render_set(tpl, w_m, h_m, heldout_config(
             hfov_deg=(args.hfov, args.hfov), absent_fraction=1.0), args.absent, SEED_ABSENT, "absent frames")
         out["absent"] = run(rg, clk, absent)
         print(f"\n## Without it ({args.absent} frames, {out['absent']['found']} false alarms)\n")

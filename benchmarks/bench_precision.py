@@ -52,7 +52,8 @@ def main() -> None:
         rangers[p] = Ranger(path, hfov_deg=62.0, threads=1)
     original = Ranger(Path(args.run) / "marker.onnx", hfov_deg=62.0, threads=1)
     same = 0
-    stats = {p: {"ms": [], "found": 0, "wrong": 0, "corner_err": [], "est": [], "true": [], "fa": 0} for p in PRECISIONS}
+    stats = {p: {"ms": [], "found": 0, "wrong": 0, "corner_err": [], "est": [], "true": [], "fa": 0,
+                "ms_absent": []} for p in PRECISIONS}
     for i, (img, lab) in enumerate(zip(frames, labels)):
         order = PRECISIONS if i % 2 == 0 else PRECISIONS[::-1]
         for p in order:
@@ -72,17 +73,19 @@ def main() -> None:
             stats[p]["corner_err"].append(float(np.sqrt(((c - true) ** 2).sum(1).mean())))
             stats[p]["est"].append(r["range_m"])
             stats[p]["true"].append(lab["range_m"])
-    for img in absent:
-        for p in PRECISIONS:
+    for i, img in enumerate(absent):
+        for p in (PRECISIONS if i % 2 == 0 else PRECISIONS[::-1]):
+            t = time.perf_counter()
             stats[p]["fa"] += bool(rangers[p].range(img)["found"])
+            stats[p]["ms_absent"].append((time.perf_counter() - t) * 1000)
     rows, out = [], {"frames": args.frames, "absent": args.absent, "precisions": {}}
     base = None
     for p in PRECISIONS:
         s = stats[p]
         rr = rel_err_summary(s["est"], s["true"])
-        ms = summary_ms(s["ms"])
+        ms, ms_absent = summary_ms(s["ms"]), summary_ms(s["ms_absent"])
         corner = float(np.sqrt(np.mean(np.square(s["corner_err"])))) if s["corner_err"] else None
-        e = {"bytes": sizes[p], "ms": ms, "detected": s["found"] / args.frames, "wrong": s["wrong"],
+        e = {"bytes": sizes[p], "ms": ms, "ms_absent": ms_absent, "detected": s["found"] / args.frames, "wrong": s["wrong"],
              "false_alarms": s["fa"], "corner_rms_px": corner, "range_rel": rr}
         if base is None:
             base = e
@@ -96,12 +99,14 @@ def main() -> None:
         e["within_10pct_of_fp32"] = bool(keep)
         out["precisions"][p] = e
         rows.append([p, f"{sizes[p] / 1024:.0f}", num(ms["median"], 1), num(ms["p99"], 1),
-                     f"{ms['median'] / base['ms']['median']:.2f}", pct(e["detected"]), s["wrong"], s["fa"],
+                     f"{ms['median'] / base['ms']['median']:.2f}", num(ms_absent["median"], 1),
+                     "-" if ms_absent["median"] is None else f"{ms_absent['median'] / base['ms_absent']['median']:.2f}",
+                     pct(e["detected"]), s["wrong"], s["fa"],
                      num(corner, 3), pct(rr["median"], 2), pct(rr["p90"], 2), "yes" if keep else "no"])
     out["fp32_identical_to_original"] = same
     print(f"{args.run}: {args.frames} held-out frames, {args.absent} absent scenes, one core; the re-exported fp32 "
           f"file gives exactly the original marker.onnx's result on {same}/{args.frames} frames\n")
-    print(md_table(["precision", "KiB", "ms median", "ms p99", "time / fp32", "detected", "wrong", "false alarms",
+    print(md_table(["precision", "KiB", "ms median", "ms p99", "time / fp32", "absent ms", "absent / fp32", "detected", "wrong", "false alarms",
                     "corner RMS px", "range err median", "range err p90", "within 10 % of fp32"], rows))
     if args.json:
         Path(args.json).write_text(json.dumps(out, indent=1))

@@ -124,14 +124,15 @@ def export_onnx(model: RangeRegressor, metadata: dict, path, proposer: torch.nn.
     validate_metadata(metadata, "export metadata")
     if (proposer is not None) != (metadata["detector"].get("kind") == "learned"):
         raise ValueError("export_onnx: a proposer needs a detector entry of kind 'learned', and only then")
-    tf = transform or (lambda name, proto: proto)
-    proto = tf("range", _to_onnx(_ExportWrapper(model), args[:2], list(RANGE_INPUTS), outputs, dyn, opset))
+    parts = {"range": _to_onnx(_ExportWrapper(model), args[:2], list(RANGE_INPUTS), outputs, dyn, opset)}
     if proposer is not None:
-        parts = [proto,
-                 tf("proposal", _to_onnx(_ProposerWrapper(proposer), args[2:3], [IMAGE_INPUT], [PROPOSAL_OUTPUT], dyn,
-                                         opset)),
-                 tf("patch", _to_onnx(patch_net, args[3:], [PATCH_INPUT], [PATCH_OUTPUT], dyn, opset))]
-        proto = compose_parts(parts, opset)
+        parts["proposal"] = _to_onnx(_ProposerWrapper(proposer), args[2:3], [IMAGE_INPUT], [PROPOSAL_OUTPUT], dyn, opset)
+        parts["patch"] = _to_onnx(patch_net, args[3:], [PATCH_INPUT], [PATCH_OUTPUT], dyn, opset)
+    if getattr(transform, "calibrated", False) and proposer is not None:
+        transform.feeds = _calibration(parts, metadata, opset)
+    tf = transform or (lambda name, proto: proto)
+    parts = [tf(name, p) for name, p in parts.items()]
+    proto = parts[0] if len(parts) == 1 else compose_parts(parts, opset)
     data = _with_metadata(proto, metadata)
     report = verify_against_torch(model, data, proposer, patch_net, rtol=getattr(transform, "rtol", RTOL),
                                   atol=getattr(transform, "atol", ATOL))
@@ -166,6 +167,21 @@ def _io_entry(metadata: dict, model, proposer, patch_net, opset: int, precision:
                               parts=dict(PARTS), part_inputs={k: list(v) for k, v in PART_INPUTS.items()},
                               idle_inputs={k: list(v) for k, v in IDLE_INPUTS.items()})
     return outputs, dyn, args
+
+
+def _calibration(parts: dict, metadata: dict, opset: int) -> dict[str, list[np.ndarray]]:
+    """The networks' inputs that calibrate a quantized export (``precision.calibration_feeds``),
+    recorded with the fp32 file these ``parts`` make (written to a temporary folder)."""
+    import tempfile
+
+    from .precision import calibration_feeds
+
+    meta = json.loads(json.dumps(metadata))
+    meta["io"]["precision"] = "fp32"
+    with tempfile.TemporaryDirectory() as d:
+        path = Path(d) / "fp32.onnx"
+        path.write_bytes(_with_metadata(compose_parts(list(parts.values()), opset), meta))
+        return calibration_feeds(path)
 
 
 def _with_metadata(proto, metadata: dict) -> bytes:

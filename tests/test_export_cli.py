@@ -55,11 +55,53 @@ def test_other_opset_and_fp16(tiny_learned_model, tmp_path):
     assert float(np.median(rel)) < 1e-3
 
 
-def test_int8_exports_and_ranges(tiny_learned_model, tmp_path):
+def _ops(model_path):
+    """Every node's op type in the file's graph and its ``If`` branches."""
+    import onnx
+
+    ops = []
+
+    def walk(g):
+        for n in g.node:
+            ops.append(n.op_type)
+            for a in n.attribute:
+                if a.type == onnx.AttributeProto.GRAPH:
+                    walk(a.g)
+
+    walk(onnx.load(str(model_path)).graph)
+    return ops
+
+
+def test_int8_is_statically_quantized_and_ranges_alike(tiny_learned_model, tmp_path):
     q = tmp_path / "int8.onnx"
     assert main(["export", str(tiny_learned_model.parent), "--out", str(q), "--precision", "int8"]) == 0
     assert Ranger(q).metadata["io"]["precision"] == "int8"
     assert q.stat().st_size < 0.75 * tiny_learned_model.stat().st_size
+    ops = _ops(q)
+    # static QDQ (fixed activation scales), not the dynamic ConvInteger / DynamicQuantizeLinear
+    assert "QuantizeLinear" in ops and "DequantizeLinear" in ops
+    assert "DynamicQuantizeLinear" not in ops and "ConvInteger" not in ops
+    a, b = _results(tiny_learned_model), _results(q)
+    assert [r["found"] for r in a] == [r["found"] for r in b]
+    rel = [abs(ra["range_m"] - rb["range_m"]) / ra["range_m"] for ra, rb in zip(a, b) if ra["found"]]
+    assert float(np.median(rel)) < 1e-2
+    # the calibration is seeded: the same checkpoint exports the same graph
+    again = tmp_path / "int8_again.onnx"
+    assert main(["export", str(tiny_learned_model.parent), "--out", str(again), "--precision", "int8"]) == 0
+    assert Ranger(again).metadata["graph_sha256"] == Ranger(q).metadata["graph_sha256"]
+
+
+def test_calibration_feeds_are_what_the_detector_feeds(tiny_learned_model):
+    from markerdepth.export.precision import calibration_feeds
+
+    r = Ranger(tiny_learned_model)
+    g = r.info.networks
+    feeds = calibration_feeds(tiny_learned_model, n=6)
+    assert len(feeds["proposal"]) >= 6  # one upright pass per scene at least, turned ones too
+    for x in feeds["proposal"]:
+        assert x.dtype == np.float32 and x.ndim == 4 and x.shape[0] == 1 and x.shape[3] == 3
+        assert x.shape[1] % g.stride == 0 and x.shape[2] % g.stride == 0 and 0 <= x.min() and x.max() <= 255
+    assert feeds["patch"] and all(p.shape[1:] == (g.patch, g.patch, 3) for p in feeds["patch"])
 
 
 def test_bad_checkpoints_are_refused(tmp_path, capsys):
@@ -76,3 +118,15 @@ def test_bad_checkpoints_are_refused(tmp_path, capsys):
     assert not (tmp_path / "m.onnx").exists()
     assert main(["export", str(tmp_path / "missing"), "--out", str(tmp_path / "m.onnx")]) == 2
     assert main(["export", str(bad), "--out", str(tmp_path / "m.txt")]) == 2
+
+
+def test_one_shape_splits_batches_and_keeps_the_most_common_shape():
+    from markerdepth.export.precision import one_shape
+
+    up = [np.full((1, 8, 16, 3), v, np.float32) for v in (1, 2, 3)]
+    turned = [np.zeros((1, 16, 8, 3), np.float32)]
+    out = one_shape(up[:1] + turned + up[1:])
+    assert [float(x[0, 0, 0, 0]) for x in out] == [1, 2, 3] and all(x.shape == (1, 8, 16, 3) for x in out)
+    patches = one_shape([np.arange(2 * 4, dtype=np.float32).reshape(2, 2, 2, 1), np.ones((3, 2, 2, 1), np.float32)])
+    assert len(patches) == 5 and all(p.shape == (1, 2, 2, 1) for p in patches)
+    assert one_shape([]) == [] and one_shape([np.zeros((0, 2, 2, 1), np.float32)]) == []

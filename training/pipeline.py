@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from markerdepth.atomic import atomic_write_text
+from markerdepth.contract import PRECISIONS
 from markerdepth.detect import DetectorConfig, TemplateDetector
 from markerdepth.detect.learned import ProposerConfig
 from markerdepth.detect.refine import RefineConfig
@@ -51,6 +52,7 @@ class TrainOptions:
     proposer: bool = True  # train the learned detector's proposer network (else: classical detector only)
     any_roll: bool = True  # the learned detector also looks in the frame turned by quarter turns (portrait cameras)
     proposer_options: ProposerOptions = field(default_factory=ProposerOptions)
+    precision: str = "fp32"  # the detector networks' weights in the model file (export/precision.py)
 
 
 def _count_lines(path) -> int:
@@ -74,6 +76,8 @@ def run_training(opt: TrainOptions, progress_factory=silent) -> dict:
             "or --captured LABELS.jsonl with 3+ photos at known ranges so the camera's scale can be calibrated")
     if opt.hfov_deg is not None:
         check_hfov(opt.hfov_deg)
+    if opt.precision not in PRECISIONS:
+        raise InputError(f"precision {opt.precision!r} is not one of {', '.join(PRECISIONS)}")
     det_cfg = DetectorConfig()
     detector = TemplateDetector(opt.template_bgr, det_cfg, name="template")  # raises on a textureless template
     tmp_dir = tempfile.TemporaryDirectory(prefix="markerdepth-train-")  # removed even on a crash
@@ -308,7 +312,8 @@ def write_stage(opt: TrainOptions, report: dict, cam: CameraStage, det: Detector
     out.mkdir(parents=True, exist_ok=True)
     save_checkpoint(out / CHECKPOINT_NAME, model, metadata, proposer=det.proposer, patch_net=det.patch_net)
     report["export"] = export_onnx(model, metadata, out / "marker.onnx", proposer=det.proposer,
-                                   patch_net=det.patch_net)
+                                   patch_net=det.patch_net, precision=opt.precision)
+    report["export"]["precision"] = opt.precision
     report["seconds"] = round(time.perf_counter() - t_start, 1)
     atomic_write_text(out / "report.json", json.dumps(report, indent=2, allow_nan=False))
     atomic_write_text(out / "report.md", render_report_md(report))

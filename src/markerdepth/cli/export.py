@@ -18,8 +18,11 @@ template, camera, detector settings, training summary) is the run's own; the fil
 Precisions (the detector networks' weights; the range model always stays float32):
   fp32  as trained (default; with the default opset the file ranges exactly as the original)
   fp16  weights stored in half precision, computed in float32: about half the file
-  int8  ONNX Runtime dynamic quantization: int8 weights, activations quantized per call
-        (the smallest file; measured 2.2x slower per frame on an x86 CPU without VNNI)
+  int8  ONNX Runtime static quantization (QDQ): int8 weights per channel, activation scales
+        calibrated on what the detector feeds its networks while the fp32 file ranges 32
+        scenes rendered of the marker for its camera (seeded: the same file each time; adds
+        about 10 s); the networks' last layers stay float32. The smallest file; on an x86 CPU
+        without VNNI a proposer pass takes 0.7x fp32's time (frames without the marker 0.9x)
 Measured on the default marker (benchmarks/README.md, bench_precision.py): fp16 and int8 detect,
 reject and range within 10 % of fp32's errors.
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from ..contract import PRECISIONS
 from ..errors import InputError
 from ._camera import add_camera_args, camera_from_args
 
@@ -61,6 +62,11 @@ def register(sub) -> None:
     p.add_argument("--fixed-roll", action="store_true",
                    help="do not look in turned frames (a camera that is never rolled by more than --max-roll: "
                         "faster on frames without the marker); the range model is then trained for --max-roll only")
+    p.add_argument("--precision", choices=PRECISIONS, default="fp32",
+                   help="the detector networks' weights in RUN/marker.onnx (default fp32; int8: statically "
+                        "quantized, calibrated on 32 rendered scenes, about 15 s more; a smaller file, and on "
+                        "an x86 CPU without VNNI 0.97x fp32's time per frame with the marker, 0.79x without "
+                        "it; see `markerdepth export --help`). RUN/checkpoint.pt keeps float32 weights")
     p.set_defaults(func=run)
 
 
@@ -106,7 +112,7 @@ def run(args) -> int:
                        image_size=size, captured=args.captured, seed=args.seed, n_train=args.n_train,
                        n_val=args.n_val, range_m=(lo, hi), max_view_angle_deg=args.max_view_angle,
                        background_dir=args.backgrounds, workers=max(1, args.workers), epochs=args.epochs,
-                       proposer=not args.no_proposer, any_roll=not args.fixed_roll,
+                       proposer=not args.no_proposer, any_roll=not args.fixed_roll, precision=args.precision,
                        proposer_options=ProposerOptions(n_train=args.proposer_scenes, epochs=args.proposer_epochs,
                                                         max_roll_deg=args.max_roll, patch_steps=args.patch_steps,
                                                         seed=args.seed))
