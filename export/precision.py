@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from markerdepth.contract import PRECISIONS
+from markerdepth.errors import TrainingError
 
 # parts whose weights a precision changes (the range part stays float32)
 NETWORK_PARTS = ("proposal", "patch")
@@ -188,5 +189,6 @@ def calibration_feeds(model_path, n: int = CALIBRATION_SCENES, seed: int = CALIB
         jpeg, _ = ren.render_index_jpeg(i)
         ranger.range(cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR))
     if not feeds["patch"]:
-        raise ValueError(f"{model_path}: the detector proposed nothing on {n} calibration scenes")
+        raise TrainingError(f"int8: the detector proposed nothing on {n} scenes rendered of its marker, so its "
+                            "networks' activations cannot be calibrated; export fp32 or fp16, or train longer")
     return feeds

@@ -102,6 +102,10 @@ def test_calibration_feeds_are_what_the_detector_feeds(tiny_learned_model):
         assert x.dtype == np.float32 and x.ndim == 4 and x.shape[0] == 1 and x.shape[3] == 3
         assert x.shape[1] % g.stride == 0 and x.shape[2] % g.stride == 0 and 0 <= x.min() and x.max() <= 255
     assert feeds["patch"] and all(p.shape[1:] == (g.patch, g.patch, 3) for p in feeds["patch"])
+    from markerdepth.errors import TrainingError
+
+    with pytest.raises(TrainingError, match="proposed nothing on 0 scenes"):  # a clear error, not a traceback
+        calibration_feeds(tiny_learned_model, n=0)
 
 
 def test_bad_checkpoints_are_refused(tmp_path, capsys):
