@@ -12,7 +12,9 @@ are the product.
   ``QLinearConv``). The activation scales are calibrated (entropy, :func:`weights_int8`) on what
   the detector itself feeds the networks (its upright working frames and its canonical patches)
   while the fp32 file ranges ``CALIBRATION_SCENES`` scenes rendered of the marker, for its camera, a
-  quarter of them without it (:func:`calibration_feeds`); seeded, so an export is repeatable.
+  quarter of them without it (:func:`calibration_feeds`); seeded, so an export is repeatable on one
+  machine and ONNX Runtime version (the fp32 detector's own numbers pick the inputs). ONNX
+  Runtime's histogram calibrator keeps every activation of those inputs: about 1 GB at the peak.
   Weights are quantized to 7 bits (``reduce_range``): x86 CPUs without VNNI multiply uint8 by
   int8 with 16-bit saturating sums, which 8-bit weights can overflow.
 
@@ -29,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from markerdepth.contract import PRECISIONS
-from markerdepth.errors import TrainingError
+from markerdepth.errors import InputError, TrainingError
 
 # parts whose weights a precision changes (the range part stays float32)
 NETWORK_PARTS = ("proposal", "patch")
@@ -126,10 +128,14 @@ def weights_int8(model, feeds: list[np.ndarray]):
         src, pre, dst = Path(d) / "in.onnx", Path(d) / "pre.onnx", Path(d) / "out.onnx"
         onnx.save(model, str(src))
         quant_pre_process(str(src), str(pre))  # shapes inferred and the graph folded, as ONNX Runtime advises
-        with contextlib.redirect_stdout(io.StringIO()):  # the entropy calibrator prints its progress
-            quantize_static(str(pre), str(dst), _Reader(), quant_format=QuantFormat.QDQ, per_channel=True,
-                            reduce_range=True, activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
-                            calibrate_method=CalibrationMethod.Entropy, nodes_to_exclude=head)
+        try:
+            with contextlib.redirect_stdout(io.StringIO()):  # the entropy calibrator prints its progress
+                quantize_static(str(pre), str(dst), _Reader(), quant_format=QuantFormat.QDQ, per_channel=True,
+                                reduce_range=True, activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
+                                calibrate_method=CalibrationMethod.Entropy, nodes_to_exclude=head)
+        except ImportError as e:  # older ONNX Runtime releases import scipy for the entropy calibration
+            raise InputError(f"int8: ONNX Runtime's quantization tools need a module that is missing ({e}); "
+                             "pip install scipy, or a newer onnxruntime") from None
         return onnx.load(str(dst))
 
 
@@ -145,7 +151,7 @@ def one_shape(feeds: list[np.ndarray]) -> list[np.ndarray]:
     return [x for x in items if x.shape == common]
 
 
-CALIBRATION_SCENES = 32    # scenes ranged to calibrate int8 activations (about 100 proposer inputs)
+CALIBRATION_SCENES = 32    # scenes ranged to calibrate int8 activations (about 50 upright proposer inputs kept)
 CALIBRATION_ABSENT = 0.25  # share of them without the marker
 CALIBRATION_SEED = 8_008_001
 
@@ -166,7 +172,9 @@ def calibration_feeds(model_path, n: int = CALIBRATION_SCENES, seed: int = CALIB
     meta = ranger.metadata
     cam = meta["camera"]
     W, H = cam["image_size"]
-    camera = camera_from_metadata(cam) or Camera.from_hfov(float(cam.get("hfov_deg") or 62.0), W, H)
+    # validated metadata holds intrinsics (a lens, a camera file, or those of its hfov); a pinhole camera is
+    # rendered from its angle of view (centred, square pixels): enough for the activations' ranges
+    camera = camera_from_metadata(cam) or Camera.from_hfov(float(cam["hfov_deg"]), W, H)
     lens = camera.to_dict() if camera.has_distortion else None
     cfg = SceneConfig(image_size=(W, H), hfov_deg=(camera.hfov_deg,) * 2, camera=lens, absent_fraction=CALIBRATION_ABSENT)
     template = ranger.info.template
@@ -190,5 +198,7 @@ def calibration_feeds(model_path, n: int = CALIBRATION_SCENES, seed: int = CALIB
         ranger.range(cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR))
     if not feeds["patch"]:
         raise TrainingError(f"int8: the detector proposed nothing on {n} scenes rendered of its marker, so its "
-                            "networks' activations cannot be calibrated; export fp32 or fp16, or train longer")
+                            "networks' activations cannot be calibrated; export fp32 or fp16 instead "
+                            "(markerdepth export RUN --precision fp16: RUN/checkpoint.pt holds the weights), "
+                            "or train longer")
     return feeds

@@ -157,6 +157,9 @@ def test_training_refuses_an_unknown_precision_before_any_work(tmp_path):
     with pytest.raises(InputError, match="precision 'int4'"):
         run_training(TrainOptions(template_bgr=default_template(), marker=MarkerSpec("m", 0.4, 0.3),
                                   out_dir=tmp_path / "run", hfov_deg=62.0, precision="int4"))
+    with pytest.raises(InputError, match="--no-proposer"):  # int8 of no networks: refused, not silently fp32
+        run_training(TrainOptions(template_bgr=default_template(), marker=MarkerSpec("m", 0.4, 0.3),
+                                  out_dir=tmp_path / "run", hfov_deg=62.0, precision="int8", proposer=False))
     assert not (tmp_path / "run").exists()
 
 

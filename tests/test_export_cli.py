@@ -72,6 +72,37 @@ def _ops(model_path):
     return ops
 
 
+def _layer_weights(model_path, prefix):
+    """``(layer names in order, {layer: float32 weights}, {layer: int8 weights})`` of the Conv /
+    Gemm nodes named ``prefix...`` anywhere in the file's graph."""
+    import onnx
+    from onnx import numpy_helper
+
+    nodes, inits = [], {}
+
+    def walk(g):
+        inits.update({t.name: t for t in g.initializer})
+        for n in g.node:
+            nodes.append(n)
+            for a in n.attribute:
+                if a.type == onnx.AttributeProto.GRAPH:
+                    walk(a.g)
+
+    walk(onnx.load(str(model_path)).graph)
+    made_by = {o: n for n in nodes for o in n.output}
+    layers, float_w, int_w = [], {}, {}
+    for n in nodes:
+        if n.op_type not in ("Conv", "Gemm") or not n.name.startswith(prefix):
+            continue
+        layers.append(n.name)
+        w = n.input[1]
+        if w in inits:
+            float_w[n.name] = numpy_helper.to_array(inits[w])
+        elif w in made_by and made_by[w].op_type == "DequantizeLinear":
+            int_w[n.name] = numpy_helper.to_array(inits[made_by[w].input[0]]).astype(np.int32)
+    return layers, float_w, int_w
+
+
 def test_int8_is_statically_quantized_and_ranges_alike(tiny_learned_model, tmp_path):
     q = tmp_path / "int8.onnx"
     assert main(["export", str(tiny_learned_model.parent), "--out", str(q), "--precision", "int8"]) == 0
@@ -81,6 +112,12 @@ def test_int8_is_statically_quantized_and_ranges_alike(tiny_learned_model, tmp_p
     # static QDQ (fixed activation scales), not the dynamic ConvInteger / DynamicQuantizeLinear
     assert "QuantizeLinear" in ops and "DequantizeLinear" in ops
     assert "DynamicQuantizeLinear" not in ops and "ConvInteger" not in ops
+    for part in ("p1/", "p2/"):  # the proposer's and the patch network's branches (onnx_compose)
+        layers, float_w, int_w = _layer_weights(q, part)
+        assert len(layers) >= 3
+        assert layers[-1] in float_w  # the head stays float32
+        assert set(layers[:-1]) <= set(int_w)  # every other layer reads int8 weights ...
+        assert all(-64 <= w.min() and w.max() <= 64 for w in int_w.values())  # ... in 7 bits (reduce_range)
     a, b = _results(tiny_learned_model), _results(q)
     assert [r["found"] for r in a] == [r["found"] for r in b]
     rel = [abs(ra["range_m"] - rb["range_m"]) / ra["range_m"] for ra, rb in zip(a, b) if ra["found"]]

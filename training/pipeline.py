@@ -78,6 +78,9 @@ def run_training(opt: TrainOptions, progress_factory=silent) -> dict:
         check_hfov(opt.hfov_deg)
     if opt.precision not in PRECISIONS:
         raise InputError(f"precision {opt.precision!r} is not one of {', '.join(PRECISIONS)}")
+    if opt.precision != "fp32" and not opt.proposer:
+        raise InputError(f"--precision {opt.precision} changes the learned detector's networks, which "
+                         "--no-proposer does not train (the range model always stays float32)")
     det_cfg = DetectorConfig()
     detector = TemplateDetector(opt.template_bgr, det_cfg, name="template")  # raises on a textureless template
     tmp_dir = tempfile.TemporaryDirectory(prefix="markerdepth-train-")  # removed even on a crash
@@ -441,6 +444,9 @@ def render_report_md(r: dict) -> str:
         p = r["power_fit"]
         lines.append(f"Power fit: distance_m = {p['a']:.5g} * area^{p['b']:.4f} + {p['c']:.4f} ({p['fitted_on']}).")
     if r.get("export"):
-        lines.append(f"ONNX export verified against torch: max relative difference {r['export']['max_rel_diff']:.2e} "
-                     f"at batch sizes {r['export']['checked_batches']}; {r['export']['bytes']} bytes.")
+        prec = r["export"].get("precision", "fp32")
+        lines.append(f"ONNX export ({prec}) verified against torch: max relative difference "
+                     f"{r['export']['max_rel_diff']:.2e} at batch sizes {r['export']['checked_batches']}; "
+                     f"{r['export']['bytes']} bytes." + ("" if prec == "fp32" else
+                     " The detection numbers above were measured with the float32 networks."))
     return "\n".join(lines) + "\n"

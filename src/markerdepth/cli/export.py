@@ -18,11 +18,13 @@ template, camera, detector settings, training summary) is the run's own; the fil
 Precisions (the detector networks' weights; the range model always stays float32):
   fp32  as trained (default; with the default opset the file ranges exactly as the original)
   fp16  weights stored in half precision, computed in float32: about half the file
-  int8  ONNX Runtime static quantization (QDQ): int8 weights per channel, activation scales
-        calibrated on what the detector feeds its networks while the fp32 file ranges 32
-        scenes rendered of the marker for its camera (seeded: the same file each time; adds
-        about 10 s); the networks' last layers stay float32. The smallest file; on an x86 CPU
-        without VNNI a proposer pass takes 0.7x fp32's time (frames without the marker 0.9x)
+  int8  ONNX Runtime static quantization (QDQ): int8 weights per channel in 7 bits, activation
+        scales calibrated (entropy) on what the detector feeds its networks while the fp32 file
+        ranges 32 scenes rendered of the marker for its camera (seeded: the same file again on
+        one machine and ONNX Runtime version; adds about 15 s and needs about 1 GB of memory);
+        the networks' last layers stay float32. The smallest file; on an x86 CPU without VNNI a
+        proposer pass takes 0.7x fp32's time, a frame 0.97x with the marker and 0.79x without
+        (one held-out frame in 300 fewer found: not the default)
 Measured on the default marker (benchmarks/README.md, bench_precision.py): fp16 and int8 detect,
 reject and range within 10 % of fp32's errors.
 

@@ -63,10 +63,9 @@ def register(sub) -> None:
                    help="do not look in turned frames (a camera that is never rolled by more than --max-roll: "
                         "faster on frames without the marker); the range model is then trained for --max-roll only")
     p.add_argument("--precision", choices=PRECISIONS, default="fp32",
-                   help="the detector networks' weights in RUN/marker.onnx (default fp32; int8: statically "
-                        "quantized, calibrated on 32 rendered scenes, about 15 s more; a smaller file, and on "
-                        "an x86 CPU without VNNI 0.97x fp32's time per frame with the marker, 0.79x without "
-                        "it; see `markerdepth export --help`). RUN/checkpoint.pt keeps float32 weights")
+                   help="the detector networks' weights in RUN/marker.onnx (default fp32; what fp16 and int8 "
+                        "are and cost: `markerdepth export --help`, which rebuilds the file at another "
+                        "precision later). RUN/checkpoint.pt keeps float32 weights")
     p.set_defaults(func=run)
 
 
