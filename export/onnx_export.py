@@ -137,7 +137,7 @@ def export_onnx(model: RangeRegressor, metadata: dict, path, proposer: torch.nn.
     report = verify_against_torch(model, data, proposer, patch_net, rtol=getattr(transform, "rtol", RTOL),
                                   atol=getattr(transform, "atol", ATOL))
     atomic_write_bytes(Path(path), data)
-    report["bytes"] = len(data)
+    report["bytes"], report["precision"] = len(data), precision
     return report
 
 

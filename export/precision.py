@@ -163,23 +163,18 @@ def calibration_feeds(model_path, n: int = CALIBRATION_SCENES, seed: int = CALIB
     import cv2
 
     from markerdepth.data_gen.render import SceneConfig, SceneRenderer
-    from markerdepth.geometry.camera import Camera, camera_from_metadata
     from markerdepth.runtime.ranger import Ranger
 
     ranger = Ranger(model_path, threads=1)
     if ranger.learned is None:
         raise ValueError(f"{model_path}: no learned detector to calibrate")
-    meta = ranger.metadata
-    cam = meta["camera"]
-    W, H = cam["image_size"]
-    # validated metadata holds intrinsics (a lens, a camera file, or those of its hfov); a pinhole camera is
-    # rendered from its angle of view (centred, square pixels): enough for the activations' ranges
-    camera = camera_from_metadata(cam) or Camera.from_hfov(float(cam["hfov_deg"]), W, H)
+    W, H = ranger.metadata["camera"]["image_size"]
+    # the camera the file ranges with; a pinhole one is rendered from its angle of view (centred, square
+    # pixels): enough for the activations' ranges
+    camera = ranger.camera_for(W, H)
     lens = camera.to_dict() if camera.has_distortion else None
     cfg = SceneConfig(image_size=(W, H), hfov_deg=(camera.hfov_deg,) * 2, camera=lens, absent_fraction=CALIBRATION_ABSENT)
-    template = ranger.info.template
-    marker = meta["marker"]
-    ren = SceneRenderer(template, float(marker["width_m"]), float(marker["height_m"]), cfg, seed=seed)
+    ren = SceneRenderer(ranger.info.template, ranger.marker.width_m, ranger.marker.height_m, cfg, seed=seed)
     feeds: dict[str, list] = {"proposal": [], "patch": []}
     det = ranger.learned
     run_proposer, run_patch = det.run_proposer, det.run_patch

@@ -55,28 +55,9 @@ def test_other_opset_and_fp16(tiny_learned_model, tmp_path):
     assert float(np.median(rel)) < 1e-3
 
 
-def _ops(model_path):
-    """Every node's op type in the file's graph and its ``If`` branches."""
+def _graph(model_path):
+    """``(every node, {initializer name: tensor})`` of the file's graph and its ``If`` branches."""
     import onnx
-
-    ops = []
-
-    def walk(g):
-        for n in g.node:
-            ops.append(n.op_type)
-            for a in n.attribute:
-                if a.type == onnx.AttributeProto.GRAPH:
-                    walk(a.g)
-
-    walk(onnx.load(str(model_path)).graph)
-    return ops
-
-
-def _layer_weights(model_path, prefix):
-    """``(layer names in order, {layer: float32 weights}, {layer: int8 weights})`` of the Conv /
-    Gemm nodes named ``prefix...`` anywhere in the file's graph."""
-    import onnx
-    from onnx import numpy_helper
 
     nodes, inits = [], {}
 
@@ -89,6 +70,20 @@ def _layer_weights(model_path, prefix):
                     walk(a.g)
 
     walk(onnx.load(str(model_path)).graph)
+    return nodes, inits
+
+
+def _ops(model_path):
+    """Every node's op type in the file's graph and its ``If`` branches."""
+    return [n.op_type for n in _graph(model_path)[0]]
+
+
+def _layer_weights(model_path, prefix):
+    """``(layer names in order, {layer: float32 weights}, {layer: int8 weights})`` of the Conv /
+    Gemm nodes named ``prefix...`` anywhere in the file's graph."""
+    from onnx import numpy_helper
+
+    nodes, inits = _graph(model_path)
     made_by = {o: n for n in nodes for o in n.output}
     layers, float_w, int_w = [], {}, {}
     for n in nodes:

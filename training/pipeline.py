@@ -316,7 +316,6 @@ def write_stage(opt: TrainOptions, report: dict, cam: CameraStage, det: Detector
     save_checkpoint(out / CHECKPOINT_NAME, model, metadata, proposer=det.proposer, patch_net=det.patch_net)
     report["export"] = export_onnx(model, metadata, out / "marker.onnx", proposer=det.proposer,
                                    patch_net=det.patch_net, precision=opt.precision)
-    report["export"]["precision"] = opt.precision
     report["seconds"] = round(time.perf_counter() - t_start, 1)
     atomic_write_text(out / "report.json", json.dumps(report, indent=2, allow_nan=False))
     atomic_write_text(out / "report.md", render_report_md(report))
