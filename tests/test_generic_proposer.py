@@ -1,0 +1,113 @@
+"""The generic proposer weights that ``train`` starts each marker's proposer from
+(``markerdepth.training.generic_proposer``): the shipped file, its checks, and their use."""
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from markerdepth.errors import TrainingError  # noqa: E402
+from markerdepth.models.proposer import MarkerProposer  # noqa: E402
+from markerdepth.training import generic_proposer as gp  # noqa: E402
+
+
+def test_the_shipped_weights_load_verified_and_run():
+    model, meta = gp.generic_proposer()
+    assert list(meta)[0] == "schema_version" and meta["schema_version"] == gp.WEIGHTS_SCHEMA_VERSION
+    assert tuple(meta["widths"]) == MarkerProposer().widths
+    assert meta["templates"] == gp.N_TEMPLATES and meta["steps"] > 1000
+    x = torch.from_numpy(np.random.default_rng(0).uniform(0, 255, (1, 240, 320, 3)).astype(np.float32))
+    with torch.no_grad():
+        out = model.eval()(x)
+    assert out.shape == (1, 12, 30, 40) and torch.isfinite(out).all()
+    # trained, not random: its weights are not a fresh network's
+    fresh = MarkerProposer().state_dict()
+    assert not torch.allclose(model.state_dict()["head.weight"], fresh["head.weight"])
+
+
+def test_generic_templates_are_repeatable_and_varied():
+    a, b = gp.generic_templates(), gp.generic_templates()
+    assert len(a) == gp.N_TEMPLATES
+    for (ia, wa, ha), (ib, wb, hb) in zip(a, b):
+        assert ia.dtype == np.uint8 and ia.ndim == 3 and ia.shape[2] == 3
+        assert np.array_equal(ia, ib) and (wa, ha) == (wb, hb)
+        assert 0.15 <= wa <= 0.6 and 0.59 <= wa / ha <= 1.66
+        assert ia.std() > 5  # textured, as a marker must be
+    assert len({ia.tobytes() for ia, _, _ in a}) == gp.N_TEMPLATES
+
+
+def test_save_and_load_round_trip(tmp_path):
+    torch.manual_seed(3)
+    m = MarkerProposer()
+    path = tmp_path / "g.npz"
+    gp.save_generic_weights(m, {"steps": 7}, path)
+    state, meta = gp.load_generic_weights(path)
+    assert meta["steps"] == 7 and list(meta)[0] == "schema_version"
+    for k, v in m.state_dict().items():
+        assert torch.equal(state[k], v), k
+
+
+def _rewrite(src, dst, edit):
+    with np.load(src, allow_pickle=False) as z:
+        arrays = {k: z[k].copy() for k in z.files}
+    edit(arrays)
+    np.savez(dst, **arrays)
+
+
+def test_a_damaged_or_foreign_file_is_refused(tmp_path):
+    src = tmp_path / "ok.npz"
+    shutil.copy(gp.WEIGHTS, src)
+
+    def flip(arrays):
+        arrays["head.weight"].reshape(-1)[3] += 1e-3
+
+    _rewrite(src, tmp_path / "damaged.npz", flip)
+    with pytest.raises(TrainingError, match="damaged.npz.*SHA-256"):
+        gp.generic_proposer(tmp_path / "damaged.npz")
+
+    def newer(arrays):
+        meta = json.loads(arrays["meta"].tobytes())
+        arrays["meta"] = np.frombuffer(json.dumps({**meta, "schema_version": 99}).encode(), np.uint8)
+
+    _rewrite(src, tmp_path / "newer.npz", newer)
+    with pytest.raises(TrainingError, match="schema_version 99"):
+        gp.generic_proposer(tmp_path / "newer.npz")
+
+    _rewrite(src, tmp_path / "nometa.npz", lambda a: a.pop("meta"))
+    with pytest.raises(TrainingError, match="no readable 'meta'"):
+        gp.generic_proposer(tmp_path / "nometa.npz")
+    (tmp_path / "junk.npz").write_bytes(b"not a zip")
+    with pytest.raises(TrainingError, match="junk.npz: cannot read"):
+        gp.generic_proposer(tmp_path / "junk.npz")
+    with pytest.raises(TrainingError, match="missing.npz: cannot read"):
+        gp.generic_proposer(tmp_path / "missing.npz")
+
+
+def _tiny_stack(n=8):
+    from markerdepth.training.detector_nets import SceneStack
+
+    rng = np.random.default_rng(1)
+    images = rng.integers(0, 256, (n, 128, 160, 3), dtype=np.uint8)
+    corners = np.tile(np.float32([[40, 30], [110, 32], [108, 95], [42, 92]]), (n, 1, 1))
+    present = np.ones(n, bool)
+    return SceneStack(images, corners, present, np.full(n, 60.0, np.float32))
+
+
+def test_train_proposer_starts_from_the_generic_weights():
+    from markerdepth.training.detector_nets import ProposerOptions, train_proposer
+
+    generic = gp.generic_proposer()[0].state_dict()
+    opt = ProposerOptions(batch=4, epochs=2, lr=1e-12, init="generic")
+    model, hist = train_proposer(_tiny_stack(), opt)
+    assert hist["steps"] == 4
+    for k, v in model.state_dict().items():
+        if k.endswith("weight") and v.dim() > 1:  # conv weights: unchanged by a 1e-12 learning rate
+            assert torch.allclose(v, generic[k], atol=1e-6), k
+    scratch, _ = train_proposer(_tiny_stack(), ProposerOptions(batch=4, epochs=2, lr=1e-12, init="scratch"))
+    assert not torch.allclose(scratch.state_dict()["head.weight"], generic["head.weight"])
+    with pytest.raises(ValueError, match="'imagenet'"):
+        train_proposer(_tiny_stack(), ProposerOptions(batch=4, epochs=1, init="imagenet"))
