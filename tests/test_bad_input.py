@@ -163,6 +163,21 @@ def test_training_refuses_an_unknown_precision_before_any_work(tmp_path):
     assert not (tmp_path / "run").exists()
 
 
+def test_training_refuses_an_unknown_proposer_init_before_any_work(tmp_path):
+    from markerdepth.errors import InputError
+    from markerdepth.formats.labels import MarkerSpec
+    from markerdepth.training.detector_nets import ProposerOptions
+    from markerdepth.training.pipeline import TrainOptions, run_training
+
+    from helpers import default_template
+
+    with pytest.raises(InputError, match="proposer init 'imagenet'"):
+        run_training(TrainOptions(template_bgr=default_template(), marker=MarkerSpec("m", 0.4, 0.3),
+                                  out_dir=tmp_path / "run", hfov_deg=62.0,
+                                  proposer_options=ProposerOptions(init="imagenet")))
+    assert not (tmp_path / "run").exists()
+
+
 @pytest.mark.parametrize("areas", [(1e-300, 1e300, 5.0), (1e-300, 1e-299, 1e300, 1e301)])
 def test_baseline_fit_with_extreme_areas_answers_or_says_why(tmp_path, capsys, areas):
     from markerdepth.cli import main

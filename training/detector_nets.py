@@ -26,7 +26,8 @@ _STATE: dict = {}
 class ProposerOptions:
     n_train: int = 6000
     n_val: int = 400
-    epochs: int = 16  # grey networks need the steps: 8 epochs 96.0 %, 16 epochs 97.7 % detected (bench_detector)
+    epochs: int = 11  # from the generic weights (init); from scratch grey networks need 16: 8 epochs 96.0 %,
+    # 16 epochs 97.7 % detected (bench_detector, round 21). docs/detector.md, "A generic starting point"
     batch: int = 32
     patch_steps: int = 1000  # training steps of the patch network (batches of 128 patches)
     crop: tuple[int, int] = (160, 128)  # (w, h) training crops, multiples of 8
@@ -36,6 +37,7 @@ class ProposerOptions:
     grey: bool = True  # the networks see grey frames (replicated to BGR): colour and mono cameras alike
     hfov_spread: float = 0.25  # scenes use hfov * (1 -+ spread): the net must not learn one lens
     seed: int = 0
+    init: str = "generic"  # the proposer's starting weights: "generic" (generic_proposer.py) or "scratch" (random)
 
 
 @dataclass
@@ -207,7 +209,8 @@ def evaluate_proposer(model, stack: SceneStack, batch: int = 32, grey: bool = Fa
 def train_proposer(train: SceneStack, opt: ProposerOptions, progress=None):
     """Fit a :class:`MarkerProposer` on ``train``; returns ``(model, history)``.
 
-    Adam with a one-cycle learning rate, ``opt.epochs`` passes of random crops."""
+    Adam with a one-cycle learning rate, ``opt.epochs`` passes of random crops, from random
+    weights or (``opt.init == "generic"``) the package's generic ones (``generic_proposer``)."""
     import torch
 
     from markerdepth.models.proposer import MarkerProposer, make_targets, proposer_loss
@@ -215,6 +218,12 @@ def train_proposer(train: SceneStack, opt: ProposerOptions, progress=None):
     torch.manual_seed(opt.seed)
     rng = np.random.default_rng([opt.seed, 77])
     model = MarkerProposer()
+    if opt.init == "generic":
+        from .generic_proposer import generic_proposer
+
+        model = generic_proposer()[0]
+    elif opt.init != "scratch":
+        raise ValueError(f"ProposerOptions.init: {opt.init!r} is not 'scratch' or 'generic'")
     steps_per_epoch = max(1, len(train.images) // opt.batch)
     total = steps_per_epoch * opt.epochs
     optim = torch.optim.AdamW(model.parameters(), lr=opt.lr, weight_decay=1e-4)

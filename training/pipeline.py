@@ -81,6 +81,12 @@ def run_training(opt: TrainOptions, progress_factory=silent) -> dict:
     if opt.precision != "fp32" and not opt.proposer:
         raise InputError(f"--precision {opt.precision} changes the learned detector's networks, which "
                          "--no-proposer does not train (the range model always stays float32)")
+    if opt.proposer_options.init not in ("scratch", "generic"):
+        raise InputError(f"proposer init {opt.proposer_options.init!r} is not 'scratch' or 'generic'")
+    if opt.proposer and opt.proposer_options.init == "generic":
+        from .generic_proposer import generic_proposer
+
+        generic_proposer()  # a damaged or missing weights file is refused now, not after the scenes are rendered
     det_cfg = DetectorConfig()
     detector = TemplateDetector(opt.template_bgr, det_cfg, name="template")  # raises on a textureless template
     tmp_dir = tempfile.TemporaryDirectory(prefix="markerdepth-train-")  # removed even on a crash
@@ -386,6 +392,7 @@ def train_proposer_stage(opt: TrainOptions, base, hfov: float, progress_factory,
     ev = evaluate_proposer(model, val, grey=popt.grey)
     absent, present = ev.pop("absent_scores"), ev.pop("present_scores")
     report = {"working_size": [w, h], "scenes": popt.n_train, "epochs": popt.epochs, "steps": steps,
+              "init": popt.init, **({"init_sha256": _generic_sha()} if popt.init == "generic" else {}),
               "seconds_render": round(t_render, 1), "seconds_train": round(hist["seconds"], 1),
               "final_loss": hist["loss"][-1], "validation": ev,
               "patch_net": {"steps": phist["steps"], "seconds": round(phist["seconds"], 1),
@@ -395,6 +402,18 @@ def train_proposer_stage(opt: TrainOptions, base, hfov: float, progress_factory,
               "absent_score_p99": float(np.percentile(absent, 99)) if absent else None,
               "present_score_p05": float(np.percentile(present, 5)) if present else None}
     return model, patch_net, report
+
+
+def _generic_sha() -> str:
+    from .generic_proposer import load_generic_weights
+
+    return load_generic_weights()[1]["sha256"]
+
+
+def _proposer_line(p: dict) -> str:
+    start = "the package's generic weights" if p.get("init") == "generic" else "random weights"
+    return (f"- proposer network: {p['steps']} steps from {start} on {p['scenes']} scenes, {p['seconds_train']} s; "
+            f"validation top-3 recall {100 * p['validation']['recall_top3']:.1f} %")
 
 
 def _pct(v) -> str:
@@ -421,6 +440,7 @@ def render_report_md(r: dict) -> str:
         f"({100 * d['val_detect_rate']:.1f} %)",
         f"- face-on captures for the power fit: {d['face_on_captures']}",
         f"- captured photos used: {d['captured_used']}" + (f" ({len(d['captured_errors'])} unusable)" if d["captured_errors"] else ""),
+        *([_proposer_line(r["proposer"])] if r.get("proposer") else []),
         "",
         "## Validation (held-out synthetic scenes, same detections for every method)",
         "",

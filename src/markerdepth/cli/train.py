@@ -53,7 +53,12 @@ def register(sub) -> None:
                    help="skip the learned detector (proposer and patch networks); the model then uses keypoints")
     p.add_argument("--proposer-scenes", type=int, default=6000,
                    help="320x240 scenes the proposer network is trained on (default 6000)")
-    p.add_argument("--proposer-epochs", type=int, default=16, help="proposer training epochs (default 16)")
+    p.add_argument("--proposer-epochs", type=int, default=11,
+                   help="proposer training epochs (default 11, from the generic weights; 16 from scratch)")
+    p.add_argument("--proposer-init", choices=("generic", "scratch"), default="generic",
+                   help="the proposer's starting weights: generic (default: weights the package ships, trained "
+                        "once on 16 other planar objects; the marker is then learned in fewer steps) or scratch "
+                        "(random weights; give --proposer-epochs 16 for the steps that needs)")
     p.add_argument("--patch-steps", type=int, default=1000,
                    help="training steps of the patch network, 128 patches each (default 1000)")
     p.add_argument("--max-roll", type=float, default=45.0,
@@ -115,7 +120,7 @@ def run(args) -> int:
                        proposer=not args.no_proposer, any_roll=not args.fixed_roll, precision=args.precision,
                        proposer_options=ProposerOptions(n_train=args.proposer_scenes, epochs=args.proposer_epochs,
                                                         max_roll_deg=args.max_roll, patch_steps=args.patch_steps,
-                                                        seed=args.seed))
+                                                        seed=args.seed, init=args.proposer_init))
     run_training(opt, progress_factory=Progress)
     print(Path(args.out) / "report.md")
     print((Path(args.out) / "report.md").read_text(encoding="utf-8"))
