@@ -12,8 +12,9 @@ HELP = """Train the learned detector (a proposer network on 320x240 scenes and a
 that sharpens its corners), render synthetic scenes of the marker, run that detector on them,
 train the range regressor (physics-started MLP with uncertainty), validate on held-out scenes
 beside the thesis' power fit, and export one self-contained ONNX file (range model and
-detector networks) with a training report. About 13 minutes on 2 cores with the defaults
-(783 s measured alone on a 2-core AMD EPYC, round 24).
+detector networks) with a training report. About 10 minutes on 2 cores with the defaults
+(620 s measured alone on a 2-core AMD EPYC, round 25: the proposer starts from generic weights
+the package ships, see --proposer-init).
 
 The camera must be known one way or the other:
   --camera FILE              a camera file (ROS camera_info YAML, OpenCV YAML/JSON/XML from
@@ -82,7 +83,7 @@ def run(args) -> int:
     from ..geometry.camera import check_hfov, parse_image_size
     from ..progress import Progress
 
-    check_output_dir(args.out)  # before 13 minutes of training, not after
+    check_output_dir(args.out)  # before 10 minutes of training, not after
     template = read_image(args.template, gray=False)
     marker = make_marker_spec(args.name or Path(args.template).stem, args.width_m, args.height_m)
     if args.hfov is not None:
