@@ -22,12 +22,16 @@ from .prefetch import prefetched
 _STATE: dict = {}
 
 
+EPOCHS_BY_INIT = {"generic": 11, "scratch": 16}  # the proposer's default epochs for each start
+
+
 @dataclass
 class ProposerOptions:
     n_train: int = 6000
     n_val: int = 400
-    epochs: int = 11  # from the generic weights (init); from scratch grey networks need 16: 8 epochs 96.0 %,
-    # 16 epochs 97.7 % detected (bench_detector, round 21). docs/detector.md, "A generic starting point"
+    epochs: int | None = None  # None: 11 from the generic weights (init), 16 from random ones (grey networks from
+    # scratch need the steps: 8 epochs 96.0 %, 16 epochs 97.7 % detected, round 21). docs/detector.md, "A generic
+    # starting point for the proposer"
     batch: int = 32
     patch_steps: int = 1000  # training steps of the patch network (batches of 128 patches)
     crop: tuple[int, int] = (160, 128)  # (w, h) training crops, multiples of 8
@@ -38,6 +42,10 @@ class ProposerOptions:
     hfov_spread: float = 0.25  # scenes use hfov * (1 -+ spread): the net must not learn one lens
     seed: int = 0
     init: str = "generic"  # the proposer's starting weights: "generic" (generic_proposer.py) or "scratch" (random)
+
+    def __post_init__(self):
+        if self.epochs is None:
+            self.epochs = EPOCHS_BY_INIT.get(self.init, EPOCHS_BY_INIT["scratch"])
 
 
 @dataclass
@@ -218,10 +226,12 @@ def train_proposer(train: SceneStack, opt: ProposerOptions, progress=None):
     torch.manual_seed(opt.seed)
     rng = np.random.default_rng([opt.seed, 77])
     model = MarkerProposer()
+    start = {}
     if opt.init == "generic":
         from .generic_proposer import generic_proposer
 
-        model = generic_proposer()[0]
+        model, meta = generic_proposer()
+        start = {"init_sha256": meta["sha256"]}
     elif opt.init != "scratch":
         raise ValueError(f"ProposerOptions.init: {opt.init!r} is not 'scratch' or 'generic'")
     steps_per_epoch = max(1, len(train.images) // opt.batch)
@@ -262,6 +272,7 @@ def train_proposer(train: SceneStack, opt: ProposerOptions, progress=None):
             run = dict.fromkeys(run, 0.0)
     hist["seconds"] = time.perf_counter() - t0
     hist["steps"] = total
+    hist.update(start)
     model.eval()
     return model, hist
 

@@ -6,14 +6,16 @@ scratch in ``train``. Started instead from weights trained once on scenes of 16 
 objects (procedural pictures, tag-like binary codes, textures; never the default marker or the
 user's), it reaches the same validation recall in about two thirds of the steps (measured,
 ``docs/detector.md``, "A generic starting point for the proposer"). Those weights ship with the package
-(``training/weights/generic_proposer.npz``, about 90 k float32 numbers) and are made by this
+(``training/weights/generic_proposer.npz``, 86 k float32 numbers) and are made by this
 module::
 
     python -m markerdepth.training.generic_proposer --out training/weights/generic_proposer.npz
 
-(about 10 minutes on 2 cores: 6000 scenes rendered, 2992 steps: a marker's training from scratch). The file holds the
-state dict's arrays and a JSON record (``meta``: schema version first, the recipe, the arrays'
-SHA-256), checked when it is loaded: a damaged or foreign file is refused with the reason.
+(10-14 minutes on 2 cores: 6000 scenes rendered, 2992 steps: a marker's training from
+scratch). The file holds the state dict's arrays and a JSON record (``meta``: schema version
+first, the recipe, the arrays' SHA-256), checked when it is loaded, and the package's own file
+must also have the digest this code pins (``SHIPPED_SHA256``): a damaged, foreign or replaced
+file is refused with the reason.
 
 Nothing here is needed at run time: the runtime never sees these weights, only the marker's own
 network trained from them.
@@ -26,6 +28,8 @@ import io
 import json
 import sys
 import time
+import zipfile
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -40,6 +44,9 @@ EPOCHS = 16  # 2992 steps on 6000 scenes: what a marker from scratch takes
 HFOV_DEG = 62.0
 IMAGE_SIZE = (640, 480)
 WEIGHTS = Path(__file__).resolve().parent / "weights" / "generic_proposer.npz"
+# The digest of the arrays in WEIGHTS as released (``python -m markerdepth.training.generic_proposer``
+# prints a new file's: a rebuilt file ships with its digest here)
+SHIPPED_SHA256 = "47c37f667f6316227854bebb58a9a908e97fbe199283a9b04b25620db541c8f1"
 
 
 def generic_templates(n: int = N_TEMPLATES, seed: int = TEMPLATE_SEED) -> list[tuple[np.ndarray, float, float]]:
@@ -142,32 +149,44 @@ def save_generic_weights(model, recipe: dict, path) -> None:
     atomic_write_bytes(path, buf.getvalue())
 
 
-def load_generic_weights(path=WEIGHTS) -> tuple[dict, dict]:
-    """``(state dict of torch tensors, meta)`` of a file :func:`save_generic_weights` wrote.
-    Raises ``TrainingError`` naming the file when it is missing, unreadable, of another schema or
-    its arrays do not match their recorded SHA-256."""
+def load_generic_weights(path=None) -> tuple[dict, dict]:
+    """``(state dict of torch tensors, meta)`` of a file :func:`save_generic_weights` wrote
+    (``path`` None: the package's own, ``WEIGHTS``, which must also have the digest
+    ``SHIPPED_SHA256`` this code was released with). Raises ``TrainingError`` naming the file
+    when it is missing, unreadable or damaged (a broken zip, arrays that do not match their
+    recorded SHA-256), of another schema, or its record lacks the network's widths."""
     import torch
 
-    path = Path(path)
+    own = path is None
+    path = Path(WEIGHTS if own else path)
+    hint = " (train with --proposer-init scratch to do without it)" if own else ""
     try:
         with np.load(path, allow_pickle=False) as z:
             arrays = {k: z[k] for k in z.files}
-    except (OSError, ValueError) as e:
-        raise TrainingError(f"{path}: cannot read the generic proposer weights: {e}") from None
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error) as e:
+        raise TrainingError(f"{path}: cannot read the generic proposer weights: {e}{hint}") from None
     try:
         meta = json.loads(arrays.pop("meta").tobytes().decode())
     except (KeyError, ValueError, UnicodeDecodeError):
-        raise TrainingError(f"{path}: not a generic proposer file (no readable 'meta' record)") from None
-    if not isinstance(meta, dict) or meta.get("schema_version") != WEIGHTS_SCHEMA_VERSION:
-        raise TrainingError(f"{path}: schema_version {meta.get('schema_version') if isinstance(meta, dict) else meta!r}"
-                            f", this version reads {WEIGHTS_SCHEMA_VERSION}")
-    if _digest(arrays) != meta.get("sha256"):
-        raise TrainingError(f"{path}: the weights do not match their recorded SHA-256 (a damaged file)")
+        raise TrainingError(f"{path}: not a generic proposer file (no readable 'meta' record){hint}") from None
+    version = meta.get("schema_version") if isinstance(meta, dict) else meta
+    if type(version) is not int or version != WEIGHTS_SCHEMA_VERSION:
+        raise TrainingError(f"{path}: schema_version {version!r}, this version reads {WEIGHTS_SCHEMA_VERSION}{hint}")
+    widths = meta.get("widths")
+    if not (isinstance(widths, list) and len(widths) == 3 and all(type(w) is int and w > 0 for w in widths)):
+        raise TrainingError(f"{path}: 'widths' {widths!r} is not three positive integers{hint}")
+    digest = _digest(arrays)
+    if digest != meta.get("sha256"):
+        raise TrainingError(f"{path}: the weights do not match their recorded SHA-256 (a damaged file){hint}")
+    if own and digest != SHIPPED_SHA256:
+        raise TrainingError(f"{path}: SHA-256 {digest[:16]}..., not the {SHIPPED_SHA256[:16]}... this version "
+                            f"ships (a file replaced after installing){hint}")
     return {k: torch.from_numpy(np.array(v)) for k, v in arrays.items()}, meta
 
 
-def generic_proposer(path=WEIGHTS):
-    """A :class:`MarkerProposer` holding the generic weights (``(model, meta)``)."""
+def generic_proposer(path=None):
+    """A :class:`MarkerProposer` holding the generic weights: ``(model, meta)``; ``path`` as
+    :func:`load_generic_weights`."""
     from markerdepth.models.proposer import MarkerProposer
 
     state, meta = load_generic_weights(path)
@@ -175,7 +194,8 @@ def generic_proposer(path=WEIGHTS):
     try:
         model.load_state_dict(state)
     except RuntimeError as e:
-        raise TrainingError(f"{path}: the weights do not fit the proposer network: {e}") from None
+        raise TrainingError(f"{WEIGHTS if path is None else path}: the weights do not fit the proposer network: "
+                            f"{e}") from None
     return model, meta
 
 
@@ -184,7 +204,8 @@ def main(argv=None) -> int:
 
     p = argparse.ArgumentParser(prog="python -m markerdepth.training.generic_proposer",
                                 description="Train the generic proposer weights that `markerdepth train` starts "
-                                            "each marker's proposer from (about 10 minutes on 2 cores).")
+                                            "each marker's proposer from (10-14 minutes on 2 cores). Shipping "
+                                            "a new file means writing its sha256 into SHIPPED_SHA256.")
     p.add_argument("--out", required=True, help="the .npz file to write (the package's: "
                                                 "training/weights/generic_proposer.npz)")
     p.add_argument("--workers", type=int, default=2, help="render worker processes (default 2)")

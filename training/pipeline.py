@@ -392,7 +392,7 @@ def train_proposer_stage(opt: TrainOptions, base, hfov: float, progress_factory,
     ev = evaluate_proposer(model, val, grey=popt.grey)
     absent, present = ev.pop("absent_scores"), ev.pop("present_scores")
     report = {"working_size": [w, h], "scenes": popt.n_train, "epochs": popt.epochs, "steps": steps,
-              "init": popt.init, **({"init_sha256": _generic_sha()} if popt.init == "generic" else {}),
+              "init": popt.init, **({"init_sha256": hist["init_sha256"]} if "init_sha256" in hist else {}),
               "seconds_render": round(t_render, 1), "seconds_train": round(hist["seconds"], 1),
               "final_loss": hist["loss"][-1], "validation": ev,
               "patch_net": {"steps": phist["steps"], "seconds": round(phist["seconds"], 1),
@@ -402,12 +402,6 @@ def train_proposer_stage(opt: TrainOptions, base, hfov: float, progress_factory,
               "absent_score_p99": float(np.percentile(absent, 99)) if absent else None,
               "present_score_p05": float(np.percentile(present, 5)) if present else None}
     return model, patch_net, report
-
-
-def _generic_sha() -> str:
-    from .generic_proposer import load_generic_weights
-
-    return load_generic_weights()[1]["sha256"]
 
 
 def _proposer_line(p: dict) -> str:

@@ -15,8 +15,8 @@ landscape picture) with a 62 degree camera:
   4. evaluate every method on the same detections, the power fit fitted the thesis' way on the
      face-on captures -> OUT/report/ (report.md, metrics.json, plots), and print the table.
 
-Takes about 9 minutes on 2 otherwise idle cores with the defaults (the learned detector's
-networks are trained too; 14 minutes measured with the test suite beside it)."""
+Takes about 11 minutes on 2 otherwise idle cores with the defaults, most of it the training
+(620 s measured alone, round 25; `markerdepth train --help`)."""
 
 
 def register(sub) -> None:

@@ -54,12 +54,13 @@ def register(sub) -> None:
                    help="skip the learned detector (proposer and patch networks); the model then uses keypoints")
     p.add_argument("--proposer-scenes", type=int, default=6000,
                    help="320x240 scenes the proposer network is trained on (default 6000)")
-    p.add_argument("--proposer-epochs", type=int, default=11,
-                   help="proposer training epochs (default 11, from the generic weights; 16 from scratch)")
+    p.add_argument("--proposer-epochs", type=int, default=None,
+                   help="proposer training epochs (default: 11 from the generic weights, 16 with --proposer-init "
+                        "scratch)")
     p.add_argument("--proposer-init", choices=("generic", "scratch"), default="generic",
                    help="the proposer's starting weights: generic (default: weights the package ships, trained "
                         "once on 16 other planar objects; the marker is then learned in fewer steps) or scratch "
-                        "(random weights; give --proposer-epochs 16 for the steps that needs)")
+                        "(random weights, trained 16 epochs unless --proposer-epochs says otherwise)")
     p.add_argument("--patch-steps", type=int, default=1000,
                    help="training steps of the patch network, 128 patches each (default 1000)")
     p.add_argument("--max-roll", type=float, default=45.0,
@@ -91,6 +92,10 @@ def run(args) -> int:
     size = parse_image_size(args.image_size)
     if args.n_train < 100 or args.n_val < 40:
         raise InputError("--n-train must be at least 100 and --n-val at least 40")
+    if args.proposer_epochs is None:  # the start's own number (torch-free import)
+        from markerdepth.training.detector_nets import EPOCHS_BY_INIT
+
+        args.proposer_epochs = EPOCHS_BY_INIT[args.proposer_init]
     if args.proposer_scenes < 200 or args.proposer_epochs < 1 or args.patch_steps < 20:
         raise InputError("--proposer-scenes must be at least 200, --proposer-epochs at least 1 "
                          "and --patch-steps at least 20")
