@@ -123,6 +123,7 @@ def test_the_package_file_must_be_the_released_one(tmp_path, monkeypatch):
 
 def test_training_refuses_a_bad_weights_file_before_any_work(tmp_path, monkeypatch):
     from markerdepth.formats.labels import MarkerSpec
+    from markerdepth.training.detector_nets import ProposerOptions
     from markerdepth.training.pipeline import TrainOptions, run_training
 
     from helpers import default_template
@@ -132,19 +133,20 @@ def test_training_refuses_a_bad_weights_file_before_any_work(tmp_path, monkeypat
     monkeypatch.setattr(gp, "WEIGHTS", junk)
     with pytest.raises(TrainingError, match="junk.npz: cannot read.*--proposer-init scratch"):
         run_training(TrainOptions(template_bgr=default_template(), marker=MarkerSpec("m", 0.4, 0.3),
-                                  out_dir=tmp_path / "run", hfov_deg=62.0))
+                                  out_dir=tmp_path / "run", hfov_deg=62.0,
+                                  proposer_options=ProposerOptions(init="generic")))
     assert not (tmp_path / "run").exists()
 
 
 def test_the_default_epochs_follow_the_start():
     from markerdepth.training.detector_nets import EPOCHS_BY_INIT, ProposerOptions
 
-    assert ProposerOptions().init == "generic" and ProposerOptions().epochs == EPOCHS_BY_INIT["generic"] == 11
-    assert ProposerOptions(init="scratch").epochs == EPOCHS_BY_INIT["scratch"] == 16
+    assert ProposerOptions().init == "scratch" and ProposerOptions().epochs == EPOCHS_BY_INIT["scratch"] == 16
+    assert ProposerOptions(init="generic").epochs == EPOCHS_BY_INIT["generic"] == 11
     assert ProposerOptions(init="scratch", epochs=3).epochs == 3
 
 
-@pytest.mark.parametrize("argv, init, epochs", [([], "generic", 11), (["--proposer-init", "scratch"], "scratch", 16),
+@pytest.mark.parametrize("argv, init, epochs", [([], "scratch", 16), (["--proposer-init", "generic"], "generic", 11),
                                                 (["--proposer-init", "scratch", "--proposer-epochs", "5"], "scratch", 5)])
 def test_train_cli_passes_the_start_on(tmp_path, monkeypatch, argv, init, epochs):
     import markerdepth.training.pipeline as pipeline
@@ -197,6 +199,5 @@ def test_train_proposer_starts_from_the_generic_weights():
 
 def test_a_trained_model_reports_its_start(tiny_learned_model):
     report = json.loads((tiny_learned_model.parent / "report.json").read_text())
-    assert report["proposer"]["init"] == "generic"
-    assert report["proposer"]["init_sha256"] == gp.SHIPPED_SHA256
-    assert "from the package's generic weights" in (tiny_learned_model.parent / "report.md").read_text()
+    assert report["proposer"]["init"] == "scratch" and "init_sha256" not in report["proposer"]
+    assert "from random weights" in (tiny_learned_model.parent / "report.md").read_text()

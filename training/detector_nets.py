@@ -29,7 +29,7 @@ EPOCHS_BY_INIT = {"generic": 11, "scratch": 16}  # the proposer's default epochs
 class ProposerOptions:
     n_train: int = 6000
     n_val: int = 400
-    epochs: int | None = None  # None: 11 from the generic weights (init), 16 from random ones (grey networks from
+    epochs: int | None = None  # None: 16 from random weights (init), 11 from the generic ones (grey networks from
     # scratch need the steps: 8 epochs 96.0 %, 16 epochs 97.7 % detected, round 21). docs/detector.md, "A generic
     # starting point for the proposer"
     batch: int = 32
@@ -41,7 +41,9 @@ class ProposerOptions:
     grey: bool = True  # the networks see grey frames (replicated to BGR): colour and mono cameras alike
     hfov_spread: float = 0.25  # scenes use hfov * (1 -+ spread): the net must not learn one lens
     seed: int = 0
-    init: str = "generic"  # the proposer's starting weights: "generic" (generic_proposer.py) or "scratch" (random)
+    init: str = "scratch"  # the proposer's starting weights: "scratch" (random) or "generic" (generic_proposer.py:
+    # 0.65x the proposer's time, but 283 / 289 held-out frames of 300 against 290 / 291 from scratch, and 1 false
+    # alarm in 5000 hard absent scenes against 0; docs/detector.md, "A generic starting point for the proposer")
 
     def __post_init__(self):
         if self.epochs is None:

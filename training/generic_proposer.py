@@ -5,7 +5,9 @@ The proposer (:class:`~markerdepth.models.proposer.MarkerProposer`) learns one m
 scratch in ``train``. Started instead from weights trained once on scenes of 16 other planar
 objects (procedural pictures, tag-like binary codes, textures; never the default marker or the
 user's), it reaches the same validation recall in about two thirds of the steps (measured,
-``docs/detector.md``, "A generic starting point for the proposer"). Those weights ship with the package
+``docs/detector.md``, "A generic starting point for the proposer"), but end to end it found a few
+held-out frames fewer, so it is an option (``train --proposer-init generic``), not the default.
+Those weights ship with the package
 (``training/weights/generic_proposer.npz``, 86 k float32 numbers) and are made by this
 module::
 

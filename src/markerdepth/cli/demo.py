@@ -15,8 +15,8 @@ landscape picture) with a 62 degree camera:
   4. evaluate every method on the same detections, the power fit fitted the thesis' way on the
      face-on captures -> OUT/report/ (report.md, metrics.json, plots), and print the table.
 
-Takes about 11 minutes on 2 otherwise idle cores with the defaults, most of it the training
-(620 s measured alone, round 25; `markerdepth train --help`)."""
+Takes about 14 minutes on 2 otherwise idle cores with the defaults, most of it the training
+(769 s measured alone, round 22; `markerdepth train --help`)."""
 
 
 def register(sub) -> None:

@@ -12,9 +12,9 @@ HELP = """Train the learned detector (a proposer network on 320x240 scenes and a
 that sharpens its corners), render synthetic scenes of the marker, run that detector on them,
 train the range regressor (physics-started MLP with uncertainty), validate on held-out scenes
 beside the thesis' power fit, and export one self-contained ONNX file (range model and
-detector networks) with a training report. About 10 minutes on 2 cores with the defaults
-(620 s measured alone on a 2-core AMD EPYC, round 25: the proposer starts from generic weights
-the package ships, see --proposer-init).
+detector networks) with a training report. About 13 minutes on 2 cores with the defaults
+(769 s measured alone on a 2-core AMD EPYC, round 22; 620 s with --proposer-init generic,
+round 25).
 
 The camera must be known one way or the other:
   --camera FILE              a camera file (ROS camera_info YAML, OpenCV YAML/JSON/XML from
@@ -55,12 +55,13 @@ def register(sub) -> None:
     p.add_argument("--proposer-scenes", type=int, default=6000,
                    help="320x240 scenes the proposer network is trained on (default 6000)")
     p.add_argument("--proposer-epochs", type=int, default=None,
-                   help="proposer training epochs (default: 11 from the generic weights, 16 with --proposer-init "
-                        "scratch)")
-    p.add_argument("--proposer-init", choices=("generic", "scratch"), default="generic",
-                   help="the proposer's starting weights: generic (default: weights the package ships, trained "
-                        "once on 16 other planar objects; the marker is then learned in fewer steps) or scratch "
-                        "(random weights, trained 16 epochs unless --proposer-epochs says otherwise)")
+                   help="proposer training epochs (default: 16 from random weights, 11 with --proposer-init "
+                        "generic)")
+    p.add_argument("--proposer-init", choices=("scratch", "generic"), default="scratch",
+                   help="the proposer's starting weights: scratch (default: random weights, 16 epochs) or generic "
+                        "(weights the package ships, trained once on 16 other planar objects; 11 epochs: training "
+                        "620 s instead of 769 s, but measured on the default marker 283 and 289 of 300 held-out "
+                        "frames found against 290 and 291 from scratch, two seeds each)")
     p.add_argument("--patch-steps", type=int, default=1000,
                    help="training steps of the patch network, 128 patches each (default 1000)")
     p.add_argument("--max-roll", type=float, default=45.0,
@@ -84,7 +85,7 @@ def run(args) -> int:
     from ..geometry.camera import check_hfov, parse_image_size
     from ..progress import Progress
 
-    check_output_dir(args.out)  # before 10 minutes of training, not after
+    check_output_dir(args.out)  # before 13 minutes of training, not after
     template = read_image(args.template, gray=False)
     marker = make_marker_spec(args.name or Path(args.template).stem, args.width_m, args.height_m)
     if args.hfov is not None:
