@@ -22,7 +22,7 @@ from .prefetch import prefetched
 _STATE: dict = {}
 
 
-EPOCHS_BY_INIT = {"generic": 11, "scratch": 16}  # the proposer's default epochs for each start
+EPOCHS_BY_INIT = {"scratch": 16, "generic": 11}  # the proposer's starts (ProposerOptions.init), each one's default epochs
 
 
 @dataclass
@@ -225,17 +225,18 @@ def train_proposer(train: SceneStack, opt: ProposerOptions, progress=None):
 
     from markerdepth.models.proposer import MarkerProposer, make_targets, proposer_loss
 
+    if opt.init not in EPOCHS_BY_INIT:
+        raise ValueError(f"ProposerOptions.init: {opt.init!r} is not one of {', '.join(map(repr, EPOCHS_BY_INIT))}")
     torch.manual_seed(opt.seed)
     rng = np.random.default_rng([opt.seed, 77])
-    model = MarkerProposer()
     start = {}
     if opt.init == "generic":
         from .generic_proposer import generic_proposer
 
         model, meta = generic_proposer()
         start = {"init_sha256": meta["sha256"]}
-    elif opt.init != "scratch":
-        raise ValueError(f"ProposerOptions.init: {opt.init!r} is not 'scratch' or 'generic'")
+    else:
+        model = MarkerProposer()
     steps_per_epoch = max(1, len(train.images) // opt.batch)
     total = steps_per_epoch * opt.epochs
     optim = torch.optim.AdamW(model.parameters(), lr=opt.lr, weight_decay=1e-4)
