@@ -648,3 +648,29 @@ def test_two_level_templates_sample_their_edges_and_photographs_do_not():
     assert abs(share - EDGE_SHARE) < 0.02
     p = photo.levels[2]
     assert np.array_equal(p.candidates, np.random.default_rng(12345).permutation(p.w * p.h)[:len(p.candidates)])
+
+
+def test_inverse_update_matches_numpy_and_refuses_a_singular_step():
+    from markerdepth.detect.refine import _inv_update
+
+    rng = np.random.default_rng(7)
+    for _ in range(200):
+        p = rng.normal(size=8) * 10 ** rng.uniform(-6, -0.5)
+        D = np.array([[1 + p[0], p[1], p[2]], [p[3], 1 + p[4], p[5]], [p[6], p[7], 1.0]])
+        np.testing.assert_allclose(_inv_update(*p.tolist()), np.linalg.inv(D), rtol=0, atol=1e-13)
+    assert np.isnan(_inv_update(-1.0, 0, 0, 0, 0, 0, 0, 0)).all()  # first column zero: no inverse
+
+
+def test_cheap_quad_helpers_equal_the_rolled_forms():
+    from markerdepth.detect.refine import _sides
+    from markerdepth.geometry.planar import edge_lengths, shoelace_area, turn_crosses
+
+    c = np.random.default_rng(3).normal(size=(5, 4, 2)) * 40
+    nxt = np.roll(c, -1, axis=-2)
+    assert np.array_equal(edge_lengths(c), np.linalg.norm(nxt - c, axis=-1))
+    x, y = c[..., 0], c[..., 1]
+    assert np.array_equal(shoelace_area(c), 0.5 * np.abs((x * np.roll(y, -1, -1) - np.roll(x, -1, -1) * y).sum(-1)))
+    d = np.roll(c[0], -1, axis=0) - c[0]
+    assert np.array_equal(turn_crosses(c[0]), d[:, 0] * np.roll(d[:, 1], -1) - d[:, 1] * np.roll(d[:, 0], -1))
+    assert np.array_equal(_sides(c[1]), np.linalg.norm(np.roll(c[1], -1, axis=0) - c[1], axis=1))
+    assert np.isnan(_sides(np.full((4, 2), np.nan))).all()  # unchecked: a degenerate fit's NaN is not an error

@@ -36,12 +36,12 @@ def edge_distance(quad: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
 def lsq_normal(M: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Solution (float32) of the normal equations ``M (..., k, k) x = b (..., k)``, slightly
     ridged; a stack of systems is solved at once."""
-    M = M.astype(np.float64)
+    M = M.astype(np.float64)  # a copy, ridged in place
     k = M.shape[-1]
-    if M.ndim == 2:  # one system (the common case: no index arrays)
-        M.flat[::k + 1] += 1e-9 * (np.trace(M) + 1.0)
+    diag = M.reshape(-1, k * k)[:, ::k + 1]  # a view of each system's diagonal
+    diag += 1e-9 * (diag.sum(axis=1, keepdims=True) + 1.0)
+    if M.ndim == 2:  # one system (the common case)
         return np.linalg.solve(M, b.astype(np.float64)).astype(np.float32)
-    M[..., np.arange(k), np.arange(k)] += 1e-9 * (np.trace(M, axis1=-2, axis2=-1)[..., None] + 1.0)
     return np.linalg.solve(M, b.astype(np.float64)[..., None])[..., 0].astype(np.float32)
 
 

@@ -63,12 +63,16 @@ def decode_proposals(out: np.ndarray, stride: int, size_norm: float, min_score: 
     return res
 
 
+_TURNS = (np.arange(4)[None] + np.arange(4)[:, None]) % 4  # row k: the corners relabelled from corner k
+_TURNS.flags.writeable = False
+
+
 def align_labelling(corners: np.ndarray, ref: int) -> np.ndarray:
     """``corners (4, 2, n)``: n predictions of one quad, each relabelled by the cyclic shift of its
     corners nearest to prediction ``ref`` (networks trained at any roll may label the same
     outline from another corner in neighbouring cells). A new array."""
     r = corners[:, :, ref]
-    shifts = np.stack([np.roll(corners, -k, axis=0) for k in range(4)])  # (4, 4, 2, n)
+    shifts = corners[_TURNS]  # (4, 4, 2, n): shift k is np.roll(corners, -k, axis=0)
     d = ((shifts - r[None, :, :, None]) ** 2).sum((1, 2))  # (4, n)
     best = np.argmin(d, axis=0)
     return shifts[best, :, :, np.arange(corners.shape[2])].transpose(1, 2, 0)

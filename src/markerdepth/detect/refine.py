@@ -63,8 +63,8 @@ import cv2
 import numpy as np
 
 from ..errors import InputError
-from ..geometry.planar import (apply_homography as apply_h, edge_lengths, homography_4pt, picture_outline as outline,
-                               turn_crosses)
+from ..geometry.planar import (NEXT_CORNER, apply_homography as apply_h, edge_lengths, homography_4pt,
+                               picture_outline as outline, turn_crosses)
 from ._refine_core import (EDGE_SHARE, N_AFFINE, Level, antialiased_level, blur_bank, edge_distance, lsq, lsq_normal,
                            scale_px, two_level)
 
@@ -535,15 +535,13 @@ class QuadRefiner:
 
     def _working_for(self, gray: np.ndarray, c0: np.ndarray, lens=None) -> tuple[np.ndarray, np.ndarray]:
         """:meth:`_working_frame` of the corners ``c0 (4, 2)`` (its size set by their longest side)."""
-        sides = np.linalg.norm(np.roll(c0, -1, axis=0) - c0, axis=1)
-        return self._working_frame(gray, c0, float(sides.max()), lens)
+        return self._working_frame(gray, c0, float(_sides(c0).max()), lens)
 
     def _placed(self, to_work: np.ndarray, c0: np.ndarray) -> tuple[np.ndarray, float]:
         """``(full-template px -> working px (3, 3), the quad's geometric-mean side in working px)``
         of the corners ``c0 (4, 2)``, given the working frame's map ``to_work``."""
         H_w = to_work @ homography_4pt(self.outline, c0)
-        wc = apply_h(H_w, self.outline)
-        ws = np.linalg.norm(np.roll(wc, -1, axis=0) - wc, axis=1)
+        ws = _sides(apply_h(H_w, self.outline))
         return H_w, math.sqrt(0.25 * (ws[0] + ws[2]) * (ws[1] + ws[3]))
 
     def _working_frame(self, gray: np.ndarray, c0: np.ndarray, longest: float,
@@ -755,8 +753,7 @@ class QuadRefiner:
         """Inverse-compositional update ``H_s o W(dp)^-1`` (``dp``: 8 parameters, normalised
         coords): ``(H, its corners (4, 2): the level's outline mapped, largest corner move against
         ``q_old``)``."""
-        D = np.array([[1 + dp[0], dp[1], dp[2]], [dp[3], 1 + dp[4], dp[5]], [dp[6], dp[7], 1.0]])
-        H = H_s @ (lvl.N_inv @ np.linalg.inv(D) @ lvl.N)
+        H = H_s @ (lvl.N_inv @ _inv_update(*dp.tolist()) @ lvl.N)
         H /= H[2, 2]
         q = apply_h(H, lvl.outline)
         return H, q, float(np.abs(q - q_old).max())
@@ -855,6 +852,26 @@ def _overlaps(c0: np.ndarray, shape) -> bool:
     """Whether the quad's bounding box meets the ``(H, W)`` frame."""
     Hh, Wh = shape
     return not (c0[:, 0].max() < 0 or c0[:, 1].max() < 0 or c0[:, 0].min() > Wh - 1 or c0[:, 1].min() > Hh - 1)
+
+
+def _sides(c: np.ndarray) -> np.ndarray:
+    """Side lengths ``(4,)`` of a ``(4, 2)`` quad (TL-TR, TR-BR, BR-BL, BL-TL), unchecked: NaN stays NaN."""
+    d = c[NEXT_CORNER] - c
+    return np.sqrt(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1])
+
+
+def _inv_update(p0, p1, p2, p3, p4, p5, p6, p7) -> np.ndarray:
+    """The inverse ``(3, 3)`` of the warp update ``[[1 + p0, p1, p2], [p3, 1 + p4, p5], [p6, p7, 1]]``
+    by its adjugate (scalar arithmetic: a tenth of ``np.linalg.inv``'s call overhead, the same values
+    to rounding for the near-identity updates of a fit); NaNs when it is singular, so the step is
+    refused as diverged."""
+    a, e = 1.0 + p0, 1.0 + p4
+    A, B, C = e - p5 * p7, p5 * p6 - p3, p3 * p7 - e * p6
+    det = a * A + p1 * B + p2 * C
+    r = 1.0 / det if det != 0.0 else math.nan
+    return np.array([[A * r, (p2 * p7 - p1) * r, (p1 * p5 - p2 * e) * r],
+                     [B * r, (a - p2 * p6) * r, (p2 * p3 - a * p5) * r],
+                     [C * r, (p1 * p6 - a * p7) * r, (a * e - p1 * p3) * r]])
 
 
 _DP_ROW = np.array([0, 0, 0, 1, 1, 1, 2, 2])  # where each of the 8 warp parameters sits in the update

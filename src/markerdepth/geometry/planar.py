@@ -24,6 +24,10 @@ import numpy as np
 from ..errors import InputError
 
 
+NEXT_CORNER = np.array([1, 2, 3, 0])  # each corner's successor (TL -> TR -> BR -> BL -> TL): ``np.roll(c, -1)``, cheaper
+NEXT_CORNER.flags.writeable = False
+
+
 def check_corners(corners, name: str = "corners") -> np.ndarray:
     """Return ``corners`` as float64 ``(..., 4, 2)`` or raise naming the shape."""
     c = np.asarray(corners, dtype=np.float64)
@@ -74,7 +78,7 @@ def shoelace_area(corners) -> np.ndarray:
     """Signed-free polygon area of ``(..., 4, 2)`` quads, ``(...)`` px^2."""
     c = check_corners(corners)
     x, y = c[..., 0], c[..., 1]
-    s = x * np.roll(y, -1, axis=-1) - np.roll(x, -1, axis=-1) * y
+    s = x * y[..., NEXT_CORNER] - x[..., NEXT_CORNER] * y
     return 0.5 * np.abs(s.sum(-1))
 
 
@@ -87,7 +91,8 @@ def thesis_box_area(corners) -> np.ndarray:
 def edge_lengths(corners) -> np.ndarray:
     """Lengths of edges TL-TR, TR-BR, BR-BL, BL-TL, ``(..., 4)`` px."""
     c = check_corners(corners)
-    return np.linalg.norm(np.roll(c, -1, axis=-2) - c, axis=-1)
+    d = c[..., NEXT_CORNER, :] - c
+    return np.sqrt(d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1])
 
 
 def turn_crosses(corners: np.ndarray) -> np.ndarray:
@@ -95,8 +100,8 @@ def turn_crosses(corners: np.ndarray) -> np.ndarray:
     all positive for a convex quad in TL, TR, BR, BL order (clockwise on screen, y down), all
     negative for a mirrored one; mixed signs or zeros for a non-convex or degenerate one. The
     one convexity test of the package (``is_convex``, the detectors' quad checks)."""
-    d = np.roll(corners, -1, axis=0) - corners
-    return d[:, 0] * np.roll(d[:, 1], -1) - d[:, 1] * np.roll(d[:, 0], -1)
+    d = corners[NEXT_CORNER] - corners
+    return d[:, 0] * d[NEXT_CORNER, 1] - d[:, 1] * d[NEXT_CORNER, 0]
 
 
 def is_convex(corners) -> bool:
