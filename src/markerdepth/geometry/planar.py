@@ -59,13 +59,13 @@ def homography_4pt(src, dst) -> np.ndarray:
     OpenCV's for warps, this one where the result feeds a fit."""
     src = np.asarray(src, np.float64).reshape(4, 2)
     dst = np.asarray(dst, np.float64).reshape(4, 2)
-    a = np.zeros((8, 8))
-    b = np.zeros(8)
-    for i, ((x, y), (u, v)) in enumerate(zip(src, dst)):
-        a[2 * i] = [x, y, 1, 0, 0, 0, -u * x, -u * y]
-        a[2 * i + 1] = [0, 0, 0, x, y, 1, -v * x, -v * y]
-        b[2 * i], b[2 * i + 1] = u, v
-    return np.append(np.linalg.solve(a, b), 1.0).reshape(3, 3)
+    (x, y), (u, v) = src.T, dst.T
+    a = np.zeros((8, 8))  # rows 2i: [x, y, 1, 0, 0, 0, -u x, -u y]; rows 2i + 1: [0, 0, 0, x, y, 1, -v x, -v y]
+    a[0::2, 0], a[0::2, 1], a[0::2, 2] = x, y, 1.0
+    a[1::2, 3], a[1::2, 4], a[1::2, 5] = x, y, 1.0
+    a[0::2, 6], a[0::2, 7] = -u * x, -u * y
+    a[1::2, 6], a[1::2, 7] = -v * x, -v * y
+    return np.append(np.linalg.solve(a, dst.reshape(8)), 1.0).reshape(3, 3)  # b: u0, v0, u1, v1, ...
 
 
 def apply_homography(H: np.ndarray, pts: np.ndarray) -> np.ndarray:
