@@ -124,3 +124,17 @@ def test_bench_keystone_refuses_bad_distances():
     r = subprocess.run([sys.executable, str(REPO / "benchmarks" / "bench_keystone.py"), "--distances", "3:2:0.1"],
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and "--distances" in r.stderr
+
+
+def test_bench_gn_iteration_smoke(tmp_path):
+    """One Gauss-Newton iteration's per-pixel work as NumPy + OpenCV and as an ONNX graph: both
+    give the same normal equations (to float32 rounding), and the JSON has both times."""
+    out = tmp_path / "gn.json"
+    r = subprocess.run([sys.executable, str(REPO / "benchmarks" / "bench_gn_iteration.py"), "--calls", "3",
+                        "--json", str(out)], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    cases = json.loads(out.read_text())["cases"]
+    assert [c["pixels"] for c in cases] == [600, 2000]
+    for c in cases:
+        assert c["max_rel_diff_normal_equations"] < 1e-5
+        assert c["numpy_us"] > 0 and c["ort_us"] > 0
