@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import os
 
-os.environ.setdefault("OMP_NUM_THREADS", "1")  # before NumPy / OpenCV / ONNX Runtime start their pools
+os.environ["OMP_NUM_THREADS"] = "1"  # one thread for both sides: before NumPy / OpenCV / ONNX Runtime start their pools
 
 import argparse  # noqa: E402
 import sys  # noqa: E402
@@ -36,6 +36,8 @@ import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import host_info, md_table, num, write_json  # noqa: E402
+
+cv2.setNumThreads(1)
 
 FRAME = 160  # the stage image's side (px): the refiner's working frame is at most about this size
 TUKEY = 4.0 * 1.4826  # Tukey threshold in robust standard deviations (1.4826 x the median)
@@ -114,6 +116,7 @@ def case(m: int, k: int, calls: int, seed: int = 0) -> dict:
     """Both ways of one iteration for ``m`` pixels and ``k`` appearance columns: times (us) and agreement."""
     rng = np.random.default_rng(seed)
     img = cv2.GaussianBlur(rng.random((FRAME, FRAME), np.float32), (0, 0), 2.0)
+    img[rng.random(img.shape) < 0.05] = 5.0  # outliers beyond the Tukey threshold: the clamp is exercised too
     pts = np.concatenate([rng.random((m, 2)) * 100 + 20, np.ones((m, 1))], 1).astype(np.float32)
     Hm = np.array([[1.02, 0.03, 4.0], [-0.02, 0.98, 6.0], [1e-4, -2e-4, 1.0]])
     feed = {"img": img[None, None], "Hm": Hm.astype(np.float32), "pts": pts,
@@ -136,10 +139,10 @@ def case(m: int, k: int, calls: int, seed: int = 0) -> dict:
         scale = float(np.partition(ae, m // 2)[m // 2]) * TUKEY + 1e-6
         r = np.minimum(ae * np.float32(1.0 / scale), 1.0)
         Jw = J * ((1.0 - r * r) ** 2)[:, None]
-        return (Jw.T @ J).astype(np.float64), (Jw.T @ Iw).astype(np.float64)
+        return (Jw.T @ J).astype(np.float64), (Jw.T @ Iw).astype(np.float64), r
 
     sess, empty = _session(_graph(m, k)), _session(_identity())
-    M_np, rhs_np = numpy_iter()
+    M_np, rhs_np, r_np = numpy_iter()
     Mr = sess.run(None, feed)[0].astype(np.float64)
     ref = float(np.abs(M_np).max())
     agree = max(float(np.abs(Mr[:, :-1] - M_np).max()), float(np.abs(Mr[:, -1] - rhs_np).max())) / ref
@@ -149,7 +152,8 @@ def case(m: int, k: int, calls: int, seed: int = 0) -> dict:
     for _ in range(5):  # alternated: a drift in the machine's speed hits all three alike
         for n, fn in fns.items():
             best[n] = min(best[n], timeit.timeit(fn, number=calls) / calls * 1e6)
-    return {"pixels": m, "unknowns": 8 + k, "numpy_us": best["numpy"], "ort_us": best["ort"],
+    return {"pixels": m, "unknowns": 8 + k, "tukey_clamped_share": float(np.mean(r_np >= 1.0)),
+            "numpy_us": best["numpy"], "ort_us": best["ort"],
             "ort_empty_run_us": best["ort_empty"], "ratio_ort_vs_numpy": best["ort"] / best["numpy"],
             "max_rel_diff_normal_equations": agree, "graph_nodes": len(_graph(m, k).graph.node)}
 

@@ -137,4 +137,23 @@ def test_bench_gn_iteration_smoke(tmp_path):
     assert [c["pixels"] for c in cases] == [600, 2000]
     for c in cases:
         assert c["max_rel_diff_normal_equations"] < 1e-5
+        assert c["tukey_clamped_share"] > 0  # the agreement covers the weights' clamp too
         assert c["numpy_us"] > 0 and c["ort_us"] > 0
+
+
+def test_ab_code_versions_smoke(tiny_learned_model, tmp_path):
+    """Two copies of the runtime code (here: this checkout's own, so they must agree frame by
+    frame) alternated on the same frames; the JSON has both versions' times."""
+    out = tmp_path / "ab.json"
+    r = subprocess.run([sys.executable, str(REPO / "benchmarks" / "ab_code_versions.py"), "--old-src",
+                        str(REPO / "src" / "markerdepth"), "--model", str(tiny_learned_model), "--frames", "3",
+                        "--absent", "2", "--passes", "1", "--json", str(out)], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    data = json.loads(out.read_text())
+    for name in ("with the marker", "without it"):
+        res = data[name]
+        assert res["found_mismatches"] == 0 and res["max_corner_diff_px"] == 0.0
+        assert res["old_ms"]["median"] > 0 and res["new_ms"]["median"] > 0
+    bad = subprocess.run([sys.executable, str(REPO / "benchmarks" / "ab_code_versions.py"), "--old-src", str(tmp_path),
+                          "--model", str(tiny_learned_model)], capture_output=True, text=True, timeout=300)
+    assert bad.returncode != 0 and "not a markerdepth source folder" in bad.stderr

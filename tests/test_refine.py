@@ -674,3 +674,47 @@ def test_cheap_quad_helpers_equal_the_rolled_forms():
     assert np.array_equal(turn_crosses(c[0]), d[:, 0] * np.roll(d[:, 1], -1) - d[:, 1] * np.roll(d[:, 0], -1))
     assert np.array_equal(_sides(c[1]), np.linalg.norm(np.roll(c[1], -1, axis=0) - c[1], axis=1))
     assert np.isnan(_sides(np.full((4, 2), np.nan))).all()  # unchecked: a degenerate fit's NaN is not an error
+    with pytest.raises(InputError, match=r"\(4, 2\)"):
+        turn_crosses(c[:, :3].reshape(-1, 2)[:3])
+
+
+def test_vectorised_solvers_equal_their_loop_forms():
+    """``homography_4pt``'s sliced system, ``lsq_normal``'s diagonal-view ridge and
+    ``align_labelling``'s index array give the loop / trace / np.roll forms' values bit for bit."""
+    from markerdepth.detect._refine_core import lsq_normal
+    from markerdepth.detect.proposals import align_labelling
+    from markerdepth.geometry.planar import homography_4pt
+
+    rng = np.random.default_rng(11)
+    for _ in range(50):
+        src = rng.normal(size=(4, 2)) * 100
+        dst = src + rng.normal(size=(4, 2)) * 10
+        a, b = np.zeros((8, 8)), np.zeros(8)
+        for i, ((x, y), (u, v)) in enumerate(zip(src, dst)):
+            a[2 * i] = [x, y, 1, 0, 0, 0, -u * x, -u * y]
+            a[2 * i + 1] = [0, 0, 0, x, y, 1, -v * x, -v * y]
+            b[2 * i], b[2 * i + 1] = u, v
+        assert np.array_equal(homography_4pt(src, dst), np.append(np.linalg.solve(a, b), 1.0).reshape(3, 3))
+    for shape in ((9, 9), (16, 9, 9), (2, 3, 5, 5)):
+        A = rng.normal(size=shape[:-1] + (shape[-1] + 3,)).astype(np.float32)
+        M = A @ np.swapaxes(A, -1, -2)
+        rhs = rng.normal(size=shape[:-1])
+        k = shape[-1]
+        ref = M.astype(np.float64)
+        ref[..., np.arange(k), np.arange(k)] += 1e-9 * (np.trace(ref, axis1=-2, axis2=-1)[..., None] + 1.0)
+        want = np.linalg.solve(ref, rhs[..., None])[..., 0].astype(np.float32)
+        assert np.array_equal(lsq_normal(M, rhs), want)
+        assert np.array_equal(lsq_normal(np.asfortranarray(M) if M.ndim == 2 else M, rhs), want)  # ridged whatever the layout
+    corners = rng.normal(size=(4, 2, 9))
+    ref_shifts = np.stack([np.roll(corners, -k, axis=0) for k in range(4)])
+    best = np.argmin(((ref_shifts - corners[:, :, 4][None, :, :, None]) ** 2).sum((1, 2)), axis=0)
+    assert np.array_equal(align_labelling(corners, 4), ref_shifts[best, :, :, np.arange(9)].transpose(1, 2, 0))
+
+
+def test_a_singular_update_is_refused_as_diverged_not_raised(refiner):
+    """An exactly singular Gauss-Newton update (``np.linalg.inv`` would raise) gives non-finite
+    corners, which a stage refuses as diverged."""
+    lvl = refiner.levels[0]
+    H = np.eye(3)
+    _, q, _ = QuadRefiner._compose(H, np.array([-1.0, 0, 0, 0, 0, 0, 0, 0]), lvl, lvl.outline)
+    assert not np.all(np.isfinite(q))

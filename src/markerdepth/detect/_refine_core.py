@@ -36,7 +36,7 @@ def edge_distance(quad: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
 def lsq_normal(M: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Solution (float32) of the normal equations ``M (..., k, k) x = b (..., k)``, slightly
     ridged; a stack of systems is solved at once."""
-    M = M.astype(np.float64)  # a copy, ridged in place
+    M = M.astype(np.float64, order="C")  # a C-ordered copy: its diagonal view below is of M itself
     k = M.shape[-1]
     diag = M.reshape(-1, k * k)[:, ::k + 1]  # a view of each system's diagonal
     diag += 1e-9 * (diag.sum(axis=1, keepdims=True) + 1.0)

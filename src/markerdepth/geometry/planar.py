@@ -100,7 +100,10 @@ def turn_crosses(corners: np.ndarray) -> np.ndarray:
     all positive for a convex quad in TL, TR, BR, BL order (clockwise on screen, y down), all
     negative for a mirrored one; mixed signs or zeros for a non-convex or degenerate one. The
     one convexity test of the package (``is_convex``, the detectors' quad checks)."""
-    d = corners[NEXT_CORNER] - corners
+    c = np.asarray(corners)
+    if c.shape != (4, 2):
+        raise InputError(f"corners: expected shape (4, 2), got {c.shape}")
+    d = c[NEXT_CORNER] - c
     return d[:, 0] * d[NEXT_CORNER, 1] - d[:, 1] * d[NEXT_CORNER, 0]
 
 
