@@ -45,7 +45,6 @@ TUKEY = 4.0 * 1.4826  # Tukey threshold in robust standard deviations (1.4826 x 
 
 def _graph(m: int, k: int):
     """The ONNX model of one iteration's per-pixel work for ``m`` pixels, ``k`` appearance columns."""
-    import onnx
     from onnx import TensorProto as T
     from onnx import helper as h
 
@@ -80,22 +79,24 @@ def _graph(m: int, k: int):
              h.make_tensor("row", T.INT64, [2], [1, m]), h.make_tensor("half", T.INT64, [1], [m // 2 + 1]),
              h.make_tensor("one", f, [1], [1.0]), h.make_tensor("tukey", f, [1], [TUKEY]),
              h.make_tensor("tiny", f, [1], [1e-6])]
-    g = h.make_graph(nodes, "gn_iteration", [h.make_tensor_value_info(n, f, s) for n, s in shapes.items()],
-                     [h.make_tensor_value_info("Mr", f, [8 + k, 9 + k])], inits)
-    model = h.make_model(g, opset_imports=[h.make_opsetid("", 18)])
-    model.ir_version = 8
-    onnx.checker.check_model(model)
-    return model
+    return _model(h.make_graph(nodes, "gn_iteration", [h.make_tensor_value_info(n, f, s) for n, s in shapes.items()],
+                               [h.make_tensor_value_info("Mr", f, [8 + k, 9 + k])], inits))
 
 
 def _identity():
-    import onnx
     from onnx import TensorProto as T
     from onnx import helper as h
 
-    g = h.make_graph([h.make_node("Identity", ["x"], ["y"])], "empty", [h.make_tensor_value_info("x", T.FLOAT, [1])],
-                     [h.make_tensor_value_info("y", T.FLOAT, [1])])
-    model = h.make_model(g, opset_imports=[h.make_opsetid("", 18)])
+    x, y = (h.make_tensor_value_info(n, T.FLOAT, [1]) for n in ("x", "y"))
+    return _model(h.make_graph([h.make_node("Identity", ["x"], ["y"])], "empty", [x], [y]))
+
+
+def _model(graph):
+    """``graph`` as a checked opset-18 model (IR 8: ONNX Runtime 1.17, the runtime's floor, reads it)."""
+    import onnx
+    from onnx import helper as h
+
+    model = h.make_model(graph, opset_imports=[h.make_opsetid("", 18)])
     model.ir_version = 8
     onnx.checker.check_model(model)
     return model
@@ -141,7 +142,8 @@ def case(m: int, k: int, calls: int, seed: int = 0) -> dict:
         Jw = J * ((1.0 - r * r) ** 2)[:, None]
         return (Jw.T @ J).astype(np.float64), (Jw.T @ Iw).astype(np.float64), r
 
-    sess, empty = _session(_graph(m, k)), _session(_identity())
+    graph = _graph(m, k)
+    sess, empty = _session(graph), _session(_identity())
     M_np, rhs_np, r_np = numpy_iter()
     Mr = sess.run(None, feed)[0].astype(np.float64)
     ref = float(np.abs(M_np).max())
@@ -155,7 +157,7 @@ def case(m: int, k: int, calls: int, seed: int = 0) -> dict:
     return {"pixels": m, "unknowns": 8 + k, "tukey_clamped_share": float(np.mean(r_np >= 1.0)),
             "numpy_us": best["numpy"], "ort_us": best["ort"],
             "ort_empty_run_us": best["ort_empty"], "ratio_ort_vs_numpy": best["ort"] / best["numpy"],
-            "max_rel_diff_normal_equations": agree, "graph_nodes": len(_graph(m, k).graph.node)}
+            "max_rel_diff_normal_equations": agree, "graph_nodes": len(graph.graph.node)}
 
 
 def main() -> int:

@@ -21,7 +21,8 @@ import numpy as np
 import torch
 from kornia.geometry.transform import warp_perspective
 
-from markerdepth.geometry.planar import homography_4pt as homography_from_points, picture_outline as outline
+from markerdepth.geometry.planar import (homography_4pt as homography_from_points, picture_outline as outline,
+                                         side_lengths)
 
 
 def to_tensor(img_u8: np.ndarray) -> torch.Tensor:
@@ -57,7 +58,7 @@ def quad_box(quad: np.ndarray, width: int, height: int) -> tuple[int, int, int, 
 
 def _edge_sizes(quad: np.ndarray) -> tuple[float, float]:
     """Longest horizontal-ish and vertical-ish edge of a TL TR BR BL quad, px."""
-    e = np.linalg.norm(np.roll(quad, -1, axis=0) - quad, axis=1)
+    e = side_lengths(np.asarray(quad))
     return max(e[0], e[2]), max(e[1], e[3])
 
 

@@ -662,8 +662,7 @@ def test_inverse_update_matches_numpy_and_refuses_a_singular_step():
 
 
 def test_cheap_quad_helpers_equal_the_rolled_forms():
-    from markerdepth.detect.refine import _sides
-    from markerdepth.geometry.planar import edge_lengths, shoelace_area, turn_crosses
+    from markerdepth.geometry.planar import edge_lengths, shoelace_area, side_lengths, turn_crosses
 
     c = np.random.default_rng(3).normal(size=(5, 4, 2)) * 40
     nxt = np.roll(c, -1, axis=-2)
@@ -672,8 +671,8 @@ def test_cheap_quad_helpers_equal_the_rolled_forms():
     assert np.array_equal(shoelace_area(c), 0.5 * np.abs((x * np.roll(y, -1, -1) - np.roll(x, -1, -1) * y).sum(-1)))
     d = np.roll(c[0], -1, axis=0) - c[0]
     assert np.array_equal(turn_crosses(c[0]), d[:, 0] * np.roll(d[:, 1], -1) - d[:, 1] * np.roll(d[:, 0], -1))
-    assert np.array_equal(_sides(c[1]), np.linalg.norm(np.roll(c[1], -1, axis=0) - c[1], axis=1))
-    assert np.isnan(_sides(np.full((4, 2), np.nan))).all()  # unchecked: a degenerate fit's NaN is not an error
+    assert np.array_equal(side_lengths(c[1]), np.linalg.norm(np.roll(c[1], -1, axis=0) - c[1], axis=1))
+    assert np.isnan(side_lengths(np.full((4, 2), np.nan))).all()  # unchecked: a degenerate fit's NaN is not an error
     with pytest.raises(InputError, match=r"\(4, 2\)"):
         turn_crosses(c[:, :3].reshape(-1, 2)[:3])
 

@@ -15,14 +15,16 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from markerdepth.detect.proposals import decode_proposals
-from markerdepth.geometry.planar import shoelace_area
+from markerdepth.errors import InputError
+from markerdepth.geometry.planar import shoelace_area, side_lengths
 
 from .prefetch import prefetched
 
 _STATE: dict = {}
 
 
-EPOCHS_BY_INIT = {"scratch": 16, "generic": 11}  # the proposer's starts (ProposerOptions.init), each one's default epochs
+# the proposer's starts (ProposerOptions.init), each one's default epochs: the one list of starts
+EPOCHS_BY_INIT = {"scratch": 16, "generic": 11}
 
 
 @dataclass
@@ -46,8 +48,15 @@ class ProposerOptions:
     # alarm in 5000 hard absent scenes against 0; docs/detector.md, "A generic starting point for the proposer")
 
     def __post_init__(self):
+        check_init(self.init)
         if self.epochs is None:
-            self.epochs = EPOCHS_BY_INIT.get(self.init, EPOCHS_BY_INIT["scratch"])
+            self.epochs = EPOCHS_BY_INIT[self.init]
+
+
+def check_init(init: str) -> None:
+    """Refuse a proposer start that is not one of :data:`EPOCHS_BY_INIT` (``InputError``, naming it)."""
+    if init not in EPOCHS_BY_INIT:
+        raise InputError(f"proposer init {init!r} is not one of {', '.join(map(repr, EPOCHS_BY_INIT))}")
 
 
 @dataclass
@@ -106,7 +115,7 @@ def render_scenes(template_bgr, width_m: float, height_m: float, config, n: int,
     if store is not None:
         images.flush()  # on disk before another process maps the file
     present = np.isfinite(corners[:, 0, 0])
-    sides = np.linalg.norm(np.roll(corners, -1, axis=1) - corners, axis=2).min(axis=1)
+    sides = side_lengths(corners).min(axis=1)  # NaN where absent
     return SceneStack(images, corners, present, sides)
 
 
@@ -225,8 +234,7 @@ def train_proposer(train: SceneStack, opt: ProposerOptions, progress=None):
 
     from markerdepth.models.proposer import MarkerProposer, make_targets, proposer_loss
 
-    if opt.init not in EPOCHS_BY_INIT:
-        raise ValueError(f"ProposerOptions.init: {opt.init!r} is not one of {', '.join(map(repr, EPOCHS_BY_INIT))}")
+    check_init(opt.init)  # again: the options may have been changed since they were built
     torch.manual_seed(opt.seed)
     rng = np.random.default_rng([opt.seed, 77])
     start = {}

@@ -205,9 +205,9 @@ def main(argv=None) -> int:
     from markerdepth.progress import Progress
 
     p = argparse.ArgumentParser(prog="python -m markerdepth.training.generic_proposer",
-                                description="Train the generic proposer weights that `markerdepth train` starts "
-                                            "each marker's proposer from (10-14 minutes on 2 cores). Shipping "
-                                            "a new file means writing its sha256 into SHIPPED_SHA256.")
+                                description="Train the generic proposer weights that `markerdepth train --proposer-init "
+                                            "generic` starts a marker's proposer from (10-14 minutes on 2 cores). "
+                                            "Shipping a new file means writing its sha256 into SHIPPED_SHA256.")
     p.add_argument("--out", required=True, help="the .npz file to write (the package's: "
                                                 "training/weights/generic_proposer.npz)")
     p.add_argument("--workers", type=int, default=2, help="render worker processes (default 2)")

@@ -26,7 +26,7 @@ from markerdepth.progress import silent
 
 from .data import (DetectionSet, calibrate_focal, captured_detections, check_captured_files, make_detect,
                    synthetic_detections)
-from .detector_nets import EPOCHS_BY_INIT, ProposerOptions
+from .detector_nets import ProposerOptions, check_init
 from .trainer import FitConfig, calibrate_sigma, fit, keep_correction_if_better, predict, rel_errors, sigma_coverage
 
 
@@ -81,9 +81,7 @@ def run_training(opt: TrainOptions, progress_factory=silent) -> dict:
     if opt.precision != "fp32" and not opt.proposer:
         raise InputError(f"--precision {opt.precision} changes the learned detector's networks, which "
                          "--no-proposer does not train (the range model always stays float32)")
-    if opt.proposer_options.init not in EPOCHS_BY_INIT:
-        raise InputError(f"proposer init {opt.proposer_options.init!r} is not one of "
-                         f"{', '.join(map(repr, EPOCHS_BY_INIT))}")
+    check_init(opt.proposer_options.init)
     if opt.proposer and opt.proposer_options.init == "generic":
         from .generic_proposer import generic_proposer
 

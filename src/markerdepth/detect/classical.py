@@ -16,7 +16,8 @@ import numpy as np
 
 from ..errors import InputError, TrainingError
 from ..formats.imageio import to_gray_u8
-from ..geometry.planar import apply_homography as _apply_h, edge_lengths, picture_outline as _outline, turn_crosses
+from ..geometry.planar import (apply_homography as _apply_h, edge_lengths, picture_outline as _outline, side_lengths,
+                               turn_crosses)
 from .proposals import to_frame_px
 
 
@@ -457,7 +458,7 @@ class TemplateDetector:
         """OpenCV's ECC homography refinement of ``corners`` (4, 2) px, ``H`` template px -> frame px,
         on the template scaled near the quad's size: ``(corners or None, correlation or None)``."""
         cfg = self.config
-        sides = np.linalg.norm(np.roll(corners, -1, axis=0) - corners, axis=1)
+        sides = side_lengths(np.asarray(corners))
         scale = float(np.clip(max(sides[0], sides[2]) / self.tw, 0.05, 1.0))
         # never refine on a template bigger than needed; cap work at ~160 px wide
         scale = min(scale, 160.0 / self.tw) if self.tw > 160 else scale

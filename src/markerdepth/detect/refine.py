@@ -63,8 +63,8 @@ import cv2
 import numpy as np
 
 from ..errors import InputError
-from ..geometry.planar import (NEXT_CORNER, apply_homography as apply_h, edge_lengths, homography_4pt,
-                               picture_outline as outline, turn_crosses)
+from ..geometry.planar import (apply_homography as apply_h, edge_lengths, homography_4pt, picture_outline as outline,
+                               side_lengths, turn_crosses)
 from ._refine_core import (EDGE_SHARE, N_AFFINE, Level, antialiased_level, blur_bank, edge_distance, lsq, lsq_normal,
                            scale_px, two_level)
 
@@ -535,13 +535,13 @@ class QuadRefiner:
 
     def _working_for(self, gray: np.ndarray, c0: np.ndarray, lens=None) -> tuple[np.ndarray, np.ndarray]:
         """:meth:`_working_frame` of the corners ``c0 (4, 2)`` (its size set by their longest side)."""
-        return self._working_frame(gray, c0, float(_sides(c0).max()), lens)
+        return self._working_frame(gray, c0, float(side_lengths(c0).max()), lens)
 
     def _placed(self, to_work: np.ndarray, c0: np.ndarray) -> tuple[np.ndarray, float]:
         """``(full-template px -> working px (3, 3), the quad's geometric-mean side in working px)``
         of the corners ``c0 (4, 2)``, given the working frame's map ``to_work``."""
         H_w = to_work @ homography_4pt(self.outline, c0)
-        ws = _sides(apply_h(H_w, self.outline))
+        ws = side_lengths(apply_h(H_w, self.outline))
         return H_w, math.sqrt(0.25 * (ws[0] + ws[2]) * (ws[1] + ws[3]))
 
     def _working_frame(self, gray: np.ndarray, c0: np.ndarray, longest: float,
@@ -852,12 +852,6 @@ def _overlaps(c0: np.ndarray, shape) -> bool:
     """Whether the quad's bounding box meets the ``(H, W)`` frame."""
     Hh, Wh = shape
     return not (c0[:, 0].max() < 0 or c0[:, 1].max() < 0 or c0[:, 0].min() > Wh - 1 or c0[:, 1].min() > Hh - 1)
-
-
-def _sides(c: np.ndarray) -> np.ndarray:
-    """Side lengths ``(4,)`` of a ``(4, 2)`` quad (TL-TR, TR-BR, BR-BL, BL-TL), unchecked: NaN stays NaN."""
-    d = c[NEXT_CORNER] - c
-    return np.sqrt(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1])
 
 
 def _inv_update(p0, p1, p2, p3, p4, p5, p6, p7) -> np.ndarray:

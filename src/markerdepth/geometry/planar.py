@@ -24,7 +24,8 @@ import numpy as np
 from ..errors import InputError
 
 
-NEXT_CORNER = np.array([1, 2, 3, 0])  # each corner's successor (TL -> TR -> BR -> BL -> TL): ``np.roll(c, -1)``, cheaper
+# each corner's successor (TL -> TR -> BR -> BL -> TL): ``np.roll(c, -1, axis=-2)`` without its overhead
+NEXT_CORNER = np.array([1, 2, 3, 0])
 NEXT_CORNER.flags.writeable = False
 
 
@@ -90,7 +91,12 @@ def thesis_box_area(corners) -> np.ndarray:
 
 def edge_lengths(corners) -> np.ndarray:
     """Lengths of edges TL-TR, TR-BR, BR-BL, BL-TL, ``(..., 4)`` px."""
-    c = check_corners(corners)
+    return side_lengths(check_corners(corners))
+
+
+def side_lengths(c: np.ndarray) -> np.ndarray:
+    """:func:`edge_lengths` of a float ``(..., 4, 2)`` array, unchecked (for hot paths whose corners
+    are already valid; a NaN stays NaN)."""
     d = c[..., NEXT_CORNER, :] - c
     return np.sqrt(d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1])
 
