@@ -157,3 +157,22 @@ def test_ab_code_versions_smoke(tiny_learned_model, tmp_path):
     bad = subprocess.run([sys.executable, str(REPO / "benchmarks" / "ab_code_versions.py"), "--old-src", str(tmp_path),
                           "--model", str(tiny_learned_model)], capture_output=True, text=True, timeout=300)
     assert bad.returncode != 0 and "not a markerdepth source folder" in bad.stderr
+
+
+@pytest.mark.slow  # several seconds of real work: not in the fast tier
+def test_bench_tracking_smoke(tiny_learned_model, tmp_path):
+    """One short sequence, the three hints: every mode ranged every frame, the frame-by-frame
+    mode is its own time baseline, and an unknown sequence name is refused by name."""
+    out = tmp_path / "t.json"
+    r = subprocess.run([sys.executable, str(REPO / "benchmarks" / "bench_tracking.py"), "--model",
+                        str(tiny_learned_model), "--frames", "4", "--only", "circle 1.5 m", "--json", str(out)],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    data = json.loads(out.read_text())
+    seq = data["sequences"]["circle 1.5 m"]
+    assert set(seq) == {"frame by frame", "last corners", "constant velocity"}
+    assert all(m["frames"] == 4 and 0 <= m["wrong"] <= m["found"] <= 4 for m in seq.values())
+    assert seq["frame by frame"]["ratio_to_frame_by_frame"] == pytest.approx(1.0)
+    bad = subprocess.run([sys.executable, str(REPO / "benchmarks" / "bench_tracking.py"), "--model",
+                          str(tiny_learned_model), "--only", "spiral"], capture_output=True, text=True, timeout=120)
+    assert bad.returncode == 2 and "spiral" in bad.stderr

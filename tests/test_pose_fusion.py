@@ -255,4 +255,68 @@ def test_range_sequence_logs_every_frame_and_keeps_one_camera():
     assert found.tolist() == [True, False, False, False, True]
     np.testing.assert_allclose(corners[0], quad)  # an ideal camera: the ideal corners are the raw ones
     assert np.isnan(seq.ranges[1:4]).all() and seq.ranges[0] == 1.5
-    assert r.hints == [quad, None, None, None, quad]
+    assert [h is None for h in r.hints] == [False, True, True, True, False]
+    np.testing.assert_array_equal(r.hints[0], quad)  # no frame before: the corners themselves
+    np.testing.assert_array_equal(r.hints[4], quad)  # the frame before not found: no step to add
+
+
+def test_range_sequence_hints_where_the_marker_will_be():
+    """A marker moving 7 px right and 2 px down per frame: from the second found frame on, the
+    hint is the next frame's true quad (constant velocity), not the last one; a jump (a decoy
+    found elsewhere) hints its own corners without a step."""
+    from markerdepth.geometry.camera import Camera
+    from markerdepth.runtime.ranger import RangeResult
+    from markerdepth.apps.tracking import range_sequence
+    from markerdepth.formats.video import Frame
+
+    base = np.array([[100.0, 100.0], [200.0, 100.0], [200.0, 180.0], [100.0, 180.0]])
+    quads = [base + k * np.array([7.0, 2.0]) for k in range(4)] + [base + [300.0, 150.0]]
+
+    class Moving:
+        hints = []
+
+        def camera_for(self, w, h):
+            return Camera.from_hfov(62.0, w, h)
+
+        def set_track_hint(self, corners):
+            self.hints.append(corners)
+
+        def range(self, image, name=None):
+            k = int(name)
+            return RangeResult(name, True, range_m=1.5, corners_px=quads[k].tolist(), corner_sigma_px=[0.1] * 4,
+                               position_m=[0.0, 0.0, 1.5], rotation=np.eye(3).tolist())
+
+    img = np.zeros((480, 640, 3), np.uint8)
+    r = Moving()
+    range_sequence(r, [Frame(k, str(k), img) for k in range(5)])
+    np.testing.assert_array_equal(r.hints[0], quads[0])
+    for k in (1, 2):
+        np.testing.assert_allclose(r.hints[k], quads[k + 1], atol=1e-12)
+    np.testing.assert_array_equal(r.hints[4], quads[4])  # a 300 px jump: the corners themselves
+
+
+def test_next_hint_steps_refuses_bad_corners_and_caps_jumps():
+    from markerdepth.apps.tracking import HINT_MAX_STEP_FRAC, next_hint
+    from markerdepth.errors import InputError
+
+    q = np.array([[10.0, 10.0], [50.0, 12.0], [48.0, 40.0], [12.0, 38.0]])
+    assert next_hint(q, None) is None and next_hint(None, None) is None
+    np.testing.assert_array_equal(next_hint(None, q), q)
+    out = next_hint(q, q + [3.0, -1.0])
+    np.testing.assert_allclose(out, q + [6.0, -2.0])
+    # a perspective change: each corner goes on by its own step
+    moved = q + np.array([[1.0, 0.0], [2.0, 1.0], [3.0, 2.0], [0.0, -1.0]])
+    np.testing.assert_allclose(next_hint(q, moved), q + 2 * (moved - q))
+    # the cap: the last quad's shortest side is 28.1 px; a step just under half of it is a motion, over it a jump
+    side = float(np.linalg.norm(np.roll(q, -1, 0) - q, axis=1).min())
+    under, over = 0.99 * HINT_MAX_STEP_FRAC * side, 1.01 * HINT_MAX_STEP_FRAC * side
+    np.testing.assert_allclose(next_hint(q - [under, 0.0], q), q + [under, 0.0])
+    np.testing.assert_array_equal(next_hint(q - [over, 0.0], q), q)
+    assert next_hint(q, q) is not q  # a copy: the caller's array is not handed back
+    for bad, name in ((q[:3], "last"), (np.full((4, 2), np.nan), "last")):
+        with pytest.raises(InputError, match=name):
+            next_hint(q, bad)
+    with pytest.raises(InputError, match=r"prev.*\(3, 2\)"):
+        next_hint(q[:3], q)
+    with pytest.raises(InputError, match="prev"):
+        next_hint(np.full((4, 2), np.inf), q)

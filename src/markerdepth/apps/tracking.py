@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..errors import InputError, MarkerDepthError
+from ..geometry.planar import side_lengths
 from .pose_fusion import DEFAULT_DEGREE, DEFAULT_WINDOW, fuse_poses
 from .trajectory import (DEFAULT_GATES, DEFAULT_MAX_REJECT, GateResult, TrajectoryResult, adaptive_gate,
                          camera_in_marker, choose_gate, moving_average, parse_smooth, polynomial_smooth,
@@ -39,6 +40,13 @@ REFIT_ROUNDS = 3  # gate -> refit without the rejected frames -> gate again, at 
 # (corner errors that change slowly with the view are not Gaussian); the GFV rule over 3-6 lost
 # 0.7-3.5 % of the good frames, z 8 0-1.4 %, every decoy rejected by both.
 FUSED_GATES = (8.0,)
+# The next frame's tracking hint: the last corners moved on by the last frame-to-frame step (constant
+# velocity), unless a corner moved more than this fraction of the quad's shortest side (a jump: a
+# re-detection elsewhere, a decoy), when the last corners alone are the hint. Measured
+# (benchmarks/bench_tracking.py, round 27): from the last corners alone, a marker moving 6-23 px a frame
+# was refined into wrong corners on 3 frames of 80 (up to 6.3 px off, sigmas under 1 px) and the tracked
+# corners were 0.17 px off (median) against 0.14 px detected frame by frame; with the step, none and 0.14 px.
+HINT_MAX_STEP_FRAC = 0.5
 
 
 @dataclass
@@ -94,9 +102,39 @@ class RangedSequence:
     n_errors: int
 
 
+def next_hint(prev, last, max_step_frac: float = HINT_MAX_STEP_FRAC) -> np.ndarray | None:
+    """The next frame's tracking hint ``(4, 2)`` raw px (``Ranger.set_track_hint``), or None.
+
+    ``last``: this frame's corners ``(4, 2)`` px, None when the marker was not found (no hint);
+    ``prev``: the frame before's, None when it was not found. Constant velocity: ``last + (last -
+    prev)``, so that a moving marker's refinement starts where it will be, not where it was (the
+    refiner's corner prior and its few iterations otherwise leave the fit behind the marker, or on a
+    wrong optimum near the frame's edge). ``last`` alone without ``prev``, or when a corner's step
+    exceeds ``max_step_frac`` times ``last``'s shortest side (a jump, not a motion)."""
+    if last is None:
+        return None
+    cur = np.asarray(last, np.float64)
+    if cur.shape != (4, 2):
+        raise InputError(f"next_hint: last: expected corners of shape (4, 2), got {cur.shape}")
+    if not np.isfinite(cur).all():
+        raise InputError("next_hint: last: the corners are not finite")
+    if prev is None:
+        return cur.copy()
+    before = np.asarray(prev, np.float64)
+    if before.shape != (4, 2):
+        raise InputError(f"next_hint: prev: expected corners of shape (4, 2), got {before.shape}")
+    step = cur - before
+    if not np.isfinite(step).all():
+        raise InputError("next_hint: prev: the corners are not finite")
+    if float(np.linalg.norm(step, axis=1).max()) > max_step_frac * float(side_lengths(cur).min()):
+        return cur.copy()
+    return cur + step
+
+
 def range_sequence(ranger, frames, on_frame=None) -> RangedSequence:
     """Range ``frames`` (``video.Frame``: index, name, image, or no image and the error) in order
-    with ``ranger`` (a ``runtime.Ranger``), each frame's corners the next frame's tracking hint.
+    with ``ranger`` (a ``runtime.Ranger``), each frame's corners moved on by their last step the
+    next frame's tracking hint (:func:`next_hint`).
     One camera per sequence: a frame of another size than the first is an error for that frame,
     reported and skipped. ``on_frame(result, error)``, when given, gets each frame's results
     line as it is made (the ``RangeResult`` dict with ``frame``) and the error text of a frame
@@ -105,6 +143,7 @@ def range_sequence(ranger, frames, on_frame=None) -> RangedSequence:
 
     log, raw, ranges, n_err = FrameLog(), [], [], 0
     size = cam = None
+    last = None  # the previous frame's corners (raw px), None when it was not found
     for fr in frames:
         error = fr.error if fr.image is None else None
         res = empty_result(fr.name, error=error) if error is not None else None
@@ -121,7 +160,9 @@ def range_sequence(ranger, frames, on_frame=None) -> RangedSequence:
                 error = str(e)
                 res = empty_result(fr.name, error=error)
         found = res.found and res.rotation is not None
-        ranger.set_track_hint(res.corners_px if found else None)
+        corners = np.asarray(res.corners_px, np.float64) if found else None
+        ranger.set_track_hint(next_hint(last, corners))
+        last = corners
         if found:  # the pose from the ideal camera's corners (a lens bends the raw ones)
             log.add(fr.index, cam.undistort_points(np.asarray(res.corners_px, float)), res.corner_sigma_px,
                     res.rotation, res.position_m)
