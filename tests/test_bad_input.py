@@ -267,3 +267,282 @@ def test_a_small_tiff_of_a_huge_image_is_refused_before_decoding(tmp_path):
     f.write_bytes(data)
     with pytest.raises(ImageReadError, match="20000x20000 px, above the 100 MP limit"):
         read_image(f)
+
+
+# ---------------------------------------------------------------- round 27: a helper's audit
+def _scene(seed=0, shape=(60, 80)):
+    return np.random.default_rng(seed).random(shape).astype(np.float32)
+
+
+def test_a_float_frame_overshooting_one_keeps_its_brightness():
+    """A 0-1 frame resampled by a cubic filter reaches about 1.1; it was read as 0-255 (black)."""
+    g = _scene()
+    ref = to_gray_u8(g)
+    over = g * np.float32(1.09)  # as a cubic resize overshoots
+    assert abs(float(to_gray_u8(over).mean()) - 1.09 * float(ref.mean())) < 2.0
+    np.testing.assert_array_equal(to_gray_u8(np.clip(over, 0, 1)), to_gray_u8(np.minimum(over, 1.0)))
+    for top in (255.0, 4095.0, 65535.0):  # 0-255 floats, a 12-bit and a 16-bit sensor's range as floats
+        assert abs(float(to_gray_u8(g * np.float32(top)).mean()) - float(ref.mean())) < 1.0, top
+    with pytest.raises(ImageReadError, match=r"frame.exr: float pixel values up to"):
+        to_gray_u8(g * np.float32(1e7), "frame.exr")
+
+
+def test_an_8bit_frame_copied_into_16_bits_is_not_darkened():
+    img8 = (np.random.default_rng(1).random((40, 50)) * 255).astype(np.uint8)
+    assert sensor_bits(img8.astype(np.uint16)) == 8
+    np.testing.assert_array_equal(to_gray_u8(img8.astype(np.uint16)), img8)
+
+
+@pytest.mark.parametrize("field, value, match", [
+    ("view_angle_deg", True, "view_angle_deg: True is not a number"),
+    ("view_angle_deg", "10", "view_angle_deg: '10' is not a number"),
+    ("fx", "532.5", "fx: '532.5' is not a number"), ("fx", -5.0, "fx: -5.0 must be a positive"),
+    ("width", "640", "width '640' is not a positive integer"),
+    ("corners_px", "[[1,2],[3,4],[5,6],[7,8]]", "corners_px"), ("corners_px", [[1, 2], [3, 4], [5, 6]], "4 x 2"),
+    ("corners_px", [[1, 2], [3, True], [5, 6], [7, 8]], "corners_px"), ("dist", "0.1", "dist '0.1'"),
+    ("dist", [0.1, "0"], "dist")])
+def test_the_conventions_label_fields_are_typed(tmp_path, field, value, match):
+    f = tmp_path / "labels.jsonl"
+    f.write_text(json.dumps({"image": "a.jpg", "range_m": 1.0}) + "\n"
+                 + json.dumps({"image": "b.jpg", "range_m": 1.0, field: value}) + "\n", encoding="utf-8")
+    with pytest.raises(InputError, match=match) as e:
+        read_labels(f)
+    assert f"{f}:2" in str(e.value)
+
+
+def test_labels_json_lines_keep_u2028_refuse_duplicate_keys_and_drop_a_bom(tmp_path):
+    f = tmp_path / "labels.jsonl"
+    f.write_text("\ufeff" + json.dumps({"image": "a.jpg", "range_m": 1.0, "note": "a\u2028b"}, ensure_ascii=False)
+                 + "\n" + json.dumps({"image": "b.jpg", "range_m": 2.0, "unknown_key": [1]}) + "\n", encoding="utf-8")
+    recs = read_labels(f)
+    assert [r.range_m for r in recs] == [1.0, 2.0] and recs[0].get("note") == "a\u2028b"
+    assert recs[1].get("unknown_key") == [1]  # the conventions: unknown keys are kept
+    f.write_text('{"image": "a.jpg", "range_m": 1.0, "range_m": 9.0}\n', encoding="utf-8")
+    with pytest.raises(InputError, match=r":1: key 'range_m' is given twice"):
+        read_labels(f)
+    f.write_text('{"image": "a.jpg", "range_m": NaN}\n', encoding="utf-8")
+    with pytest.raises(InputError, match="NaN is not a JSON number"):
+        read_labels(f)
+
+
+@pytest.mark.parametrize("text, match", [
+    ('{"width": 640, "height": 480, "fx": 500, "fy": 500, "cx": 320, "cy": 240, "dist": true}', "distortion"),
+    ('{"width": 640, "height": 480, "fx": 500, "fy": 500, "cx": 320, "cy": 240, "dist": false}', "distortion"),
+    ('{"width": 640, "height": 480, "fx": 500, "fy": 500, "cx": 320, "cy": 240, "dist": ["0.1", 0]}', "distortion"),
+    ('{"width": 640, "height": 480, "fx": "500", "fy": 500, "cx": 320, "cy": 240}', "fx: '500' is not a number"),
+    ('{"width": 640, "height": 480, "fx": 500, "fy": 500, "cx": 320, "cy": 240, "fz": 1}', "unknown key 'fz'"),
+    ('{"width": 640, "height": 480, "fx": 500, "fx": 600, "fy": 500, "cx": 320, "cy": 240}', "'fx' is given twice"),
+    ("[1, 2, 3]", "expected a JSON object, got a list"), ("", "empty"),
+    ("just some words\n", "not a YAML, JSON or XML camera file"),
+    ("image_width: '640'\nimage_height: 480\ncamera_matrix:\n  rows: 3\n  cols: 3\n"
+     "  data: [500, 0, 320, 0, 500, 240, 0, 0, 1]\n", "image_width is not a number"),
+    ("image_width: 640\nimage_height: 480\ndistortion_model: 5\ncamera_matrix:\n  rows: 3\n  cols: 3\n"
+     "  data: [500, 0, 320, 0, 500, 240, 0, 0, 1]\n", "distortion_model is not a name")])
+def test_camera_files_refuse_what_they_would_misread(tmp_path, text, match):
+    from markerdepth.geometry.camera import load_camera_file
+
+    f = tmp_path / ("cam.yaml" if "image_width" in text or "words" in text else "cam.json")
+    f.write_text(text, encoding="utf-8")
+    with pytest.raises(InputError, match=match) as e:
+        load_camera_file(f)
+    assert str(f) in str(e.value)
+
+
+def _room(tmp_path, obj, raw=None):
+    f = tmp_path / "room.json"
+    f.write_text(raw if raw is not None else json.dumps(obj), encoding="utf-8")
+    return f
+
+
+@pytest.mark.parametrize("marker, top, match", [
+    ({"position_m": [True, False, 1.5]}, {}, r"position_m: expected numbers, got \[True, False, 1.5\]"),
+    ({"position_m": ["0", "0", "1.5"]}, {}, "position_m: expected numbers"),
+    ({"position_m": [0, 0, 1.5], "normal": [0, 1, 0], "rotation": [[1, 0, 0], [0, 1, 0], [0, 0, 1]]}, {},
+     "normal .* and rotation disagree by 90.0 degrees"),
+    ({"position_m": [0, 0, 1.5], "rotation": [["1", 0, 0], [0, 1, 0], [0, 0, 1]]}, {}, "rotation: expected numbers"),
+    ({"position_m": [0, 0, 1.5], "normals": [0, 1, 0]}, {}, "unknown key 'normals'; did you mean 'normal'"),
+    ({"position_m": [0, 0, 1.5]}, {"camera_heigth_m": 1.2}, "unknown key 'camera_heigth_m'; did you mean 'camera_height_m'"),
+    ({"position_m": [0, 0, 1.5]}, {"camera_height_m": "1.2"}, "camera_height_m: '1.2' is not a number")])
+def test_room_maps_refuse_what_they_would_misread(tmp_path, marker, top, match):
+    from markerdepth.apps.locate import read_room_map
+
+    with pytest.raises(InputError, match=match):
+        read_room_map(_room(tmp_path, {"markers": [{"name": "clock", **marker}], **top}))
+
+
+def test_room_map_duplicate_keys_and_agreeing_rotation_and_normal(tmp_path):
+    from markerdepth.apps.locate import read_room_map
+
+    with pytest.raises(InputError, match="'position_m' is given twice"):
+        read_room_map(_room(tmp_path, None, '{"markers": [{"name": "c", "position_m": [0, 0, 1], "position_m": [9, 9, 9]}]}'))
+    rot = [[1, 0, 0], [0, 0, 1], [0, -1, 0]]  # its face normal -R[:, 2] = [0, -1, 0]... as the map's normal says
+    room = read_room_map(_room(tmp_path, {"markers": [{"name": "c", "position_m": [0, 0, 1], "rotation": rot,
+                                                       "normal": [0, -1, 0]}]}))
+    np.testing.assert_allclose(room.markers[0].normal, [0, -1, 0])
+
+
+def test_marker_json_fit_coefficients_and_angles_refuse_bools_and_strings(tmp_path):
+    from markerdepth.analysis.baselines import CurveFit
+    from markerdepth.formats.labels import read_marker_json
+    from markerdepth.geometry.camera import check_hfov
+
+    m = tmp_path / "marker.json"
+    for obj, match in (({"name": "m", "width_m": 0.4, "height_m": True}, "True is not a number"),
+                       ({"name": "m", "width_m": "0.4", "height_m": 0.3}, "'0.4' is not a number"),
+                       ([0.4, 0.3], "expected a JSON object")):
+        m.write_text(json.dumps(obj), encoding="utf-8")
+        with pytest.raises(InputError, match=match):
+            read_marker_json(m)
+    m.write_bytes(b'{"name": "\xff", "width_m": 0.4, "height_m": 0.3}')
+    with pytest.raises(InputError, match="not UTF-8"):
+        read_marker_json(m)
+    with pytest.raises(InputError, match="numeric 'b'"):
+        CurveFit.from_json({"curve": "power", "a": 1.0, "b": "-0.5", "c": 0.0})
+    for bad in (True, "62"):
+        with pytest.raises(InputError, match="is not a number of degrees"):
+            check_hfov(bad)
+
+
+def test_a_power_fit_that_overflows_is_refused_not_infinite():
+    from markerdepth.analysis.baselines import FitError, fit_power
+
+    with pytest.raises(FitError, match="overflow"):
+        fit_power([1e-320, 2e-320, 3e-320], [4.0, 3.0, 2.0])  # subnormal areas (the audit's table)
+
+
+def test_an_output_over_an_input_a_device_an_empty_path_or_a_folder_is_refused(tmp_path):
+    from markerdepth.atomic import check_output_file
+
+    img = tmp_path / "a.jpg"
+    img.write_bytes(b"\xff\xd8 not really")
+    with pytest.raises(InputError, match="is one of the inputs"):
+        check_output_file(img, inputs=[tmp_path / "b.jpg", img])
+    with pytest.raises(InputError, match="is one of the inputs"):  # the same file by another name
+        check_output_file(tmp_path / "." / "a.jpg", inputs=[img])
+    with pytest.raises(InputError, match="not a regular file"):
+        check_output_file("/dev/null")
+    with pytest.raises(InputError, match="an empty path"):
+        check_output_file("")
+    with pytest.raises(InputError, match="ends in a path separator"):
+        check_output_file(f"{tmp_path}/new/sub/")
+    assert check_output_file(tmp_path / "res.jsonl", inputs=[img]) == tmp_path / "res.jsonl"
+
+
+def test_infer_refuses_to_write_its_results_over_an_input(tmp_path, capsys):
+    from markerdepth.cli import main
+    from markerdepth.export.onnx_export import export_physics_model
+
+    from helpers import default_template
+
+    model = export_physics_model(default_template(), "m", 0.4, 0.3, tmp_path / "m.onnx")
+    img = tmp_path / "a.png"
+    cv2.imwrite(str(img), np.zeros((40, 40), np.uint8))
+    before = img.read_bytes(), model.read_bytes()
+    for out in (img, model):
+        assert main(["infer", "--model", str(model), "--hfov", "62", "--out", str(out), str(img)]) == 2
+        assert "is one of the inputs" in capsys.readouterr().err
+    assert (img.read_bytes(), model.read_bytes()) == before
+
+
+def test_a_folder_that_cannot_be_listed_is_one_error_of_the_batch(tmp_path, monkeypatch):
+    import os
+    from pathlib import Path
+
+    from markerdepth.formats.labels import expand_image_inputs
+
+    good = tmp_path / "ok.png"
+    cv2.imwrite(str(good), np.zeros((40, 40), np.uint8))
+    locked = tmp_path / "locked"
+    locked.mkdir()
+    real_iterdir, real_listdir = Path.iterdir, os.listdir
+
+    def iterdir(self):
+        if self == locked:
+            raise PermissionError(13, "Permission denied")
+        return real_iterdir(self)
+
+    def listdir(p):
+        if Path(p) == locked:
+            raise PermissionError(13, "Permission denied")
+        return real_listdir(p)
+
+    monkeypatch.setattr(Path, "iterdir", iterdir)
+    monkeypatch.setattr(os, "listdir", listdir)
+    assert expand_image_inputs([good, locked], keep_missing=True) == [good, locked]
+    with pytest.raises(ImageReadError, match="locked: a folder that cannot be listed"):
+        read_image(locked)
+    with pytest.raises(InputError, match="locked: the folder cannot be listed"):
+        expand_image_inputs([locked])
+    from markerdepth.formats.video import open_frames
+
+    with pytest.raises(InputError, match="locked: the folder cannot be listed"):
+        open_frames(locked)
+
+
+def test_an_evaluation_of_absent_scenes_only_writes_its_report_without_plots(tiny_model, tmp_path, capsys):
+    """Every line ``absent``: no range to plot (a log axis of nothing crashed after half the
+    report was written); the numbers, the table and the report say so, and no plot is left."""
+    pytest.importorskip("matplotlib")
+    from markerdepth.cli import main
+
+    lab = tmp_path / "labels.jsonl"
+    for i in range(3):
+        cv2.imwrite(str(tmp_path / f"empty{i}.png"), np.full((120, 160, 3), 90 + 20 * i, np.uint8))
+    lab.write_text("".join(json.dumps({"image": f"empty{i}.png", "absent": True}) + "\n" for i in range(3)),
+                   encoding="utf-8")
+    rep = tmp_path / "rep"
+    assert main(["evaluate", "--model", str(tiny_model), "--hfov", "62", "--labels", str(lab), "--out", str(rep)]) == 0
+    assert "Traceback" not in capsys.readouterr().err
+    assert json.loads((rep / "metrics.json").read_text())["plots"] is False and not list(rep.glob("*.png"))
+    assert "No plots: no labelled range" in (rep / "report.md").read_text()
+
+
+def test_seeds_threads_and_backgrounds_are_refused_up_front(tmp_path, capsys):
+    from markerdepth.cli import main
+    from markerdepth.formats.labels import MarkerSpec
+    from markerdepth.runtime.threads import check_threads
+    from markerdepth.training.pipeline import TrainOptions, run_training
+
+    from helpers import default_template
+
+    with pytest.raises(SystemExit):
+        main(["synth", "--out", str(tmp_path / "syn"), "--n", "2", "--seed", "-1"])
+    assert "--seed: -1 is outside" in capsys.readouterr().err and not (tmp_path / "syn").exists()
+    for bad in (0, -4, 100000, None, 2.0, True):
+        with pytest.raises(InputError, match="threads"):
+            check_threads(bad)
+    assert check_threads(np.int64(2)) == 2
+    with pytest.raises(InputError, match="--backgrounds: .*nowhere is not a folder"):
+        run_training(TrainOptions(template_bgr=default_template(), marker=MarkerSpec("m", 0.4, 0.3),
+                                  out_dir=tmp_path / "run", hfov_deg=62.0, background_dir=str(tmp_path / "nowhere")))
+    assert not (tmp_path / "run").exists()
+
+
+def test_the_python_api_refuses_bad_arguments_clearly(tmp_path):
+    from markerdepth.export.onnx_export import export_physics_model
+
+    from helpers import default_template
+
+    model = export_physics_model(default_template(), "m", 0.4, 0.3, tmp_path / "m.onnx")
+    for kw, match in ((dict(threads=None), "threads"), (dict(camera={"fx": 1}), "camera: expected a Camera"),
+                      (dict(hfov_deg=True), "not a number of degrees")):
+        with pytest.raises(InputError, match=match):
+            Ranger(model, **kw)
+    r = Ranger(model, hfov_deg=62.0)
+    with pytest.raises(InputError, match="track hint"):
+        r.set_track_hint([1, 2, 3])
+    r.set_track_hint(np.zeros((4, 2), np.float32) + [[0, 0], [9, 0], [9, 9], [0, 9]])
+    r.set_track_hint(None)
+    huge = np.broadcast_to(np.zeros((1, 1), np.uint8), (10_001, 10_001))  # 100 MP and more, no memory
+    with pytest.raises(InputError, match="frame.npy: 10001x10001 px is above the 100 MP limit"):
+        r.range(huge, name="frame.npy")
+    from markerdepth.errors import ModelFileError
+
+    with pytest.raises(ModelFileError, match="is a folder, not a model file"):
+        Ranger(tmp_path, hfov_deg=62.0)
+
+
+def test_a_frame_too_small_for_the_learned_detector_is_named(tiny_learned_model):
+    r = Ranger(tiny_learned_model, hfov_deg=62.0)
+    with pytest.raises(InputError, match="small.png: 20x24 px is too small for the learned detector"):
+        r.range(np.zeros((24, 20, 3), np.uint8), name="small.png")

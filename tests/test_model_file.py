@@ -127,6 +127,24 @@ def test_a_model_whose_weights_changed_is_refused(tmp_path):
     with pytest.raises(ModelFileError, match="checksum"):
         load_session_and_metadata(bad)
     assert graph_digest(b"\x00\x01garbage") is None
+    # the same damage with the checksum taken out of the metadata: a schema-5 file always has one
+    prop = next(p for p in proto.metadata_props if p.key == METADATA_KEY)
+    edited = json.loads(prop.value)
+    del edited["graph_sha256"]
+    prop.value = json.dumps(edited)
+    bad.write_bytes(proto.SerializeToString())
+    with pytest.raises(ModelFileError, match="lacks graph_sha256"):
+        load_session_and_metadata(bad)
+
+
+@pytest.mark.parametrize("power_fit, msg", [
+    ([1, 2, 3], "power_fit is list"), ({"a": "x", "b": -0.5, "c": 0.0}, "power_fit.a 'x'"),
+    ({"a": 1.0, "b": True, "c": 0.0}, "power_fit.b True"), ({"a": 1.0, "b": -0.5, "c": 0.0, "unit": "parsec"},
+                                                          "power_fit.unit 'parsec'")])
+def test_a_malformed_power_fit_is_refused_at_load(power_fit, msg):
+    with pytest.raises(ModelFileError, match=msg):
+        validate_metadata(_meta(power_fit=power_fit))
+    assert validate_metadata(_meta(power_fit={"a": 172.1, "b": -0.49, "c": -0.04, "unit": "m"}))
 
 
 def _learned_io(networks=None, **over):

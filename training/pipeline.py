@@ -82,6 +82,10 @@ def run_training(opt: TrainOptions, progress_factory=silent) -> dict:
         raise InputError(f"--precision {opt.precision} changes the learned detector's networks, which "
                          "--no-proposer does not train (the range model always stays float32)")
     check_init(opt.proposer_options.init)
+    if opt.background_dir is not None:  # refused here, not in every worker's start (a pool respawns those forever)
+        from markerdepth.data_gen.backgrounds import BackgroundPhotos
+
+        BackgroundPhotos(opt.background_dir)
     if opt.proposer and opt.proposer_options.init == "generic":
         from .generic_proposer import generic_proposer
 

@@ -58,14 +58,29 @@ def check_output_dir(path, option: str = "--out") -> Path:
     return p
 
 
-def check_output_file(path, option: str = "--out") -> Path:
+def check_output_file(path, option: str = "--out", inputs=()) -> Path:
     """Make sure the file ``path`` can be written (its folder made and probed, the path not a
-    folder, an existing file writable), before any work is done; ``InputError`` otherwise."""
+    folder, an existing file writable), before any work is done; ``InputError`` otherwise. Also
+    refused: an empty path, a path ending in a separator (a folder meant, a file would be
+    written), an existing path that is no regular file (a device, a pipe: results go to a
+    temporary file moved into place, which would replace it), and one of ``inputs`` (the files
+    the command reads: writing the results over them would destroy them)."""
     from .errors import InputError
 
-    p = Path(path)
+    text = os.fspath(path)
+    if not text:
+        raise InputError(f"{option}: an empty path")
+    if text.endswith(("/", os.sep)):
+        raise InputError(f"{option} {text}: ends in a path separator; give a file name")
+    p = Path(text)
     if p.is_dir():
         raise InputError(f"{option} {p}: is a folder, not a file")
+    if p.exists() and not p.is_file():
+        raise InputError(f"{option} {p}: exists and is not a regular file (a device or a pipe); "
+                         "results are written to a new file and moved into place")
+    for q in inputs:
+        if q is not None and _same_file(p, Path(q)):
+            raise InputError(f"{option} {p}: is one of the inputs ({q}); writing there would destroy it")
     check_output_dir(p.parent if str(p.parent) else Path("."), option)
     if p.exists():
         try:
@@ -74,6 +89,16 @@ def check_output_file(path, option: str = "--out") -> Path:
         except OSError as e:
             raise InputError(f"{option} {p}: cannot write it ({e.strerror or e})") from None
     return p
+
+
+def _same_file(a: Path, b: Path) -> bool:
+    """True when ``a`` and ``b`` name one file (existing: the same inode; else the same resolved path)."""
+    try:
+        if a.exists() and b.exists():
+            return os.path.samefile(a, b)
+        return a.resolve() == b.resolve()
+    except OSError:
+        return False
 
 
 @contextlib.contextmanager

@@ -5,7 +5,11 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import json
 import math
+import numbers
+
+import numpy as np
 
 from .errors import InputError
 
@@ -47,11 +51,88 @@ def _typed(v, kind, name: str):
     return v
 
 
-def check_positive(value, name: str) -> float:
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise InputError(f"{name}: {value!r} is not a number") from None
-    if not math.isfinite(v) or v <= 0:
+def is_real(value) -> bool:
+    """True for a real number (int, float, NumPy's): not a bool, a string or anything else that
+    ``float()`` happens to take (``float(True)`` is 1.0, ``float("2")`` 2.0: never guess)."""
+    return isinstance(value, numbers.Real) and not isinstance(value, (bool, np.bool_))
+
+
+def real(value, name: str, positive: bool = False) -> float:
+    """``value`` as a finite float, refused (``InputError`` naming ``name``) unless it is a real
+    number (:func:`is_real`); with ``positive``, above 0."""
+    if not is_real(value):
+        raise InputError(f"{name}: {value!r} is not a number")
+    v = float(value)
+    if not math.isfinite(v):
+        raise InputError(f"{name}: {value!r} is not finite")
+    if positive and v <= 0:
         raise InputError(f"{name}: {value!r} must be a positive number")
     return v
+
+
+def reals(value, name: str, shape: tuple | None = None) -> np.ndarray:
+    """Nested lists (JSON) or an array of finite real numbers as a float64 array, of ``shape``
+    when given; a bool, a string or any other element is refused (``InputError`` naming ``name``)."""
+    if isinstance(value, np.ndarray):
+        ok = value.dtype.kind in "iuf"
+        arr = value.astype(np.float64) if ok else None
+    else:
+        def flat(v):
+            if isinstance(v, (list, tuple)):
+                for x in v:
+                    yield from flat(x)
+            else:
+                yield v
+
+        ok = isinstance(value, (list, tuple)) and all(is_real(x) for x in flat(value))
+        try:
+            arr = np.asarray(value, dtype=np.float64) if ok else None
+        except ValueError:  # ragged
+            arr = None
+    if arr is None:
+        raise InputError(f"{name}: expected numbers, got {_short(value)}")
+    if shape is not None and arr.shape != tuple(shape):
+        raise InputError(f"{name}: expected {' x '.join(map(str, shape))} numbers, got {_short(value)}")
+    if not np.all(np.isfinite(arr)):
+        raise InputError(f"{name}: the numbers must be finite, got {_short(value)}")
+    return arr
+
+
+def _short(value) -> str:
+    text = repr(value.tolist() if isinstance(value, np.ndarray) else value)
+    return text if len(text) <= 80 else text[:77] + "..."
+
+
+def check_keys(obj: dict, known, source: str) -> None:
+    """Refuse a key of ``obj`` that is not one of ``known`` (``InputError`` naming ``source``,
+    with the nearest known name): a misspelt optional key would otherwise be silently ignored."""
+    for k in obj:
+        if k not in known:
+            near = difflib.get_close_matches(str(k), list(known), n=1)
+            hint = f"; did you mean {near[0]!r}?" if near else ""
+            raise InputError(f"{source}: unknown key {k!r}{hint}")
+
+
+def loads_json(text: str, source: str):
+    """``json.loads`` refusing what it would silently take: a key given twice in one object (the
+    last would win), ``NaN`` / ``Infinity`` literals (not JSON). ``InputError`` naming ``source``."""
+    def pairs(items):
+        out = {}
+        for k, v in items:
+            if k in out:
+                raise InputError(f"{source}: key {k!r} is given twice in one object")
+            out[k] = v
+        return out
+
+    def constant(name):
+        raise InputError(f"{source}: {name} is not a JSON number")
+
+    try:
+        return json.loads(text, object_pairs_hook=pairs, parse_constant=constant)
+    except json.JSONDecodeError as e:
+        raise InputError(f"{source}: not valid JSON ({e.msg}, line {e.lineno})") from None
+
+
+def check_positive(value, name: str) -> float:
+    """A positive finite real number (:func:`real`); a bool or a string is refused."""
+    return real(value, name, positive=True)

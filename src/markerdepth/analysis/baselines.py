@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..config import is_real
 from ..errors import InputError
 from ..geometry.lsq import confidence_intervals, covariance, levenberg_marquardt
 from ..geometry.planar import check_corners, edge_lengths, pose_ippe, shoelace_area, thesis_box_area
@@ -86,10 +87,9 @@ class CurveFit:
             raise InputError(f"{name}: unknown curve {curve!r} (one of {', '.join(CURVES)})")
         params = {}
         for k in PARAM_NAMES[curve]:
-            try:
-                params[k] = float(obj[k])
-            except (KeyError, TypeError, ValueError):
-                raise InputError(f"{name}: {curve} curve needs a numeric {k!r}") from None
+            if not is_real(obj.get(k)) or not math.isfinite(float(obj[k])):  # "1.5" and true are no coefficient
+                raise InputError(f"{name}: {curve} curve needs a numeric {k!r}")
+            params[k] = float(obj[k])
             if not math.isfinite(params[k]):
                 raise InputError(f"{name}: coefficient {k!r} is not finite")
         ci = obj.get("ci95") or {}
@@ -156,8 +156,12 @@ def _curve_jacobian(curve: str, p, x: np.ndarray) -> np.ndarray:
 
 def _finish(curve: str, x, y, p, converged: bool, message: str, unit: str, extra=None) -> CurveFit:
     p = np.asarray(p, dtype=np.float64)
-    resid = _curve_value(curve, p, x) - y
+    with np.errstate(all="ignore"):
+        resid = _curve_value(curve, p, x) - y
     ssr = float(resid @ resid)
+    if not (np.all(np.isfinite(p)) and math.isfinite(ssr)):  # never a curve that cannot predict (or be JSON)
+        raise FitError(f"{curve} fit: the coefficients overflow for areas of {x.min():.3g} to {x.max():.3g} px "
+                       "(are they areas in px?)")
     names = PARAM_NAMES[curve]
     dof = x.size - len(names)
     ci = confidence_intervals(p, covariance(_curve_jacobian(curve, p, x), ssr, dof), dof) if converged else None
@@ -227,7 +231,8 @@ def fit_power(area, distance, unit: str = "") -> CurveFit:
         return _finish("power", x, y, [a_p * s ** -grid[j], grid[j], c_p], False,
                        "Levenberg-Marquardt did not converge from either start", unit, extra)
     a_s, b, c = best.params
-    p = [a_s * s ** (-b), b, c]
+    with np.errstate(over="ignore"):  # an overflow is refused by _finish, not warned about
+        p = [a_s * s ** (-b), b, c]
     if best.ssr > ssr_p * (1 + 1e-8) + 1e-300:
         return _finish("power", x, y, p, False,
                        f"local minimum (SSR {best.ssr:.6g}) above the profile minimum ({ssr_p:.6g})", unit, extra)

@@ -124,8 +124,10 @@ def render_image_report(metrics: dict) -> str:
                   "![relative error vs range](rel_err_vs_range.png)\n",
                   "![relative error vs view angle](rel_err_vs_view_angle.png)\n",
                   "![error histogram](error_hist.png)\n"]
-    else:
+    elif not have_matplotlib():
         parts.append("_Plots skipped: matplotlib is not installed (`pip install markerdepth[plots]`)._\n")
+    else:
+        parts.append("_No plots: no labelled range in the test set (every line absent)._\n")
     parts += [
         "Per-image numbers: `per_image.csv`; all numbers: `metrics.json` (schema in docs/evaluate.md).\n",
     ]
@@ -230,7 +232,8 @@ def plot_rel_err_vs(path, x, actual, estimates: dict, xlabel: str, title: str, e
     if xs.size:
         lo, hi = min(finite_edges[0], float(xs.min())), float(xs.max()) * 1.03
         ax.set_xlim(lo, hi if hi > lo else lo + 1.0)
-    ax.set_yscale("log")
+    if any(len(line.get_xdata()) for line in ax.get_lines()) or ax.collections:
+        ax.set_yscale("log")
     ax.set_xlabel(xlabel)
     ax.set_ylabel("relative range error (%)")
     ax.set_title(title + " (lines: median per bin; dots: detections)")
@@ -267,7 +270,9 @@ def write_image_report(out_dir, metrics: dict, rows, estimates: dict, actual, an
     """Write metrics.json, report.md, per_image.csv and the four PNG plots into ``out_dir``."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    metrics["plots"] = have_matplotlib()
+    # no plots of nothing: a test set of absent scenes only has no range to plot (and a log axis of
+    # no data fails): the numbers and the per-image table are the report
+    metrics["plots"] = have_matplotlib() and np.asarray(actual).size > 0
     atomic_write_text(out / "metrics.json", json.dumps(metrics, indent=2, allow_nan=False) + "\n")
     atomic_write_text(out / "per_image.csv", per_image_csv(rows, list(estimates)))
     atomic_write_text(out / "report.md", render_image_report(metrics))

@@ -33,14 +33,15 @@ Methods
 from __future__ import annotations
 
 import itertools
-import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from ..config import check_keys, loads_json, real, reals
 from ..errors import InputError
+from ..formats.labels import read_text
 from ..geometry.lsq import levenberg_marquardt
 
 DEFAULT_ANGLE_SIGMA_RAD = 0.003  # 1-sigma of the angle between two markers' directions
@@ -70,14 +71,15 @@ class RoomMap:
         return next((m for m in self.markers if m.name == name), None)
 
 
+MAP_KEYS = ("markers", "bounds_m", "camera_height_m", "camera_height_sigma_m")
+MARKER_KEYS = ("name", "position_m", "normal", "rotation", "model")
+# A marker given both a rotation and a normal: they must agree to this angle (the rotation's
+# face normal is -R[:, 2]); beyond it the map contradicts itself
+NORMAL_AGREE_DEG = 1.0
+
+
 def _vec3(value, where: str) -> np.ndarray:
-    try:
-        v = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise InputError(f"{where}: expected 3 numbers, got {value!r}") from None
-    if v.shape != (3,) or not np.all(np.isfinite(v)):
-        raise InputError(f"{where}: expected 3 finite numbers, got {value!r}")
-    return v
+    return reals(value, where, shape=(3,))  # [true, false, 1.5] or ["0", ...] are no position
 
 
 def rotation_from_normal(normal, up=(0.0, 0.0, 1.0)) -> np.ndarray:
@@ -101,6 +103,7 @@ def _room_marker(m, where: str, names: set) -> RoomMarker:
     """One entry of a room map's ``markers`` (its name added to ``names``; a repeat is refused)."""
     if not isinstance(m, dict):
         raise InputError(f"{where}: expected an object")
+    check_keys(m, MARKER_KEYS, where)
     if "name" not in m or not isinstance(m["name"], str) or not m["name"]:
         raise InputError(f"{where}: missing key 'name' (a non-empty string)")
     if m["name"] in names:
@@ -111,22 +114,24 @@ def _room_marker(m, where: str, names: set) -> RoomMarker:
     pos = _vec3(m["position_m"], f"{where}.position_m")
     rot = normal = None
     if m.get("rotation") is not None:
-        try:
-            rot = np.asarray(m["rotation"], dtype=np.float64)
-        except (TypeError, ValueError):
-            rot = None
-        if rot is None or rot.shape != (3, 3) or not np.all(np.isfinite(rot)):
-            raise InputError(f"{where}.rotation: expected a 3x3 list of numbers")
+        rot = reals(m["rotation"], f"{where}.rotation", shape=(3, 3))
         if not np.allclose(rot.T @ rot, np.eye(3), atol=1e-3) or np.linalg.det(rot) < 0:
             raise InputError(f"{where}.rotation: not a rotation matrix (orthonormal, det +1)")
         normal = -rot[:, 2]
     if m.get("normal") is not None:
-        normal = _vec3(m["normal"], f"{where}.normal")
-        if np.linalg.norm(normal) < 1e-9:
+        given = _vec3(m["normal"], f"{where}.normal")
+        if np.linalg.norm(given) < 1e-9:
             raise InputError(f"{where}.normal: must not be zero")
-        normal = normal / np.linalg.norm(normal)
-        if rot is None and abs(normal[2]) < 0.999:
-            rot = rotation_from_normal(normal)
+        given = given / np.linalg.norm(given)
+        if rot is not None:
+            angle = math.degrees(math.acos(float(np.clip(given @ normal, -1.0, 1.0))))
+            if angle > NORMAL_AGREE_DEG:
+                raise InputError(f"{where}: normal {m['normal']!r} and rotation disagree by {angle:.1f} degrees "
+                                 f"(the rotation's face normal is {np.round(normal, 4).tolist()}); give one of them")
+        else:
+            normal = given
+            if abs(normal[2]) < 0.999:
+                rot = rotation_from_normal(normal)
     model = m.get("model")
     if model is not None and not isinstance(model, str):
         raise InputError(f"{where}.model: expected a file name")
@@ -139,6 +144,7 @@ def parse_room_map(obj, source: str = "room map") -> RoomMap:
         raise InputError(f"{source}: expected a JSON object with a 'markers' list")
     if "markers" not in obj:
         raise InputError(f"{source}: missing key 'markers'")
+    check_keys(obj, MAP_KEYS, source)  # a misspelt optional key (camera_heigth_m) is not silently dropped
     if not isinstance(obj["markers"], list) or not obj["markers"]:
         raise InputError(f"{source}: 'markers' must be a non-empty list")
     markers, names = [], set()
@@ -155,26 +161,15 @@ def parse_room_map(obj, source: str = "room map") -> RoomMap:
         bounds = (lo, hi)
     height = obj.get("camera_height_m")
     if height is not None:
-        if isinstance(height, bool) or not isinstance(height, (int, float)) or not math.isfinite(height):
-            raise InputError(f"{source}: camera_height_m must be a number")
-        height = float(height)
-    hs = obj.get("camera_height_sigma_m", 0.05)
-    if isinstance(hs, bool) or not isinstance(hs, (int, float)) or not (math.isfinite(hs) and hs > 0):
-        raise InputError(f"{source}: camera_height_sigma_m must be a positive number")
-    return RoomMap(markers, bounds, height, float(hs))
+        height = real(height, f"{source}: camera_height_m")
+    hs = real(obj.get("camera_height_sigma_m", 0.05), f"{source}: camera_height_sigma_m", positive=True)
+    return RoomMap(markers, bounds, height, hs)
 
 
 def read_room_map(path) -> RoomMap:
     """Read a room-map JSON file (format in the module docstring)."""
     p = Path(path)
-    try:
-        obj = json.loads(p.read_text(encoding="utf-8"))
-    except OSError as e:
-        raise InputError(f"{p}: cannot read room map ({e.strerror})") from None
-    except json.JSONDecodeError as e:
-        raise InputError(f"{p}: room map is not valid JSON ({e.msg}, line {e.lineno})") from None
-    except (UnicodeDecodeError, ValueError) as e:
-        raise InputError(f"{p}: room map is not UTF-8 JSON text ({str(e)[:80]})") from None
+    obj = loads_json(read_text(p, "room map"), f"{p}: room map")  # a key given twice is refused
     room = parse_room_map(obj, str(p))
     room.path = p
     return room
@@ -491,8 +486,12 @@ def locate_camera(room: RoomMap, observations, use_bearings: bool = True,
              if m.rotation is not None and o.rotation is not None and o.direction is not None]
     if not posed:
         seen = ", ".join(o.name for o in obs) or "none"
-        raise InputError(f"fewer than three usable markers (found: {seen}) and none of known orientation: "
-                         "give 'rotation' or 'normal' for a marker in the room map, or show more markers")
+        flat = [m.name for m in markers if m.rotation is None and m.normal is not None]
+        why = (f"; {', '.join(flat)} {'has' if len(flat) == 1 else 'have'} only a vertical normal, which leaves the "
+               "turn about it open: give its 'rotation'" if flat else
+               ": give 'rotation' or 'normal' for a marker in the room map")
+        raise InputError(f"fewer than three usable markers (found: {seen}) and none of known orientation{why}, "
+                         "or show more markers")
     if len(posed) == 1:
         return posed[0]
     return fuse(posed, "marker-pose-fused")

@@ -73,14 +73,14 @@ def register(sub) -> None:
     p.set_defaults(func=run)
 
 
-def check_writable(path) -> Path:
+def check_writable(path, inputs=()) -> Path:
     """Refuse an output path that is no camera file or cannot be written, before any work."""
     from ..atomic import check_output_file
 
     p = Path(path)
     if p.suffix.lower() not in (".yaml", ".yml", ".json", ".xml"):
         raise InputError(f"--out {p}: a camera file must end in .yaml, .yml, .json or .xml")
-    return check_output_file(p)
+    return check_output_file(p, inputs=inputs)
 
 
 def board_from_args(args):
@@ -111,7 +111,7 @@ def check_mode(args) -> None:
 
 def run(args) -> int:
     check_mode(args)
-    out = check_writable(args.out)
+    out = check_writable(args.out, inputs=[getattr(args, "captures", None), getattr(args, "model", None)])
     if args.max_rms is not None and not args.max_rms > 0:
         raise InputError(f"--max-rms: {args.max_rms} must be a positive number of pixels")
     result = run_board(args) if args.board else run_captures(args)

@@ -5,6 +5,8 @@ import argparse
 import sys
 import time
 
+from . import _args
+
 HELP = """Train, export, range and evaluate on the bundled default marker (a 0.40 m x 0.30 m
 landscape picture) with a 62 degree camera:
 
@@ -26,7 +28,7 @@ def register(sub) -> None:
     p.add_argument("--n-train", type=int, default=2000, help="synthetic training scenes (default 2000)")
     p.add_argument("--n-test", type=int, default=200, help="held-out test scenes, about this many with the marker (default 200)")
     p.add_argument("--n-absent", type=int, default=50, help="about this many more without it (default 50)")
-    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--seed", type=_args.seed, default=0, help="random seed, 0 or more (default 0)")
     p.add_argument("--workers", type=int, default=2, help="worker processes (default 2)")
     p.set_defaults(func=run)
 

@@ -49,7 +49,8 @@ def register(sub) -> None:
 def run(args) -> int:
     from ..atomic import check_output_file
 
-    out = check_output_file(args.out)
+    run_path = Path(args.run)
+    out = check_output_file(args.out, inputs=[run_path / "checkpoint.pt" if run_path.is_dir() else run_path])
     if out.suffix.lower() != ".onnx":
         raise InputError(f"--out {args.out}: a model file ends in .onnx")
     if not OPSETS[0] <= args.opset <= OPSETS[1]:

@@ -90,13 +90,13 @@ def run(args) -> int:
     from ..progress import Progress
     from ..runtime.ranger import Ranger
 
-    if args.out:
-        check_output_file(args.out)
+    paths = expand_image_inputs(args.inputs, keep_missing=True)
+    if args.out is not None:  # never over an image, a model or the camera file it reads
+        check_output_file(args.out, inputs=[*paths, *args.model, getattr(args, "camera", None)])
     ann = check_output_dir(args.annotate, "--annotate") if args.annotate else None
     camera = camera_from_args(args)
     rangers = [Ranger(m, hfov_deg=args.hfov, camera=camera, threads=args.threads, detector=args.detector)
                for m in args.model]
-    paths = expand_image_inputs(args.inputs, keep_missing=True)
     names = unique_names(paths, "_annotated.jpg") if ann else []
     n_found = n_err = 0
     with results_writer(args.out) as out, Progress("infer", len(paths), enabled=None if args.out else False) as bar:

@@ -57,8 +57,8 @@ def run(args) -> int:
     from ..formats.imageio import read_image
     from ..runtime.ranger import Ranger
 
-    if args.out:
-        check_output_file(args.out)
+    if args.out is not None:  # never over the image, the map, a model or the camera file it reads
+        check_output_file(args.out, inputs=[args.image, args.map, *args.model, getattr(args, "camera", None)])
     room = read_room_map(args.map)
     angle_sigma = check_positive(args.angle_sigma, "--angle-sigma")
     rangers = {}

@@ -9,6 +9,7 @@ from pathlib import Path
 
 from ..errors import InputError
 from ..geometry.camera import check_hfov, parse_image_size
+from . import _args
 
 ASSETS = Path(__file__).resolve().parent.parent / "assets"
 
@@ -44,7 +45,7 @@ def register(subparsers) -> None:
                    help="a real camera file (ROS camera_info YAML, OpenCV YAML/JSON/XML): its intrinsics, its "
                         "size and its lens; scenes are seen through the lens (labels: raw corners, fx fy cx cy dist)")
     p.add_argument("--image-size", default=None, metavar="WxH", help="image size (default 640x480, or the camera's)")
-    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--seed", type=_args.seed, default=0, help="random seed, 0 or more (default 0)")
     p.add_argument("--range-m", type=float, nargs=2, default=(0.3, 10.0), metavar=("MIN", "MAX"),
                    help="camera-to-marker range, metres, sampled log-uniformly (default 0.3 10)")
     p.add_argument("--max-view-angle", type=float, default=60.0, metavar="DEG",

@@ -7,6 +7,7 @@ from pathlib import Path
 from ..contract import PRECISIONS
 from ..errors import InputError
 from ._camera import add_camera_args, camera_from_args
+from . import _args
 
 HELP = """Train the learned detector (a proposer network on 320x240 scenes and a patch network
 that sharpens its corners), render synthetic scenes of the marker, run that detector on them,
@@ -41,7 +42,7 @@ def register(sub) -> None:
     p.add_argument("--image-size", default="640x480", help="camera image size WxH (default 640x480)")
     p.add_argument("--captured", action="append", default=[], metavar="LABELS.jsonl",
                    help="labels.jsonl of real photos at known ranges (repeatable)")
-    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--seed", type=_args.seed, default=0, help="random seed, 0 or more (default 0)")
     p.add_argument("--n-train", type=int, default=2000, help="synthetic training scenes (default 2000)")
     p.add_argument("--n-val", type=int, default=400, help="synthetic validation scenes (default 400)")
     p.add_argument("--range-m", type=float, nargs=2, default=(0.3, 10.0), metavar=("MIN", "MAX"),

@@ -1,6 +1,7 @@
 """Robust image reading: every failure names the file and the problem."""
 from __future__ import annotations
 
+import os
 import re
 from pathlib import Path
 
@@ -32,19 +33,45 @@ def _as_u8(img: np.ndarray, name: str) -> np.ndarray:
             raise ImageReadError(f"{name}: no finite pixel value (all NaN or infinite)")
         top = float(img[finite].max())
         img = np.where(finite, img, 0.0)  # a NaN or infinite pixel is dark, not the scale of the rest
-        img = np.clip(img * (255.0 if top <= 1.0 else 1.0), 0, 255).astype(np.uint8)
+        img = np.clip(img * float_scale(top, name) + 0.5, 0, 255).astype(np.uint8)
     elif img.dtype != np.uint8:
         raise ImageReadError(f"{name}: unsupported pixel type {img.dtype}")
     return img
 
 
 def sensor_bits(img: np.ndarray) -> int:
-    """The bit depth a uint16 image's values fill: 10, 12, 14 or 16 (a 10- or 12-bit sensor's
-    frames are stored in 16-bit containers; scaling them as 16-bit would make them near-black).
-    Taken from the brightest pixel: an image darker than its container looks like fewer bits
-    and is brightened, which the detector's gain model absorbs."""
-    top = int(img.max()) if img.size else 0
-    return next(b for b in (10, 12, 14, 16) if top < (1 << b))
+    """The bit depth a uint16 image's values fill: 8, 10, 12, 14 or 16 (a 10- or 12-bit sensor's
+    frames are stored in 16-bit containers, and an 8-bit frame copied into one (``astype``) keeps
+    its values: scaling either as 16-bit would make it near-black). Taken from the brightest
+    pixel: an image darker than its container looks like fewer bits and is brightened, which the
+    detector's gain model absorbs."""
+    return _bits(int(img.max()) if img.size else 0)
+
+
+def _bits(top: float) -> int:
+    return next(b for b in (8, 10, 12, 14, 16) if top < (1 << b))
+
+
+# A float image in [0, 1] may overshoot 1 where it was resampled (a cubic resize of a 0-1 frame
+# reaches about 1.1): up to this brightest value it is taken as 0-1, its overshoot clipped. A
+# 0-255 float frame this dark would be black in either reading.
+FLOAT_UNIT_TOP = 1.5
+
+
+def float_scale(top: float, name: str = "image") -> float:
+    """The factor that brings a float image whose brightest finite value is ``top`` to 0-255:
+    255 for a 0-1 image (``top`` up to :data:`FLOAT_UNIT_TOP`), 1 for a 0-255 one (up to 1.5 x
+    255, its resampling overshoot clipped), else the 8-bit share of the sensor range its values
+    fill (as :func:`sensor_bits`: 10 to 16 bits). Above 16 bits' range ``ImageReadError``: no
+    image scale is known for it."""
+    if top <= FLOAT_UNIT_TOP:
+        return 255.0
+    if top <= 1.5 * 255:
+        return 1.0
+    if top >= 1.5 * 65535:
+        raise ImageReadError(f"{name}: float pixel values up to {top:.6g}: expected 0-1, 0-255 or a sensor's "
+                             "10- to 16-bit range")
+    return 255.0 / ((1 << _bits(min(top, 65535.0))) - 1)
 
 
 def to_gray_u8(img: np.ndarray, name: str = "image") -> np.ndarray:
@@ -162,6 +189,12 @@ def _jpeg_size(data: np.ndarray) -> tuple[int, int] | None:
 def read_image(path, gray: bool = True) -> np.ndarray:
     """Read an image file (grey uint8 by default); raise ``ImageReadError`` saying why not."""
     p = Path(path)
+    if p.is_dir():
+        try:
+            os.listdir(p)
+        except OSError as e:
+            raise ImageReadError(f"{p}: a folder that cannot be listed ({e.strerror or e})") from None
+        raise ImageReadError(f"{p}: is a folder, not an image file")
     try:
         data = np.fromfile(str(p), dtype=np.uint8)
     except OSError as e:

@@ -13,6 +13,7 @@ import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from ..config import is_real, loads_json, real, reals
 from ..errors import InputError
 
 UNIT_TO_M = {"m": 1.0, "cm": 0.01, "ft": 0.3048, "in": 0.0254, "mm": 0.001}
@@ -46,18 +47,14 @@ def read_labels(path, require_range: bool = True) -> list[LabelRecord]:
         raise InputError(f"{p}: labels file not found")
     base = p.parent
     out: list[LabelRecord] = []
-    try:
-        lines = p.read_text(encoding="utf-8").splitlines()
-    except UnicodeDecodeError as e:
-        raise InputError(f"{p}: not UTF-8 text (byte {e.start})") from None
+    # JSON Lines: lines end at "\n" only (a U+2028 inside a string is text, not a line break);
+    # a leading byte-order mark (Excel's, Notepad's "UTF-8") is not part of the first line
+    lines = read_text(p, "labels file").split("\n")
     for i, raw in enumerate(lines, 1):
         raw = raw.strip()
         if not raw:
             continue
-        try:
-            obj = json.loads(raw)
-        except json.JSONDecodeError as e:
-            raise InputError(f"{p}:{i}: not valid JSON ({e.msg})") from None
+        obj = loads_json(raw, f"{p}:{i}")
         if not isinstance(obj, dict) or "image" not in obj:
             raise InputError(f"{p}:{i}: each line must be an object with an 'image' key")
         if not isinstance(obj["image"], str) or not obj["image"]:
@@ -74,12 +71,52 @@ def read_labels(path, require_range: bool = True) -> list[LabelRecord]:
                 raise InputError(f"{p}:{i}: range_m must be positive, got {obj.get('range_m')!r}")
         elif require_range and not absent:
             raise InputError(f"{p}:{i}: missing range_m for image {obj['image']!r}")
+        for k, v in obj.items():  # the conventions' optional fields, typed (unknown keys are kept as they are)
+            check_label_field(k, v, f"{p}:{i}")
         extra = {k: v for k, v in obj.items() if k not in ("image", "absent", "range_m")}
         out.append(LabelRecord(image=(base / str(obj["image"])).resolve(), absent=absent,
                                range_m=rng, extra=extra, line=i))
     if not out:
         raise InputError(f"{p}: no labelled images")
     return out
+
+
+# The conventions' optional label fields and their types (shared/design/conventions.md, "Labelled images")
+_LABEL_REALS = ("depth_m", "view_angle_deg", "tilt_deg", "pan_deg", "roll_deg", "fx", "fy", "cx", "cy", "hfov_deg")
+_LABEL_POSITIVE = ("depth_m", "fx", "fy", "hfov_deg")
+_LABEL_INTS = ("width", "height")
+
+
+def check_label_field(key: str, value, where: str) -> None:
+    """Refuse a conventions' label field of the wrong type (``InputError`` naming ``where`` and the
+    field): a bool or a string is no number (``"view_angle_deg": true`` would read as 1 degree),
+    ``corners_px`` is 4 [x, y] pairs, ``dist`` a list of numbers, ``width`` / ``height`` positive
+    integers. Null is "not known". Other keys are not looked at."""
+    if value is None:
+        return
+    if key in _LABEL_REALS:
+        real(value, f"{where}: {key}", positive=key in _LABEL_POSITIVE)
+    elif key in _LABEL_INTS:
+        if not is_real(value) or not float(value).is_integer() or value <= 0:
+            raise InputError(f"{where}: {key} {value!r} is not a positive integer")
+    elif key == "corners_px":
+        reals(value, f"{where}: corners_px (4 [x, y] pairs)", shape=(4, 2))
+    elif key == "dist":
+        if not isinstance(value, list):
+            raise InputError(f"{where}: dist {value!r} is not a list of numbers")
+        reals(value, f"{where}: dist")
+
+
+def read_text(path, what: str) -> str:
+    """A UTF-8 text file's contents (a leading byte-order mark dropped); ``InputError`` naming the
+    file when it cannot be read or is not UTF-8."""
+    p = Path(path)
+    try:
+        return p.read_text(encoding="utf-8-sig")
+    except UnicodeDecodeError as e:
+        raise InputError(f"{p}: not UTF-8 text (byte {e.start})") from None
+    except OSError as e:
+        raise InputError(f"{p}: cannot read the {what} ({e.strerror or e})") from None
 
 
 def write_jsonl(path, rows) -> None:
@@ -109,14 +146,18 @@ def make_marker_spec(name: str, width_m, height_m) -> MarkerSpec:
 
 def read_marker_json(path) -> MarkerSpec:
     p = Path(path)
-    try:
-        obj = json.loads(p.read_text(encoding="utf-8"))
-    except (OSError, json.JSONDecodeError) as e:
-        raise InputError(f"{p}: cannot read marker description ({e})") from None
+    obj = loads_json(read_text(p, "marker description"), f"{p}")
+    if not isinstance(obj, dict):
+        raise InputError(f"{p}: expected a JSON object with width_m and height_m, got a {type(obj).__name__}")
+    if "name" in obj and (not isinstance(obj["name"], str) or not obj["name"]):
+        raise InputError(f"{p}: name {obj['name']!r} is not a non-empty string")
     for k in ("width_m", "height_m"):
         if k not in obj:
             raise InputError(f"{p}: missing {k!r}")
     return make_marker_spec(obj.get("name", p.parent.name), obj["width_m"], obj["height_m"])
+
+
+MIN_AREA_PX = 1e-6  # an area table's smallest area: no image has a marker of less (and 1e-320 overflows a fit)
 
 
 @dataclass
@@ -134,12 +175,7 @@ class AreaTable:
 def read_area_table(path) -> AreaTable:
     """Read a thesis-style CSV area table (``area_px``, ``distance_<unit>``)."""
     p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except OSError as e:
-        raise InputError(f"{p}: cannot read area table ({e.strerror})") from None
-    except UnicodeDecodeError:
-        raise InputError(f"{p}: area table is not UTF-8 text") from None
+    text = read_text(p, "area table")  # Excel's "CSV UTF-8" starts with a byte-order mark: dropped
     rows = list(csv.reader(text.splitlines()))
     if not rows:
         raise InputError(f"{p}: empty area table")
@@ -161,8 +197,8 @@ def read_area_table(path) -> AreaTable:
             a, d = float(r[ia]), float(r[idist])
         except (ValueError, IndexError):
             raise InputError(f"{p}:{lineno}: not numbers: {r}") from None
-        if not (math.isfinite(a) and a > 0):
-            raise InputError(f"{p}:{lineno}: area_px must be positive, got {r[ia]!r}")
+        if not (math.isfinite(a) and a >= MIN_AREA_PX):  # a subnormal area would overflow the power fit
+            raise InputError(f"{p}:{lineno}: area_px must be at least {MIN_AREA_PX:g} px, got {r[ia]!r}")
         if not (math.isfinite(d) and d > 0):
             raise InputError(f"{p}:{lineno}: {dist_cols[0]} must be positive, got {r[idist]!r}")
         areas.append(a)
@@ -179,14 +215,20 @@ def expand_image_inputs(inputs, keep_missing: bool = False) -> list[Path]:
     """Files and folders (searched non-recursively, sorted) to a list of image paths.
 
     Files are kept whatever their extension (so a broken file is reported, not skipped);
-    folders contribute files with image extensions. A missing path raises ``InputError``, or
-    with ``keep_missing`` is kept (its reading then fails, and a batch reports it and goes on).
+    folders contribute files with image extensions. A missing path, or a folder that cannot be
+    listed (no permission), raises ``InputError``, or with ``keep_missing`` is kept (its reading
+    then fails naming it, and a batch reports it and goes on with the rest).
     """
     out: list[Path] = []
     for item in inputs:
         p = Path(item)
         if p.is_dir():
-            out.extend(sorted(q for q in p.iterdir() if q.is_file() and q.suffix.lower() in IMAGE_EXTS))
+            try:
+                out.extend(sorted(q for q in p.iterdir() if q.is_file() and q.suffix.lower() in IMAGE_EXTS))
+            except OSError as e:
+                if not keep_missing:
+                    raise InputError(f"{p}: the folder cannot be listed ({e.strerror or e})") from None
+                out.append(p)
         elif p.exists() or keep_missing:
             out.append(p)
         else:

@@ -44,14 +44,17 @@ class FrameSource:
         self.path = Path(path)
         self.max_frames = None if max_frames is None else int(max_frames)
         if self.max_frames is not None and self.max_frames < 1:
-            raise InputError(f"max_frames: must be at least 1, got {max_frames}")
+            raise InputError(f"--max-frames: must be at least 1, got {max_frames}")
         self.n_read = 0
         self._files: list[Path] | None = None
         if not self.path.exists():
             raise InputError(f"{self.path}: no such video file or folder")
         if self.path.is_dir():
             self.kind = "folder"
-            self._files = sorted(q for q in self.path.iterdir() if q.is_file() and q.suffix.lower() in IMAGE_EXTS)
+            try:
+                self._files = sorted(q for q in self.path.iterdir() if q.is_file() and q.suffix.lower() in IMAGE_EXTS)
+            except OSError as e:
+                raise InputError(f"{self.path}: the folder cannot be listed ({e.strerror or e})") from None
             if not self._files:
                 raise InputError(f"{self.path}: folder holds no image files ({', '.join(sorted(IMAGE_EXTS))})")
             self.expected = len(self._files)

@@ -14,10 +14,11 @@ from ..errors import InputError
 
 def check_hfov(hfov_deg: float, name: str = "--hfov") -> float:
     """Validate a horizontal angle of view in degrees (1-179)."""
-    try:
-        value = float(hfov_deg)
-    except (TypeError, ValueError):
-        raise InputError(f"{name}: {hfov_deg!r} is not a number of degrees") from None
+    from ..config import is_real
+
+    if not is_real(hfov_deg):  # float(True) is 1.0 and float("62") 62.0: never guess
+        raise InputError(f"{name}: {hfov_deg!r} is not a number of degrees")
+    value = float(hfov_deg)
     if not math.isfinite(value) or not 1.0 <= value <= 179.0:
         raise InputError(f"{name}: {hfov_deg!r} is outside 1-179 degrees")
     return value
@@ -104,15 +105,9 @@ class Camera:
 
     def __init__(self, width, height, fx, fy, cx, cy, dist=(), model: str = PINHOLE, source: str = "camera"):
         w, h = check_image_size(width, height)
-        vals = []
-        for name, v in (("fx", fx), ("fy", fy), ("cx", cx), ("cy", cy)):
-            try:
-                f = float(v)
-            except (TypeError, ValueError):
-                raise InputError(f"{source}: {name} {v!r} is not a number") from None
-            if not math.isfinite(f):
-                raise InputError(f"{source}: {name} is not finite")
-            vals.append(f)
+        from ..config import reals, real
+
+        vals = [real(v, f"{source}: {name}") for name, v in (("fx", fx), ("fy", fy), ("cx", cx), ("cy", cy))]
         if vals[0] <= 0 or vals[1] <= 0:
             raise InputError(f"{source}: focal lengths must be positive (fx {vals[0]}, fy {vals[1]})")
         # an angle of view of 0.5-179 degrees: beyond it the numbers are a unit mistake, not a lens
@@ -126,13 +121,12 @@ class Camera:
                              f"{w}x{h} image")
         model = _MODEL_NAMES.get(str(model).lower()) if isinstance(model, str) else None
         if model is None:
-            raise InputError(f"{source}: distortion model must be one of {', '.join(sorted(_MODEL_NAMES))}")
-        try:
-            d = tuple(float(v) for v in np.asarray(dist if dist is not None else (), dtype=np.float64).reshape(-1))
-        except (TypeError, ValueError):
-            raise InputError(f"{source}: distortion coefficients {dist!r} are not numbers") from None
-        if not all(math.isfinite(v) for v in d):
-            raise InputError(f"{source}: distortion coefficients are not finite")
+            raise InputError(f"{source}: distortion model must be one of {', '.join(sorted(k for k in _MODEL_NAMES if k))}")
+        dist = () if dist is None else dist
+        if not isinstance(dist, (list, tuple, np.ndarray)):  # true, a number, a string: not a list of coefficients
+            raise InputError(f"{source}: distortion coefficients: expected a list of numbers, got {dist!r}")
+        d = tuple(float(v) for v in reals(list(dist) if isinstance(dist, tuple) else dist,
+                                          f"{source}: distortion coefficients").reshape(-1))
         if model == PINHOLE and len(d) in (1, 2, 3):  # k1 [k2 [p1]]: the rest zero
             d = d + (0.0,) * (4 - len(d))
         if len(d) not in _N_DIST[model]:
@@ -164,13 +158,17 @@ class Camera:
         """From :meth:`to_dict`'s form (``width, height, fx, fy, cx, cy, dist, model``)."""
         if not isinstance(d, dict):
             raise InputError(f"{source}: expected a JSON object, got {type(d).__name__}")
+        from ..config import check_keys
+
+        check_keys(d, ("width", "height", "fx", "fy", "cx", "cy", "dist", "model"), source)
         missing = [k for k in ("width", "height", "fx", "fy", "cx", "cy") if k not in d]
         if missing:
             raise InputError(f"{source}: lacks {', '.join(missing)}")
         for k in ("width", "height"):
             if not isinstance(d[k], int) or isinstance(d[k], bool):
                 raise InputError(f"{source}: {k} {d[k]!r} is not an integer")
-        return cls(d["width"], d["height"], d["fx"], d["fy"], d["cx"], d["cy"], d.get("dist") or (),
+        dist = d.get("dist")
+        return cls(d["width"], d["height"], d["fx"], d["fy"], d["cx"], d["cy"], () if dist is None else dist,
                    d.get("model", PINHOLE), source)
 
     def to_dict(self) -> dict:
@@ -351,7 +349,10 @@ def _fs_image_size(root, src: str) -> list[int]:
         if k is None:
             size.append(None)
             continue
-        v = root.getNode(k).real()
+        node = root.getNode(k)
+        if not node.isReal() and not node.isInt():  # a string ("640") reads as a huge real: never guess
+            raise InputError(f"{src}: {k} is not a number")
+        v = node.real()
         if not (v > 0 and float(v).is_integer()):
             raise InputError(f"{src}: {k} {v!r} is not a positive integer")
         size.append(int(v))
@@ -379,7 +380,7 @@ def load_camera_file(path) -> Camera:
         raise InputError(f"{src}: not found")
     try:
         raw = p.read_bytes()
-        text = raw.decode("utf-8")
+        text = raw.decode("utf-8-sig")  # a leading byte-order mark (Windows editors) is not content
     except UnicodeDecodeError:
         raise InputError(f"{src}: not UTF-8 text") from None
     except OSError as e:
@@ -387,30 +388,39 @@ def load_camera_file(path) -> Camera:
     if len(raw) > 1 << 20:
         raise InputError(f"{src}: {len(raw)} bytes is too large for a camera file")
     stripped = text.lstrip()
-    if stripped.startswith("{"):
-        import json
+    if not stripped:
+        raise InputError(f"{src}: the file is empty")
+    if stripped[0] in "{[":
+        from ..config import loads_json
 
-        try:
-            obj = json.loads(text)
-        except json.JSONDecodeError as e:
-            raise InputError(f"{src}: not valid JSON ({e.msg}, line {e.lineno})") from None
-        if isinstance(obj, dict) and "fx" in obj:
+        obj = loads_json(text, src)  # a key given twice is refused, not silently the last
+        if not isinstance(obj, dict):
+            raise InputError(f"{src}: expected a JSON object, got a {type(obj).__name__}")
+        if "fx" in obj:
             return Camera.from_dict(obj, src)
+    # OpenCV's parser reports some malformed files as a cv2.error, others as a SystemError (an error
+    # set inside the binding): both are this file's fault and are named as such
     try:
         fs = cv2.FileStorage(text, cv2.FILE_STORAGE_READ | cv2.FILE_STORAGE_MEMORY
                              | (cv2.FILE_STORAGE_FORMAT_JSON if stripped.startswith("{") else 0))
-    except cv2.error as e:
+    except (cv2.error, SystemError) as e:
         raise InputError(f"{src}: not a YAML, JSON or XML camera file ({str(e).strip().splitlines()[-1][:160]})") from None
     try:
         if not fs.isOpened():
             raise InputError(f"{src}: not a YAML, JSON or XML camera file")
         root = fs.root()
+        if not root.isMap():
+            raise InputError(f"{src}: expected a map of keys (camera_matrix, distortion_coefficients, ...)")
         fx, fy, cx, cy = _fs_camera_matrix(root, src)
         dk = next((k for k in _D_KEYS if not root.getNode(k).isNone()), None)
         dist = _fs_numbers(root.getNode(dk), dk, src) if dk else []
         mnode = root.getNode("distortion_model")
-        model = mnode.string() if not mnode.isNone() and mnode.isString() else PINHOLE
+        if not mnode.isNone() and not mnode.isString():
+            raise InputError(f"{src}: distortion_model is not a name (plumb_bob, rational_polynomial, equidistant, ...)")
+        model = mnode.string() if not mnode.isNone() else PINHOLE
         size = _fs_image_size(root, src)
+    except (cv2.error, SystemError) as e:
+        raise InputError(f"{src}: not a camera file OpenCV can read ({str(e).strip().splitlines()[-1][:160]})") from None
     finally:
         fs.release()
     # ROS writes 8 rational coefficients as given; some tools pad the 5 with zeros: drop them

@@ -228,7 +228,21 @@ def validate_metadata(meta, source: str = "model") -> dict:
     _check_camera(meta["camera"], source)
     if meta.get("graph_sha256") is not None and not isinstance(meta["graph_sha256"], str):
         raise ModelFileError(f"{source}: graph_sha256 is not text")
+    _check_power_fit(meta.get("power_fit"), source)
     return meta
+
+
+def _check_power_fit(pf, source: str) -> None:
+    """The thesis' power fit the file carries (``evaluate``'s baseline): None, or an object with
+    the numbers ``a``, ``b``, ``c`` and a length unit."""
+    if pf is None:
+        return
+    if not isinstance(pf, dict):
+        raise ModelFileError(f"{source}: power_fit is {type(pf).__name__}, not an object")
+    for k in ("a", "b", "c"):
+        _number(pf.get(k), f"power_fit.{k}", source)
+    if pf.get("unit", "m") not in ("m", "cm", "ft", "in", "mm"):
+        raise ModelFileError(f"{source}: power_fit.unit {pf.get('unit')!r} is not a length unit")
 
 
 GRAPH_FIELD = 7  # ModelProto.graph: the nodes and every weight
@@ -290,7 +304,7 @@ def load_session_and_metadata(path, threads: int = 1):
 
     p = Path(path)
     if not p.is_file():
-        raise ModelFileError(f"{p}: model file not found")
+        raise ModelFileError(f"{p}: {'is a folder, not a model file' if p.is_dir() else 'model file not found'}")
     so = ort.SessionOptions()
     so.intra_op_num_threads = max(1, int(threads))
     so.inter_op_num_threads = 1
@@ -317,6 +331,9 @@ def load_session_and_metadata(path, threads: int = 1):
         raise ModelFileError(f"{p}: markerdepth metadata cannot be read ({str(e)[:120]})") from None
     validate_metadata(meta, str(p))
     want = meta.get("graph_sha256")
+    if want is None and meta["schema_version"] >= 5:  # every exporter of schema 5 wrote it: its loss is damage
+        raise ModelFileError(f"{p}: metadata lacks graph_sha256, the weights' checksum every schema-5 file "
+                             "carries (the file was edited); export it again")
     if want is not None and graph_digest(data) != want:
         raise ModelFileError(f"{p}: the model's weights do not match their checksum (the file is corrupted or "
                              "was edited); export it again")

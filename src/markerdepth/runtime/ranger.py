@@ -7,6 +7,7 @@ exported ONNX model. Needs only NumPy, OpenCV and ONNX Runtime.
 """
 from __future__ import annotations
 
+import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -14,17 +15,20 @@ from typing import Iterable, Iterator
 
 import numpy as np
 
+from ..config import reals
 from ..contract import IMAGE_INPUT, PATCH_INPUT, RANGE_INPUTS
 from ..detect import Detection, DetectorConfig, TemplateDetector
 from ..detect.learned import LearnedDetector, ProposerConfig
 from ..detect.refine import QuadRefiner, RefineConfig
 from ..errors import InputError, MarkerDepthError
-from ..formats.imageio import read_image, to_bgr_u8, to_gray_u8
+from ..formats.imageio import MAX_PIXELS, read_image, to_bgr_u8, to_gray_u8
 from ..geometry.camera import Camera, check_hfov, load_camera_file
 from ..geometry.planar import edge_lengths, rigid_shape_residual
 from ..geometry.uncertainty import N_PERTURBED, corner_sigmas, perturbed_corners, propagated_variance
 from .model_file import load_model
 from .threads import limit_threads
+
+MIN_LEARNED_SIDE = 32  # the proposer's working frame needs this (detect.proposals.working_size)
 
 # A found quad must be a view of the marker for this camera: the best rigid pose of the marker's
 # rectangle may miss its corners by at most this share of its shortest side (or SHAPE_MIN_PX,
@@ -131,6 +135,8 @@ class Ranger:
         self.thread_pools = limit_threads(threads)  # OpenCV and NumPy's BLAS; ONNX Runtime's per session
         if camera is not None and hfov_deg is not None:
             raise InputError("give a camera (file) or an angle of view (--hfov), not both")
+        if not (camera is None or isinstance(camera, (Camera, str, os.PathLike))):
+            raise InputError(f"camera: expected a Camera or a camera file's path, got {type(camera).__name__}")
         self.camera = camera if camera is None or isinstance(camera, Camera) else load_camera_file(camera)
         self.model_path = Path(model_path)
         self.session, self.info = load_model(model_path, threads)  # the metadata, typed, read once
@@ -210,7 +216,7 @@ class Ranger:
     # ------------------------------------------------------------ pieces
     def set_track_hint(self, corners) -> None:
         """Search near ``corners`` ((4, 2) px of the previous frame) first; None clears it."""
-        self._hint = None if corners is None else np.asarray(corners, np.float64).reshape(4, 2)
+        self._hint = None if corners is None else reals(corners, "track hint (4 [x, y] corners)", shape=(4, 2))
 
     def _lens(self, width: int, height: int) -> Camera | None:
         """The frame's camera when its lens distorts (None otherwise, when no camera is known at
@@ -300,8 +306,15 @@ class Ranger:
             name = name if name is not None else str(image)
             img = read_image(image, gray=not colour)
         else:
-            img = (to_bgr_u8 if colour else to_gray_u8)(np.asarray(image), name or "image")
+            arr = np.asarray(image)
+            if arr.ndim >= 2 and arr.shape[0] * arr.shape[1] > MAX_PIXELS:  # as a file of this size is, before work
+                raise InputError(f"{name or 'image'}: {arr.shape[1]}x{arr.shape[0]} px is above the "
+                                 f"{MAX_PIXELS // 1_000_000} MP limit")
+            img = (to_bgr_u8 if colour else to_gray_u8)(arr, name or "image")
         h, w = img.shape[:2]
+        if self.learned is not None and min(w, h) < MIN_LEARNED_SIDE:  # named here: the detector knows no name
+            raise InputError(f"{name or 'image'}: {w}x{h} px is too small for the learned detector "
+                             f"(at least {MIN_LEARNED_SIDE} px a side)")
         det = self.detect(img)
         if not det.found:
             return empty_result(name, ms=round((time.perf_counter() - t0) * 1000, 2), reason=det.reason)

@@ -12,6 +12,7 @@ builds NumPy 2 ships) and MKL (``MKL_Set_Num_Threads``). Process-wide, like Open
 from __future__ import annotations
 
 import ctypes
+import numbers
 import os
 from pathlib import Path
 
@@ -89,10 +90,23 @@ def limit_blas_threads(n: int) -> dict[str, int]:
     return done
 
 
+MAX_THREADS = 256  # more threads than any small CPU has cores: each costs a stack, and 100000 took 2.5 GB
+
+
+def check_threads(n, name: str = "threads (--threads)") -> int:
+    """``n`` as a thread count: an integer 1 to :data:`MAX_THREADS`, else ``InputError`` naming
+    ``name`` (0 or -4 were taken as 1 before, silently)."""
+    from ..errors import InputError
+
+    if isinstance(n, bool) or not isinstance(n, numbers.Integral) or not 1 <= n <= MAX_THREADS:
+        raise InputError(f"{name}: {n!r} is not a whole number of threads from 1 to {MAX_THREADS}")
+    return n
+
+
 def limit_threads(n: int) -> dict[str, int]:
     """Bound OpenCV's pool and NumPy's BLAS to ``n`` threads (see the module docstring)."""
     import cv2
 
-    n = max(1, int(n))
+    n = int(check_threads(n))
     cv2.setNumThreads(n)
     return {"opencv": n, **limit_blas_threads(n)}
