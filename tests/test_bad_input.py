@@ -280,7 +280,7 @@ def test_a_float_frame_overshooting_one_keeps_its_brightness():
     ref = to_gray_u8(g)
     over = g * np.float32(1.09)  # as a cubic resize overshoots
     assert abs(float(to_gray_u8(over).mean()) - 1.09 * float(ref.mean())) < 2.0
-    np.testing.assert_array_equal(to_gray_u8(np.clip(over, 0, 1)), to_gray_u8(np.minimum(over, 1.0)))
+    assert (to_gray_u8(over)[over > 1.0] == 255).all() and (over > 1.0).any()  # the overshoot clipped to white
     for top in (255.0, 4095.0, 65535.0):  # 0-255 floats, a 12-bit and a 16-bit sensor's range as floats
         assert abs(float(to_gray_u8(g * np.float32(top)).mean()) - float(ref.mean())) < 1.0, top
     with pytest.raises(ImageReadError, match=r"frame.exr: float pixel values up to"):
@@ -396,7 +396,7 @@ def test_marker_json_fit_coefficients_and_angles_refuse_bools_and_strings(tmp_pa
     m.write_bytes(b'{"name": "\xff", "width_m": 0.4, "height_m": 0.3}')
     with pytest.raises(InputError, match="not UTF-8"):
         read_marker_json(m)
-    with pytest.raises(InputError, match="numeric 'b'"):
+    with pytest.raises(InputError, match="b: '-0.5' is not a number"):
         CurveFit.from_json({"curve": "power", "a": 1.0, "b": "-0.5", "c": 0.0})
     for bad in (True, "62"):
         with pytest.raises(InputError, match="is not a number of degrees"):
@@ -546,3 +546,48 @@ def test_a_frame_too_small_for_the_learned_detector_is_named(tiny_learned_model)
     r = Ranger(tiny_learned_model, hfov_deg=62.0)
     with pytest.raises(InputError, match="small.png: 20x24 px is too small for the learned detector"):
         r.range(np.zeros((24, 20, 3), np.uint8), name="small.png")
+
+
+def test_locate_and_export_refuse_an_output_over_their_inputs(tmp_path, capsys):
+    from markerdepth.cli import main
+
+    img = tmp_path / "view.png"
+    cv2.imwrite(str(img), np.zeros((40, 40), np.uint8))
+    room = _room(tmp_path, {"markers": [{"name": "m", "position_m": [0, 0, 1], "model": "m.onnx"}]})
+    ckpt = tmp_path / "run" / "checkpoint.pt"
+    ckpt.parent.mkdir()
+    ckpt.write_bytes(b"not really a checkpoint")
+    model = tmp_path / "m.onnx"
+    model.write_bytes(b"not really a model")
+    before = {p: p.read_bytes() for p in (img, room, ckpt, model)}
+    for argv in (["locate", str(img), "--map", str(room), "--hfov", "62", "--out", str(img)],
+                 ["locate", str(img), "--map", str(room), "--hfov", "62", "--out", str(room)],
+                 ["locate", str(img), "--map", str(room), "--hfov", "62", "--out", str(model)],  # the map's model
+                 ["export", str(ckpt.parent), "--out", str(ckpt)]):
+        assert main(argv) == 2, argv
+        assert "is one of the inputs" in capsys.readouterr().err, argv
+    assert {p: p.read_bytes() for p in before} == before
+
+
+def test_a_track_hint_takes_opencv_and_flat_corner_shapes(tmp_path):
+    from markerdepth.export.onnx_export import export_physics_model
+
+    from helpers import default_template
+
+    r = Ranger(export_physics_model(default_template(), "m", 0.4, 0.3, tmp_path / "m.onnx"), hfov_deg=62.0)
+    quad = np.array([[0, 0], [9, 0], [9, 9], [0, 9]], np.float32)
+    for shape in ((4, 2), (4, 1, 2), (8,)):
+        r.set_track_hint(quad.reshape(shape))
+        np.testing.assert_array_equal(r._hint, quad)
+    with pytest.raises(InputError, match=r"shape \(3, 2\)"):
+        r.set_track_hint(quad[:3])
+
+
+def test_json_numbers_python_cannot_hold_are_refused_by_name(tmp_path):
+    f = tmp_path / "labels.jsonl"
+    f.write_text('{"image": "a.jpg", "range_m": 1.0, "depth_m": 1' + "0" * 400 + "}\n", encoding="utf-8")
+    with pytest.raises(InputError, match=r":1: depth_m: .* is not finite"):
+        read_labels(f)
+    f.write_text('{"image": "a.jpg", "range_m": 1' + "0" * 5000 + "}\n", encoding="utf-8")
+    with pytest.raises(InputError, match=r":1: cannot be read as JSON"):
+        read_labels(f)

@@ -61,10 +61,13 @@ def real(value, name: str, positive: bool = False) -> float:
     """``value`` as a finite float, refused (``InputError`` naming ``name``) unless it is a real
     number (:func:`is_real`); with ``positive``, above 0."""
     if not is_real(value):
-        raise InputError(f"{name}: {value!r} is not a number")
-    v = float(value)
+        raise InputError(f"{name}: {_short(value)} is not a number")
+    try:
+        v = float(value)
+    except OverflowError:  # an integer of hundreds of digits
+        v = math.inf
     if not math.isfinite(v):
-        raise InputError(f"{name}: {value!r} is not finite")
+        raise InputError(f"{name}: {_short(value)} is not finite")
     if positive and v <= 0:
         raise InputError(f"{name}: {value!r} must be a positive number")
     return v
@@ -87,7 +90,7 @@ def reals(value, name: str, shape: tuple | None = None) -> np.ndarray:
         ok = isinstance(value, (list, tuple)) and all(is_real(x) for x in flat(value))
         try:
             arr = np.asarray(value, dtype=np.float64) if ok else None
-        except ValueError:  # ragged
+        except (ValueError, OverflowError):  # ragged, or an integer of hundreds of digits
             arr = None
     if arr is None:
         raise InputError(f"{name}: expected numbers, got {_short(value)}")
@@ -99,7 +102,10 @@ def reals(value, name: str, shape: tuple | None = None) -> np.ndarray:
 
 
 def _short(value) -> str:
-    text = repr(value.tolist() if isinstance(value, np.ndarray) else value)
+    try:
+        text = repr(value.tolist() if isinstance(value, np.ndarray) else value)
+    except ValueError:  # an int too long for repr (Python 3.11's digit limit)
+        return f"a number of about {int(value.bit_length() * 0.30103) + 1} digits"
     return text if len(text) <= 80 else text[:77] + "..."
 
 
@@ -131,6 +137,10 @@ def loads_json(text: str, source: str):
         return json.loads(text, object_pairs_hook=pairs, parse_constant=constant)
     except json.JSONDecodeError as e:
         raise InputError(f"{source}: not valid JSON ({e.msg}, line {e.lineno})") from None
+    except InputError:  # a key twice, a NaN (InputError is a ValueError: not wrapped again)
+        raise
+    except (ValueError, RecursionError) as e:  # a number of more digits than Python converts; nesting too deep
+        raise InputError(f"{source}: cannot be read as JSON ({str(e)[:100] or type(e).__name__})") from None
 
 
 def check_positive(value, name: str) -> float:

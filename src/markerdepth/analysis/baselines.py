@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..config import is_real
+from ..config import is_real, real, reals
 from ..errors import InputError
 from ..geometry.lsq import confidence_intervals, covariance, levenberg_marquardt
 from ..geometry.planar import check_corners, edge_lengths, pose_ippe, shoelace_area, thesis_box_area
@@ -87,14 +87,24 @@ class CurveFit:
             raise InputError(f"{name}: unknown curve {curve!r} (one of {', '.join(CURVES)})")
         params = {}
         for k in PARAM_NAMES[curve]:
-            if not is_real(obj.get(k)) or not math.isfinite(float(obj[k])):  # "1.5" and true are no coefficient
+            if k not in obj:
                 raise InputError(f"{name}: {curve} curve needs a numeric {k!r}")
-            params[k] = float(obj[k])
-            if not math.isfinite(params[k]):
-                raise InputError(f"{name}: coefficient {k!r} is not finite")
-        ci = obj.get("ci95") or {}
-        return cls(curve, params, {k: ci.get(k) for k in params}, int(obj.get("n", 0)),
-                   float(obj.get("rmse", math.nan)), True, str(obj.get("unit", "")))
+            params[k] = real(obj[k], f"{name}: {k}")  # "1.5" and true are no coefficient
+        ci = obj.get("ci95")
+        if ci is None:
+            ci = {}
+        if not isinstance(ci, dict):
+            raise InputError(f"{name}: ci95 is {type(ci).__name__}, not an object of [low, high] pairs")
+        ci = {k: None if ci.get(k) is None else reals(ci[k], f"{name}: ci95.{k}", shape=(2,)).tolist() for k in params}
+        n = obj.get("n", 0)
+        if not is_real(n) or not float(n).is_integer() or n < 0:
+            raise InputError(f"{name}: n {n!r} is not a count")
+        rmse = obj.get("rmse")
+        rmse = math.nan if rmse is None else real(rmse, f"{name}: rmse")
+        unit = obj.get("unit", "")
+        if not isinstance(unit, str):
+            raise InputError(f"{name}: unit {unit!r} is not text")
+        return cls(curve, params, ci, int(n), rmse, True, unit)
 
 
 # --------------------------------------------------------------------------- checks

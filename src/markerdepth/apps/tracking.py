@@ -44,7 +44,7 @@ FUSED_GATES = (8.0,)
 # velocity), unless a corner moved more than this fraction of the quad's shortest side (a jump: a
 # re-detection elsewhere, a decoy), when the last corners alone are the hint. Measured
 # (benchmarks/bench_tracking.py, round 27): from the last corners alone, a marker moving 6-23 px a frame
-# was refined into wrong corners on 3 frames of 80 (up to 6.3 px off, sigmas under 1 px) and the tracked
+# was refined into wrong corners on 3 frames of 80 (3.0-6.3 px off, corner sigmas 0.6-2.0 px) and the tracked
 # corners were 0.17 px off (median) against 0.14 px detected frame by frame; with the step, none and 0.14 px.
 HINT_MAX_STEP_FRAC = 0.5
 
@@ -161,7 +161,11 @@ def range_sequence(ranger, frames, on_frame=None) -> RangedSequence:
                 res = empty_result(fr.name, error=error)
         found = res.found and res.rotation is not None
         corners = np.asarray(res.corners_px, np.float64) if found else None
-        ranger.set_track_hint(next_hint(last, corners))
+        try:
+            ranger.set_track_hint(next_hint(last, corners))
+        except InputError:  # never expected (a found result's corners are finite): one frame's loss, not the run's
+            ranger.set_track_hint(None)
+            corners = None
         last = corners
         if found:  # the pose from the ideal camera's corners (a lens bends the raw ones)
             log.add(fr.index, cam.undistort_points(np.asarray(res.corners_px, float)), res.corner_sigma_px,

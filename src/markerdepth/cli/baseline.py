@@ -106,11 +106,11 @@ def run_fit(args) -> int:
 def run_predict(args) -> int:
     from ..analysis.baselines import CurveFit
 
+    from ..config import loads_json
+    from ..formats.labels import read_text
+
     p = Path(args.coeffs)
-    try:
-        obj = json.loads(p.read_text(encoding="utf-8"))
-    except (OSError, ValueError) as e:  # ValueError: not JSON, not UTF-8
-        raise InputError(f"--coeffs {p}: cannot read fit JSON ({str(e)[:120]})") from None
+    obj = loads_json(read_text(p, "fit JSON"), f"--coeffs {p}")  # a key twice, NaN: refused
     fit = CurveFit.from_json(obj, f"--coeffs {p}")
     areas = list(args.areas)
     if args.table:
@@ -130,13 +130,10 @@ def run_predict(args) -> int:
 def _areas_from_csv(path) -> list[float]:
     import csv
 
+    from ..formats.labels import read_text
+
     p = Path(path)
-    try:
-        rows = list(csv.reader(p.read_text(encoding="utf-8").splitlines()))
-    except OSError as e:
-        raise InputError(f"--table {p}: cannot read ({e.strerror})") from None
-    except UnicodeDecodeError:
-        raise InputError(f"--table {p}: not UTF-8 text") from None
+    rows = list(csv.reader(read_text(p, "--table area table").splitlines()))  # a BOM (Excel) dropped
     if not rows or "area_px" not in [h.strip() for h in rows[0]]:
         raise InputError(f"--table {p}: needs a header with an area_px column")
     i = [h.strip() for h in rows[0]].index("area_px")

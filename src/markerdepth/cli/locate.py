@@ -57,9 +57,11 @@ def run(args) -> int:
     from ..formats.imageio import read_image
     from ..runtime.ranger import Ranger
 
-    if args.out is not None:  # never over the image, the map, a model or the camera file it reads
-        check_output_file(args.out, inputs=[args.image, args.map, *args.model, getattr(args, "camera", None)])
+    if args.out is not None:  # never over the image or the map (the models are checked once the map names them)
+        check_output_file(args.out, inputs=[args.image, args.map, getattr(args, "camera", None)])
     room = read_room_map(args.map)
+    if args.out is not None:
+        check_output_file(args.out, inputs=model_paths(room, args.model))
     angle_sigma = check_positive(args.angle_sigma, "--angle-sigma")
     rangers = {}
     camera = camera_from_args(args)

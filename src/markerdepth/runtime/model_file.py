@@ -50,7 +50,6 @@ its settings (``detector.proposer``); on load they are moved to ``detector.netwo
 from __future__ import annotations
 
 import base64
-import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -239,8 +238,13 @@ def _check_power_fit(pf, source: str) -> None:
         return
     if not isinstance(pf, dict):
         raise ModelFileError(f"{source}: power_fit is {type(pf).__name__}, not an object")
-    for k in ("a", "b", "c"):
-        _number(pf.get(k), f"power_fit.{k}", source)
+    from ..analysis.baselines import CurveFit  # the one reader of a fit record (pure NumPy)
+    from ..errors import InputError
+
+    try:
+        CurveFit.from_json({"curve": "power", **pf}, f"{source}: power_fit")
+    except InputError as e:
+        raise ModelFileError(str(e)) from None
     if pf.get("unit", "m") not in ("m", "cm", "ft", "in", "mm"):
         raise ModelFileError(f"{source}: power_fit.unit {pf.get('unit')!r} is not a length unit")
 
@@ -305,8 +309,10 @@ def load_session_and_metadata(path, threads: int = 1):
     p = Path(path)
     if not p.is_file():
         raise ModelFileError(f"{p}: {'is a folder, not a model file' if p.is_dir() else 'model file not found'}")
+    from .threads import check_threads
+
     so = ort.SessionOptions()
-    so.intra_op_num_threads = max(1, int(threads))
+    so.intra_op_num_threads = int(check_threads(threads))
     so.inter_op_num_threads = 1
     so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
     so.add_session_config_entry("session.intra_op.allow_spinning", "0")
@@ -323,12 +329,13 @@ def load_session_and_metadata(path, threads: int = 1):
     custom = sess.get_modelmeta().custom_metadata_map
     if METADATA_KEY not in custom:
         raise ModelFileError(f"{p}: an ONNX file, but not a markerdepth model (no '{METADATA_KEY}' metadata)")
+    from ..config import loads_json  # the one strict JSON reader: a key twice, NaN, 5000 digits refused
+    from ..errors import InputError
+
     try:
-        meta = json.loads(custom[METADATA_KEY])
-    except json.JSONDecodeError as e:
-        raise ModelFileError(f"{p}: markerdepth metadata is not valid JSON ({e.msg})") from None
-    except ValueError as e:  # e.g. an integer of more digits than Python converts
-        raise ModelFileError(f"{p}: markerdepth metadata cannot be read ({str(e)[:120]})") from None
+        meta = loads_json(custom[METADATA_KEY], f"{p}: markerdepth metadata")
+    except InputError as e:
+        raise ModelFileError(str(e)) from None
     validate_metadata(meta, str(p))
     want = meta.get("graph_sha256")
     if want is None and meta["schema_version"] >= 5:  # every exporter of schema 5 wrote it: its loss is damage

@@ -216,7 +216,13 @@ class Ranger:
     # ------------------------------------------------------------ pieces
     def set_track_hint(self, corners) -> None:
         """Search near ``corners`` ((4, 2) px of the previous frame) first; None clears it."""
-        self._hint = None if corners is None else reals(corners, "track hint (4 [x, y] corners)", shape=(4, 2))
+        if corners is None:
+            self._hint = None
+            return
+        c = reals(corners, "track hint (4 [x, y] corners)")
+        if c.size != 8:  # (4, 2), OpenCV's (4, 1, 2) or flat (8,)
+            raise InputError(f"track hint: expected 4 [x, y] corners, got shape {c.shape}")
+        self._hint = c.reshape(4, 2)
 
     def _lens(self, width: int, height: int) -> Camera | None:
         """The frame's camera when its lens distorts (None otherwise, when no camera is known at
