@@ -23,12 +23,9 @@ def from_dict(cls, d, source: str):
     if not isinstance(d, dict):
         raise InputError(f"{source}: expected an object of settings, got {type(d).__name__}")
     fields = {f.name: f for f in dataclasses.fields(cls)}
+    check_keys(d, fields, source, what="setting")
     out = {}
     for k, v in d.items():
-        if k not in fields:
-            near = difflib.get_close_matches(str(k), list(fields), n=1)
-            hint = f"; did you mean {near[0]!r}?" if near else ""
-            raise InputError(f"{source}: unknown setting {k!r}{hint}")
         out[k] = _typed(v, type(getattr(cls(), k)), f"{source}: {k}")
     return cls(**out)
 
@@ -39,11 +36,13 @@ def _typed(v, kind, name: str):
             raise InputError(f"{name}: {v!r} is not true or false")
         return v
     if kind in (int, float):
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or (kind is int and not float(v).is_integer()):
-            raise InputError(f"{name}: {v!r} is not {'an integer' if kind is int else 'a number'}")
-        if not math.isfinite(float(v)):
-            raise InputError(f"{name}: {v!r} is not finite")
-        return kind(v)
+        what = "an integer" if kind is int else "a number"
+        if not is_real(v):
+            raise InputError(f"{name}: {_short(v)} is not {what}")
+        f = real(v, name)  # finite (an integer of 400 digits is not)
+        if kind is int and not f.is_integer():
+            raise InputError(f"{name}: {_short(v)} is not {what}")
+        return int(f) if kind is int else f
     if kind is str:
         if not isinstance(v, str):
             raise InputError(f"{name}: {v!r} is not text")
@@ -109,14 +108,14 @@ def _short(value) -> str:
     return text if len(text) <= 80 else text[:77] + "..."
 
 
-def check_keys(obj: dict, known, source: str) -> None:
+def check_keys(obj: dict, known, source: str, what: str = "key") -> None:
     """Refuse a key of ``obj`` that is not one of ``known`` (``InputError`` naming ``source``,
     with the nearest known name): a misspelt optional key would otherwise be silently ignored."""
     for k in obj:
         if k not in known:
             near = difflib.get_close_matches(str(k), list(known), n=1)
             hint = f"; did you mean {near[0]!r}?" if near else ""
-            raise InputError(f"{source}: unknown key {k!r}{hint}")
+            raise InputError(f"{source}: unknown {what} {k!r}{hint}")
 
 
 def loads_json(text: str, source: str):

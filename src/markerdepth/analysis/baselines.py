@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..config import is_real, real, reals
+from ..formats.fit_record import read_fit_record
 from ..errors import InputError
 from ..geometry.lsq import confidence_intervals, covariance, levenberg_marquardt
 from ..geometry.planar import check_corners, edge_lengths, pose_ippe, shoelace_area, thesis_box_area
@@ -85,26 +85,8 @@ class CurveFit:
         curve = obj.get("curve", "power")
         if curve not in CURVES:
             raise InputError(f"{name}: unknown curve {curve!r} (one of {', '.join(CURVES)})")
-        params = {}
-        for k in PARAM_NAMES[curve]:
-            if k not in obj:
-                raise InputError(f"{name}: {curve} curve needs a numeric {k!r}")
-            params[k] = real(obj[k], f"{name}: {k}")  # "1.5" and true are no coefficient
-        ci = obj.get("ci95")
-        if ci is None:
-            ci = {}
-        if not isinstance(ci, dict):
-            raise InputError(f"{name}: ci95 is {type(ci).__name__}, not an object of [low, high] pairs")
-        ci = {k: None if ci.get(k) is None else reals(ci[k], f"{name}: ci95.{k}", shape=(2,)).tolist() for k in params}
-        n = obj.get("n", 0)
-        if not is_real(n) or not float(n).is_integer() or n < 0:
-            raise InputError(f"{name}: n {n!r} is not a count")
-        rmse = obj.get("rmse")
-        rmse = math.nan if rmse is None else real(rmse, f"{name}: rmse")
-        unit = obj.get("unit", "")
-        if not isinstance(unit, str):
-            raise InputError(f"{name}: unit {unit!r} is not text")
-        return cls(curve, params, ci, int(n), rmse, True, unit)
+        r = read_fit_record(obj, PARAM_NAMES[curve], name)
+        return cls(curve, r["params"], r["ci95"], r["n"], r["rmse"], True, r["unit"])
 
 
 # --------------------------------------------------------------------------- checks

@@ -164,11 +164,13 @@ class Camera:
         missing = [k for k in ("width", "height", "fx", "fy", "cx", "cy") if k not in d]
         if missing:
             raise InputError(f"{source}: lacks {', '.join(missing)}")
-        for k in ("width", "height"):
-            if not isinstance(d[k], int) or isinstance(d[k], bool):
+        from ..config import is_real
+
+        for k in ("width", "height"):  # 640 or 640.0 (as labels take them), not true or "640"
+            if not is_real(d[k]) or not float(d[k]).is_integer():
                 raise InputError(f"{source}: {k} {d[k]!r} is not an integer")
         dist = d.get("dist")
-        return cls(d["width"], d["height"], d["fx"], d["fy"], d["cx"], d["cy"], () if dist is None else dist,
+        return cls(int(d["width"]), int(d["height"]), d["fx"], d["fy"], d["cx"], d["cy"], () if dist is None else dist,
                    d.get("model", PINHOLE), source)
 
     def to_dict(self) -> dict:

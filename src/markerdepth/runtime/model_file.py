@@ -85,7 +85,9 @@ def decode_template(entry: dict, source: str) -> np.ndarray:
 
 
 def _number(v, name: str, source: str, lo: float = -math.inf, hi: float = math.inf) -> float:
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(float(v)) or not lo <= v <= hi:
+    from ..config import is_real  # the one test of "a number": not a bool, not a string
+
+    if not is_real(v) or not math.isfinite(float(v)) or not lo <= v <= hi:
         raise ModelFileError(f"{source}: {name} {v!r} is not a number in [{lo:g}, {hi:g}]")
     return float(v)
 
@@ -238,11 +240,11 @@ def _check_power_fit(pf, source: str) -> None:
         return
     if not isinstance(pf, dict):
         raise ModelFileError(f"{source}: power_fit is {type(pf).__name__}, not an object")
-    from ..analysis.baselines import CurveFit  # the one reader of a fit record (pure NumPy)
     from ..errors import InputError
+    from ..formats.fit_record import read_fit_record  # the one reader of a fit record (evaluate's too)
 
     try:
-        CurveFit.from_json({"curve": "power", **pf}, f"{source}: power_fit")
+        read_fit_record(pf, ("a", "b", "c"), f"{source}: power_fit")
     except InputError as e:
         raise ModelFileError(str(e)) from None
     if pf.get("unit", "m") not in ("m", "cm", "ft", "in", "mm"):
