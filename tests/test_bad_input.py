@@ -2,6 +2,7 @@
 labels, a camera that makes the range non-finite. Each must give the right answer or a clear
 refusal naming the input."""
 import json
+import math
 
 import cv2
 import numpy as np
@@ -591,3 +592,187 @@ def test_json_numbers_python_cannot_hold_are_refused_by_name(tmp_path):
     f.write_text('{"image": "a.jpg", "range_m": 1' + "0" * 5000 + "}\n", encoding="utf-8")
     with pytest.raises(InputError, match=r":1: cannot be read as JSON"):
         read_labels(f)
+
+
+# ---------------------------------------------------------------- round 27: the second audit
+def test_a_corrupt_frame_in_a_video_is_that_frames_error_not_the_end(tmp_path):
+    from markerdepth.formats.video import open_frames
+
+    rng = np.random.default_rng(0)
+    path = tmp_path / "v.avi"
+    vw = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 10, (96, 64))
+    for _ in range(10):
+        vw.write((rng.random((64, 96, 3)) * 255).astype(np.uint8))
+    vw.release()
+    data = bytearray(path.read_bytes())
+    starts = [i for i in range(len(data) - 3) if data[i:i + 3] == b"\xff\xd8\xff"]  # each frame's JPEG
+    assert len(starts) == 10
+    data[starts[4]:starts[4] + 400] = bytes(400)
+    bad = tmp_path / "bad.avi"
+    bad.write_bytes(bytes(data))
+    src = open_frames(bad)
+    frames = list(src)
+    assert [f.index for f in frames] == list(range(10)) and not src.ended_early
+    assert [f.index for f in frames if f.image is None] == [4] and "cannot be decoded" in frames[4].error
+    cut = tmp_path / "cut.avi"  # a truncated file: its missing tail ends the video, reported as such
+    cut.write_bytes(bytes(data[:starts[7]]))
+    src = open_frames(cut)
+    frames = list(src)
+    assert src.ended_early and [f.index for f in frames if f.image is None] == [4] and len(frames) < 10
+
+
+def test_synth_refuses_a_folder_holding_a_dataset_or_its_own_inputs(tmp_path, capsys):
+    from markerdepth.cli import main
+
+    out = tmp_path / "set"
+    out.mkdir()
+    (out / "labels.jsonl").write_text('{"image": "scene_00000.jpg", "range_m": 9.3}\n', encoding="utf-8")
+    assert main(["synth", "--out", str(out), "--n", "1"]) == 2
+    assert "already holds a dataset" in capsys.readouterr().err
+    tpl = tmp_path / "mine" / "template.png"
+    tpl.parent.mkdir()
+    cv2.imwrite(str(tpl), (np.random.default_rng(0).random((60, 80, 3)) * 255).astype(np.uint8))
+    before = tpl.read_bytes()
+    assert main(["synth", "--template", str(tpl), "--width-m", "0.4", "--height-m", "0.3", "--out", str(tpl.parent),
+                 "--n", "1"]) == 2
+    assert "is the folder of an input" in capsys.readouterr().err and tpl.read_bytes() == before
+    assert main(["synth", "--out", "", "--n", "1"]) == 2
+    assert "an empty path" in capsys.readouterr().err
+    assert main(["synth", "--out", str(tmp_path / "x"), "--n", "99999999999999999999"]) == 2
+    assert "--n" in capsys.readouterr().err and not (tmp_path / "x").exists()
+
+
+def test_a_template_with_transparent_pixels_is_refused(tmp_path):
+    from markerdepth.formats.imageio import read_template
+
+    img = np.full((40, 50, 4), 200, np.uint8)
+    img[..., 3] = 255
+    cv2.imwrite(str(tmp_path / "opaque.png"), img)
+    assert read_template(tmp_path / "opaque.png").shape == (40, 50, 3)
+    img[:5, :, 3] = 0
+    cv2.imwrite(str(tmp_path / "logo.png"), img)
+    with pytest.raises(ImageReadError, match=r"logo.png: 12.5 % of the template is transparent"):
+        read_template(tmp_path / "logo.png")
+
+
+def test_evaluate_and_track_refuse_an_output_folder_that_is_an_input_folder(tmp_path, capsys):
+    from markerdepth.cli import main
+
+    lab = tmp_path / "test" / "labels.jsonl"
+    lab.parent.mkdir()
+    lab.write_text('{"image": "a.jpg", "range_m": 1.0}\n', encoding="utf-8")
+    assert main(["evaluate", "--model", "m.onnx", "--labels", str(lab), "--out", str(lab.parent)]) == 2
+    assert "is the folder of an input" in capsys.readouterr().err
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    cv2.imwrite(str(frames / "f0.png"), np.zeros((40, 40, 3), np.uint8))
+    assert main(["track", "--model", "m.onnx", "--hfov", "62", str(frames), "--out", str(frames)]) == 2
+    assert "is the folder of an input" in capsys.readouterr().err
+    assert main(["track", "--model", "m.onnx", "--hfov", "62", str(frames), "--out", ""]) == 2
+    assert "an empty path" in capsys.readouterr().err
+    assert sorted(p.name for p in frames.iterdir()) == ["f0.png"]
+
+
+def test_train_refuses_ranges_it_cannot_render_and_absurd_worker_counts_up_front(tmp_path, capsys):
+    from markerdepth.cli import main
+    from markerdepth.formats.labels import MarkerSpec
+    from markerdepth.training.pipeline import TrainOptions, run_training
+
+    from helpers import default_template
+
+    for rng, match in (((1.0, math.inf), "range_m"), ((1e6, 1e7), "cannot place")):
+        with pytest.raises(InputError, match=match):
+            run_training(TrainOptions(template_bgr=default_template(), marker=MarkerSpec("m", 0.4, 0.3),
+                                      out_dir=tmp_path / "run", hfov_deg=62.0, range_m=rng))
+    assert not (tmp_path / "run").exists()
+    tpl = tmp_path / "t.png"
+    cv2.imwrite(str(tpl), default_template())
+    assert main(["train", "--template", str(tpl), "--width-m", "0.4", "--height-m", "0.3", "--hfov", "62",
+                 "--out", str(tmp_path / "r2"), "--workers", "100000"]) == 2
+    assert "--workers 100000" in capsys.readouterr().err
+
+
+def test_the_regressor_and_detector_api_refuse_what_they_would_misread(tmp_path):
+    from markerdepth.export.onnx_export import export_physics_model
+
+    from helpers import default_template
+
+    r = Ranger(export_physics_model(default_template(), "m", 0.4, 0.3, tmp_path / "m.onnx"), hfov_deg=62.0)
+    k = r.intrinsics(640, 480)
+    quad = np.array([[300.0, 200.0], [360.0, 200.0], [360.0, 245.0], [300.0, 245.0]])
+    good = float(r.regress(quad, k)["range_m"][0])
+    assert 0.5 < good < 10
+    for corners, intr, match in ((quad.astype(str), k, "expected numbers"), (np.ones((4, 2)), k, "has no area"),
+                                 (np.ones((4, 4)), k, r"got shape \(4, 4\)"), (quad, -k, "must be positive"),
+                                 (np.full((4, 2), np.nan), k, "finite"), (quad, k[:3], "intrinsics"),
+                                 (quad.tolist(), [True, 500.0, 320.0, 240.0], "expected numbers")):
+        with pytest.raises(InputError, match=match):
+            r.regress(corners, intr)
+    for img in (None, "frame.png", np.zeros(10, np.uint8), np.zeros((2, 3, 4, 5), np.uint8)):
+        with pytest.raises(InputError):
+            r.detect(img)
+    with pytest.raises(InputError, match="check_shape"):
+        Ranger(tmp_path / "m.onnx", hfov_deg=62.0, check_shape="no")
+    with pytest.raises(InputError, match="model: expected a model file's path"):
+        Ranger(None)
+
+
+def test_locate_refuses_impossible_or_mistyped_observations_and_flags_ranges_that_cannot_hold():
+    from markerdepth.apps.locate import Observation, locate_camera, observation_from_result, parse_room_map
+
+    room = parse_room_map({"markers": [{"name": n, "position_m": p} for n, p in
+                                       (("a", [0, 0, 1]), ("b", [4, 0, 1]), ("c", [0, 4, 1]))]})
+    res = locate_camera(room, [Observation(n, 0.1, 0.01) for n in "abc"])  # 0.1 m from markers 4 m apart
+    assert res.consistent is False and "cannot all hold" in res.notes[-1]
+    level = parse_room_map({"markers": [{"name": n, "position_m": p} for n, p in
+                                        (("a", [0, 0, 1]), ("b", [4, 0, 1]), ("c", [0, 4, 1]))], "camera_height_m": 0.0})
+    ok = locate_camera(level, [Observation("a", float(np.linalg.norm([2, 2, -1])), 0.01),  # ranges of (2, 2, 0)
+                               Observation("b", float(np.linalg.norm([-2, 2, -1])), 0.01),
+                               Observation("c", float(np.linalg.norm([2, -2, -1])), 0.01)])
+    assert ok.consistent and np.allclose(ok.position, [2, 2, 0], atol=1e-3)
+    for kw, match in ((dict(range_m=-2.0), "range_m: -2.0 must be a positive"), (dict(range_m=True), "True is not"),
+                      (dict(range_sigma_m=0.0), "range_sigma_m"), (dict(rotation=5 * np.eye(3)), "not a rotation")):
+        with pytest.raises(InputError, match=match):
+            Observation(**{"name": "a", "range_m": 2.0, "range_sigma_m": 0.02, **kw})
+    with pytest.raises(InputError, match="'a' is seen twice"):
+        locate_camera(room, [Observation("a", 2.0, 0.02)] * 2 + [Observation("b", 2.0, 0.02)])
+    with pytest.raises(InputError, match="angle_sigma_rad"):
+        locate_camera(room, [Observation(n, 3.0, 0.02) for n in "abc"], angle_sigma_rad=0.0)
+    with pytest.raises(InputError, match="found 'false' is not true or false"):
+        observation_from_result("a", {"found": "false", "range_m": 2.0})
+    with pytest.raises(InputError, match="range_m: '2.5' is not a number"):
+        observation_from_result("a", {"found": True, "range_m": "2.5"})
+
+
+def test_track_path_refuses_mistyped_or_impossible_settings():
+    from markerdepth.apps.tracking import FrameLog, track_path
+
+    log = FrameLog()
+    quad = [[100.0, 100.0], [200.0, 100.0], [200.0, 180.0], [100.0, 180.0]]
+    for i in range(5):
+        log.add(i, quad, [0.1] * 4, np.eye(3), [0.0, 0.0, 1.5])
+    intr = [500.0, 500.0, 320.0, 240.0]
+    for kw, match in ((dict(width_m=True), "width_m: True"), (dict(width_m=-0.4), "width_m: -0.4 must be"),
+                      (dict(fusion_window="31"), "fusion window"), (dict(fusion_degree=3.7), "fusion degree"),
+                      (dict(max_reject=float("nan")), "max_reject"), (dict(gates="3,4"), "gates"),
+                      (dict(rotation_window=-5), "rotation window"), (dict(intr=["500", 500, 320, 240]), "intrinsics"),
+                      (dict(intr=[500.0, 500.0, 320.0]), "intrinsics")):
+        args = {"intr": intr, "width_m": 0.4, "height_m": 0.3, **kw}
+        with pytest.raises(InputError, match=match):
+            track_path(log, args.pop("intr"), args.pop("width_m"), args.pop("height_m"), **args)
+    with pytest.raises(InputError, match="corner sigma"):
+        log.add(5, quad, [-0.1] * 4, np.eye(3), [0.0, 0.0, 1.5])
+
+
+def test_baseline_predict_gives_no_distance_where_the_curve_gives_none(tmp_path, capsys):
+    from markerdepth.cli import main
+
+    co = tmp_path / "fit.json"
+    co.write_text(json.dumps({"curve": "power", "a": 10.0, "b": -0.5, "c": -1.0, "unit": "m"}), encoding="utf-8")
+    assert main(["baseline", "predict", "--coeffs", str(co), "--json", "25", "1000000"]) == 0
+    out = capsys.readouterr()
+    assert json.loads(out.out)["distance"] == [1.0, None]  # 10 / 5 - 1, and 10 / 1000 - 1 < 0: none
+    assert "1 of 2 areas give no positive finite distance" in out.err
+    co.write_text(json.dumps({"curve": "power", "a": 10.0, "b": -0.5, "c": -1.0, "converged": False}), encoding="utf-8")
+    assert main(["baseline", "predict", "--coeffs", str(co), "100"]) == 2
+    assert "did not converge" in capsys.readouterr().err

@@ -39,13 +39,20 @@ def atomic_write_text(path, text: str) -> None:
         fh.write(text)
 
 
-def check_output_dir(path, option: str = "--out") -> Path:
+def check_output_dir(path, option: str = "--out", input_dirs=()) -> Path:
     """Make sure ``path`` is (or can become) a writable folder, before any work is done:
     created if missing, probed with a temporary file. Raises ``InputError`` naming ``option``
-    (a file in the way, no permission, a read-only disk)."""
+    (an empty path, a file in the way, no permission, a read-only disk, or one of ``input_dirs``:
+    the folders the command reads, whose files its own would replace or join)."""
     from .errors import InputError
 
+    if not os.fspath(path):
+        raise InputError(f"{option}: an empty path (give a folder; '.' for this one)")
     p = Path(path)
+    for q in input_dirs:
+        if q is not None and _same_file(p, Path(q)):
+            raise InputError(f"{option} {p}: is the folder of an input ({q}); its files would be "
+                             "overwritten or read back as inputs: choose another folder")
     if p.exists() and not p.is_dir():
         raise InputError(f"{option} {p}: exists and is not a folder, cannot write there")
     try:

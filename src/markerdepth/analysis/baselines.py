@@ -86,7 +86,11 @@ class CurveFit:
         if curve not in CURVES:
             raise InputError(f"{name}: unknown curve {curve!r} (one of {', '.join(CURVES)})")
         r = read_fit_record(obj, PARAM_NAMES[curve], name)
-        return cls(curve, r["params"], r["ci95"], r["n"], r["rmse"], True, r["unit"])
+        converged = obj.get("converged", True)  # to_json's records omit it (only converged fits are written)
+        if not isinstance(converged, bool):
+            raise InputError(f"{name}: converged {converged!r} is not true or false")
+        return cls(curve, r["params"], r["ci95"], r["n"], r["rmse"], converged, r["unit"],
+                   "" if converged else "the record says it did not converge")
 
 
 # --------------------------------------------------------------------------- checks

@@ -205,22 +205,31 @@ def capture_corners(ranger, path) -> tuple[np.ndarray, np.ndarray, str]:
     """``(corners (N, 4, 2) px, ranges (N,) m, how)`` of the face-on captures in ``path``
     (labels.jsonl): the labelled ``corners_px`` when every present line has them (the thesis
     measured its training areas by hand), otherwise the model's detector on each image
-    (captures where it finds nothing are skipped)."""
+    (captures where it finds nothing, or whose image cannot be read, are skipped: the fit uses the
+    rest, and ``how`` counts the unreadable)."""
     recs = [r for r in read_labels(path, require_range=True) if not r.absent]
     if not recs:
         raise InputError(f"{path}: no captures with a range")
     corners = [_label_corners(r) for r in recs]
     if all(c is not None for c in corners):
         return np.stack(corners), np.array([r.range_m for r in recs]), "labelled corners_px"
-    found, dists = [], []
+    found, dists, unreadable = [], [], []
     for r in recs:
-        det = ranger.detect(read_image(r.image, gray=not ranger.wants_colour))
+        try:
+            img = read_image(r.image, gray=not ranger.wants_colour)
+        except MarkerDepthError as e:  # one broken capture among 40 costs that capture, not the evaluation
+            unreadable.append(str(e))
+            continue
+        det = ranger.detect(img)
         if det.found:
             found.append(np.asarray(det.corners, dtype=np.float64))
             dists.append(r.range_m)
     if not found:
-        raise InputError(f"{path}: the detector found the marker in none of the captures")
-    return np.stack(found), np.array(dists), "detector on the capture images"
+        why = f" ({len(unreadable)} unreadable: {unreadable[0]})" if unreadable else ""
+        raise InputError(f"{path}: the detector found the marker in none of the captures{why}")
+    how = "detector on the capture images" + (f", {len(unreadable)} unreadable skipped (first: {unreadable[0]})"
+                                              if unreadable else "")
+    return np.stack(found), np.array(dists), how
 
 
 def baseline_fits(ranger, fit_baseline, area: str) -> tuple[dict, dict]:

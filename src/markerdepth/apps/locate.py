@@ -186,22 +186,43 @@ class Observation:
     direction: np.ndarray | None = None  # (3,) unit, marker centre in the camera frame
     rotation: np.ndarray | None = None  # (3, 3) marker -> camera (internal marker frame)
 
+    def __post_init__(self):  # checked when made: a range of -2 m or True is no observation
+        where = f"observation {self.name!r}"
+        if not isinstance(self.name, str) or not self.name:
+            raise InputError(f"observation: name {self.name!r} is not a marker name")
+        self.range_m = real(self.range_m, f"{where}: range_m", positive=True)
+        self.range_sigma_m = real(self.range_sigma_m, f"{where}: range_sigma_m", positive=True)
+        if self.direction is not None:
+            d = reals(self.direction, f"{where}: direction", shape=(3,))
+            if abs(float(np.linalg.norm(d)) - 1.0) > 1e-3:
+                raise InputError(f"{where}: direction is not a unit vector")
+            self.direction = d
+        if self.rotation is not None:
+            R = reals(self.rotation, f"{where}: rotation", shape=(3, 3))
+            if not np.allclose(R.T @ R, np.eye(3), atol=1e-3) or np.linalg.det(R) < 0:
+                raise InputError(f"{where}: rotation is not a rotation matrix (orthonormal, det +1)")
+            self.rotation = R
+
 
 def observation_from_result(name: str, result: dict) -> Observation | None:
     """An ``Observation`` from a runtime result (a ``RangeResult`` or its dict, as the results
     files hold it), or None when the marker was not found."""
-    if not result.get("found") or result.get("range_m") is None:
+    found = result.get("found")
+    if not isinstance(found, bool):  # "false" is a string, and truthy: never guess
+        raise InputError(f"{name}: found {found!r} is not true or false")
+    if not found or result.get("range_m") is None:
         return None
-    rng = float(result["range_m"])
+    rng = real(result["range_m"], f"{name}: range_m", positive=True)
     sig = result.get("range_sigma_m")
-    sig = float(sig) if sig is not None and float(sig) > 0 else 0.02 * rng
+    sig = real(sig, f"{name}: range_sigma_m") if sig is not None else 0.0
+    sig = sig if sig > 0 else 0.02 * rng
     direction = rotation = None
     if result.get("position_m") is not None:
-        v = np.asarray(result["position_m"], dtype=np.float64)
-        if v.shape == (3,) and np.linalg.norm(v) > 0:
+        v = reals(result["position_m"], f"{name}: position_m", shape=(3,))
+        if np.linalg.norm(v) > 0:
             direction = v / np.linalg.norm(v)
     if result.get("rotation") is not None:
-        rotation = np.asarray(result["rotation"], dtype=np.float64).reshape(3, 3)
+        rotation = reals(result["rotation"], f"{name}: rotation", shape=(3, 3))
     return Observation(name, rng, max(sig, 1e-4 * rng), direction, rotation)
 
 
@@ -424,6 +445,11 @@ def locate_from_ranges(room: RoomMap, obs, use_bearings: bool = True,
         full.consistent = False
         full.notes.append(f"the markers disagree (chi2 {full.chi2:.1f} on {full.dof} dof) and no single "
                           "marker explains it; the position uses all of them")
+    elif full.chi2 > chi2_ppf(p_chi2, 1):
+        # no redundancy, yet the ranges do not meet: no point is at all of them (0.1 m from markers 4 m apart)
+        full.consistent = False
+        full.notes.append(f"the ranges cannot all hold (chi2 {full.chi2:.1f} with no redundancy): no point is at "
+                          "these ranges from every marker; the position is the closest compromise")
     else:
         full.notes.append("no redundancy: three ranges fit exactly, a wrong marker cannot be detected")
     return full
@@ -478,7 +504,19 @@ def locate_camera(room: RoomMap, observations, use_bearings: bool = True,
     Three or more markers: ``locate_from_ranges``. One or two markers: the full pose from
     those of known orientation (fused). Otherwise ``InputError`` saying what is missing.
     """
+    if not isinstance(room, RoomMap):
+        raise InputError(f"room: expected a RoomMap (read_room_map), got {type(room).__name__}")
     obs = [o for o in observations if o is not None]
+    bad = [type(o).__name__ for o in obs if not isinstance(o, Observation)]
+    if bad:
+        raise InputError(f"observations: expected Observation (observation_from_result), got {bad[0]}")
+    _match(room, obs)  # a marker the map does not know: named first
+    names = [o.name for o in obs]
+    twice = sorted({n for n in names if names.count(n) > 1})
+    if twice:
+        raise InputError(f"observations: marker {twice[0]!r} is seen twice; one observation a marker")
+    angle_sigma_rad = real(angle_sigma_rad, "angle_sigma_rad", positive=True)
+    rot_sigma_rad = real(rot_sigma_rad, "rot_sigma_rad", positive=True)
     if len(obs) >= 3:
         return locate_from_ranges(room, obs, use_bearings, angle_sigma_rad)
     markers = _match(room, obs)

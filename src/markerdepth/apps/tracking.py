@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..config import is_real, real, reals
 from ..errors import InputError, MarkerDepthError
 from ..geometry.planar import side_lengths
 from .pose_fusion import DEFAULT_DEGREE, DEFAULT_WINDOW, fuse_poses
@@ -68,12 +69,17 @@ class FrameLog:
         the runtime's pose ``R (3, 3)``, ``t (3,)``; or no corners and ``status`` saying why
         (``kind``: its kind, e.g. ``"unreadable"``; default the status itself)."""
         found = ideal_corners is not None and not status
-        self.frames.append(int(frame))
-        self.corners.append(np.asarray(ideal_corners, float).reshape(4, 2) if found else np.full((4, 2), np.nan))
-        cs = np.full(4, np.nan) if corner_sigma is None or not found else np.asarray(corner_sigma, float).reshape(4)
-        self.corner_sigma.append(cs)
-        self.R.append(np.asarray(R, float).reshape(3, 3) if found and R is not None else np.full((3, 3), np.nan))
-        self.t.append(np.asarray(t, float).reshape(3) if found and t is not None else np.full(3, np.nan))
+        where = f"frame {frame}"
+        if found:  # typed as they come (a bool, a string or a negative sigma is no measurement)
+            corners = reals(ideal_corners, f"{where}: corners", shape=(4, 2))
+            cs = np.full(4, np.nan) if corner_sigma is None else reals(corner_sigma, f"{where}: corner sigma").reshape(-1)
+            if cs.shape != (4,) or np.any(cs < 0):
+                raise InputError(f"{where}: corner sigma: expected 4 non-negative numbers, got {corner_sigma!r}")
+        self.frames.append(_whole(frame, "frame", 0) if found else int(frame))
+        self.corners.append(corners if found else np.full((4, 2), np.nan))
+        self.corner_sigma.append(cs if found else np.full(4, np.nan))
+        self.R.append(reals(R, f"{where}: R", shape=(3, 3)) if found and R is not None else np.full((3, 3), np.nan))
+        self.t.append(reals(t, f"{where}: t", shape=(3,)) if found and t is not None else np.full(3, np.nan))
         self.status.append("" if found else (status or "marker not found"))
         self.kinds.append("" if found else (kind or self.status[-1]))
 
@@ -225,15 +231,42 @@ class TrackResult:
         return out
 
 
-def _check(fusion: str, mode: str, window: int, degree: int):
+def _whole(v, name: str, lo: int, hi: int | None = None) -> int:
+    """``v`` as an integer in ``lo .. hi``: not a bool, a string or 3.7 (which ``int()`` would truncate)."""
+    if not is_real(v) or not float(v).is_integer() or v < lo or (hi is not None and v > hi):
+        raise InputError(f"{name}: {v!r} is not a whole number of at least {lo}" + (f" and at most {hi}" if hi else ""))
+    return int(v)
+
+
+def _check(fusion: str, mode: str, window, degree):
     if fusion not in FUSIONS:
         raise InputError(f"fusion: {fusion!r} is not one of {', '.join(FUSIONS)}")
     if mode not in ("camera", "object"):
         raise InputError(f"mode: {mode!r} is not 'camera' or 'object'")
-    if int(window) < 3:
-        raise InputError(f"fusion window: {window} must be at least 3 frames")
-    if not 0 <= int(degree) <= 3:
-        raise InputError(f"fusion degree: {degree} must be 0-3")
+    _whole(window, "fusion window (frames)", 3)
+    _whole(degree, "fusion degree", 0, 3)
+
+
+def _check_path_args(intr, width_m, height_m, gates, max_reject, window, sigma_floor, rotation_window):
+    """``track_path``'s numbers, checked before any work: the marker's size positive, the camera
+    four finite numbers with positive focal lengths, the gates positive, the rejected share in
+    [0, 1), the per-frame method's window and rotation window whole numbers, its sigma floor >= 0."""
+    k = reals(intr, "intrinsics (fx, fy, cx, cy)", shape=(4,))
+    if k[0] <= 0 or k[1] <= 0:
+        raise InputError("intrinsics: the focal lengths fx, fy must be positive")
+    real(width_m, "width_m", positive=True)
+    real(height_m, "height_m", positive=True)
+    if gates is not None:
+        g = reals(list(gates) if isinstance(gates, tuple) else gates, "gates (sigmas)")
+        if g.ndim != 1 or g.size == 0 or np.any(g <= 0):
+            raise InputError(f"gates: expected positive numbers of sigmas, got {gates!r}")
+    mr = real(max_reject, "max_reject")
+    if not 0 <= mr < 1:
+        raise InputError(f"max_reject: {max_reject!r} is not a share in [0, 1)")
+    _whole(window, "window (frames)", 1)
+    if real(sigma_floor, "sigma_floor") < 0:
+        raise InputError(f"sigma_floor: {sigma_floor!r} must not be negative")
+    _whole(rotation_window, "rotation window (frames)", 0)
 
 
 def _smooth(f, p, inlier, smooth: str, sigma):
@@ -280,6 +313,7 @@ def track_path(log: FrameLog, intr, width_m: float, height_m: float, *, mode: st
     floor (fraction of the distance) and rotation averaging (``fusion="none"`` only).
     """
     _check(fusion, mode, fusion_window, fusion_degree)
+    _check_path_args(intr, width_m, height_m, gates, max_reject, window, sigma_floor, rotation_window)
     if len(log) == 0:
         raise InputError("track_path: no frames")
     if fusion == "window":

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -117,13 +118,20 @@ def run_predict(args) -> int:
         areas += _areas_from_csv(args.table)
     if not areas:
         raise InputError("baseline predict: give areas on the command line or --table CSV")
-    dist = fit.predict(areas)
+    with np.errstate(all="ignore"):
+        dist = fit.predict(areas)
+    # a distance is positive and finite, or none: a curve evaluated beyond its data (a negative
+    # power-fit distance, a rational fit's pole) gives no guess
+    ok = np.isfinite(dist) & (dist > 0)
     if args.json:
         print(json.dumps({"unit": fit.unit, "area_px": [float(a) for a in areas],
-                          "distance": [float(d) for d in dist]}, allow_nan=False))
+                          "distance": [float(d) if g else None for d, g in zip(dist, ok)]}, allow_nan=False))
     else:
-        for a, d in zip(areas, dist):
-            print(f"{a:g} {d:.4f}")
+        for a, d, g in zip(areas, dist, ok):
+            print(f"{a:g} {d:.4f}" if g else f"{a:g} n/a")
+    if not ok.all():
+        print(f"markerdepth baseline: {int((~ok).sum())} of {len(areas)} areas give no positive finite distance "
+              "on this curve (n/a): outside the range of areas it was fitted on", file=sys.stderr)
     return 0
 
 

@@ -130,7 +130,7 @@ def run_board(args):
     if not args.inputs:
         raise InputError("--board: give the photos of the board (files and/or folders)")
     board = board_from_args(args)
-    paths = expand_image_inputs(args.inputs)
+    paths = expand_image_inputs(args.inputs, keep_missing=True)  # a missing photo is one of the rejected, listed
     if not paths:
         raise InputError(f"no images in {', '.join(args.inputs)}")
     limits = BoardLimits() if args.max_rms is None else BoardLimits(max_rms_px=args.max_rms)

@@ -51,7 +51,10 @@ def run(args) -> int:
     from ..analysis import report
     from ..atomic import check_output_dir
 
-    check_output_dir(args.out)
+    from pathlib import Path
+
+    # the report's files (est_vs_actual.png, ...) must not land among the labelled images
+    check_output_dir(args.out, input_dirs=[Path(f).parent for f in (args.labels, args.fit_baseline) if f])
 
     if args.tables:
         if args.model or args.labels:

@@ -11,6 +11,8 @@ from ..errors import InputError
 from ..geometry.camera import check_hfov, parse_image_size
 from . import _args
 
+MAX_SCENES = 10_000_000  # about 300 GB of 640 x 480 JPEGs
+
 ASSETS = Path(__file__).resolve().parent.parent / "assets"
 
 EPILOG = """\
@@ -118,11 +120,11 @@ def build_config(args):
 
 
 def run(args) -> int:
-    if args.n < 1:
-        raise InputError(f"--n: {args.n} must be at least 1")
+    if not 1 <= args.n <= MAX_SCENES:  # scene names, memory of the labels and the disk all assume fewer
+        raise InputError(f"--n: {args.n} must be 1 to {MAX_SCENES:,} scenes")
     path, marker = _marker_inputs(args)
     from ..atomic import check_output_dir
-    from ..formats.imageio import read_image
+    from ..formats.imageio import read_template
 
     try:  # the train extra; imported here so the CLI itself stays torch-free
         import torch
@@ -131,8 +133,14 @@ def run(args) -> int:
         from markerdepth.data_gen.render import SceneRenderer
     except ImportError as e:
         raise InputError(f"synth needs the 'train' extra (pip install 'markerdepth[train]'): {e}") from None
-    check_output_dir(args.out)
-    template = read_image(path, gray=False)
+    # synth writes template.png and scenes: never into the template's or the backgrounds' folder
+    out = check_output_dir(args.out, input_dirs=[Path(path).parent, args.backgrounds])
+    old = sorted(out.glob("scene_*.jpg"))
+    if (out / "labels.jsonl").exists() or old:
+        # new scenes over an old dataset's, then an interrupt: the old labels would describe new images
+        raise InputError(f"--out {out}: already holds a dataset ({'labels.jsonl, ' if (out / 'labels.jsonl').exists() else ''}"
+                         f"{len(old)} scene files); choose an empty folder or remove them first")
+    template = read_template(path)
     cfg = build_config(args)
 
     from ..progress import Progress

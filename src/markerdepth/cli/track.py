@@ -186,7 +186,10 @@ def run(args) -> int:
     from ..runtime.ranger import Ranger
 
     gates = _checked_options(args)
-    out = check_output_dir(args.out)
+    from pathlib import Path
+
+    # trajectory.png written among the frames would be read back as a frame by the next run
+    out = check_output_dir(args.out, input_dirs=[args.input] if Path(args.input).is_dir() else [])
     if out.exists() and not out.is_dir():
         raise InputError(f"--out: {out} exists and is not a folder")
     src = open_frames(args.input, max_frames=args.max_frames)

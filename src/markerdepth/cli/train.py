@@ -9,6 +9,8 @@ from ..errors import InputError
 from ._camera import add_camera_args, camera_from_args
 from . import _args
 
+MAX_WORKERS = 64
+
 HELP = """Train the learned detector (a proposer network on 320x240 scenes and a patch network
 that sharpens its corners), render synthetic scenes of the marker, run that detector on them,
 train the range regressor (physics-started MLP with uncertainty), validate on held-out scenes
@@ -81,13 +83,13 @@ def register(sub) -> None:
 
 def run(args) -> int:
     from ..atomic import check_output_dir
-    from ..formats.imageio import read_image
+    from ..formats.imageio import read_template
     from ..formats.labels import make_marker_spec
     from ..geometry.camera import check_hfov, parse_image_size
     from ..progress import Progress
 
     check_output_dir(args.out)  # before 13 minutes of training, not after
-    template = read_image(args.template, gray=False)
+    template = read_template(args.template)
     marker = make_marker_spec(args.name or Path(args.template).stem, args.width_m, args.height_m)
     if args.hfov is not None:
         check_hfov(args.hfov)
@@ -106,8 +108,8 @@ def run(args) -> int:
                          "give fewer than 20 training steps (32 scenes each); raise one of them")
     if args.epochs < 1:
         raise InputError(f"--epochs {args.epochs}: must be at least 1")
-    if args.workers < 1:
-        raise InputError(f"--workers {args.workers}: must be at least 1")
+    if not 1 <= args.workers <= MAX_WORKERS:
+        raise InputError(f"--workers {args.workers}: must be 1 to {MAX_WORKERS} (processes, each with its own memory)")
     if not 0 <= args.max_view_angle < 90:
         raise InputError(f"--max-view-angle {args.max_view_angle}: must be in [0, 90) degrees")
     if not 0 <= args.max_roll <= 180:

@@ -188,6 +188,27 @@ def _jpeg_size(data: np.ndarray) -> tuple[int, int] | None:
 
 def read_image(path, gray: bool = True) -> np.ndarray:
     """Read an image file (grey uint8 by default); raise ``ImageReadError`` saying why not."""
+    img = _decode(path)
+    return to_gray_u8(img, str(path)) if gray else to_bgr_u8(img, str(path))
+
+
+def read_template(path) -> np.ndarray:
+    """A marker's template image as BGR uint8 (:func:`read_image`), refused when it has
+    transparent pixels: its alpha would be dropped and the hidden colour under it learned as the
+    marker (a logo on a transparent background has no known outline). ``ImageReadError``."""
+    img = _decode(path)
+    if img.ndim == 3 and img.shape[2] == 4:
+        alpha = img[:, :, 3]
+        opaque = {np.dtype(np.uint8): 255, np.dtype(np.uint16): 65535}.get(alpha.dtype, 1.0)
+        share = float(np.mean(alpha < opaque))
+        if share > 0:
+            raise ImageReadError(f"{path}: {100 * share:.1f} % of the template is transparent (alpha); a template "
+                                 "is the marker's whole rectangle as it looks: flatten it onto the real background first")
+    return to_bgr_u8(img, str(path))
+
+
+def _decode(path) -> np.ndarray:
+    """An image file decoded as stored (any depth, alpha kept), its size checked first."""
     p = Path(path)
     if p.is_dir():
         try:
@@ -210,4 +231,4 @@ def read_image(path, gray: bool = True) -> np.ndarray:
         raise ImageReadError(f"{p}: not a readable image (unknown format, truncated or corrupt)")
     if img.shape[0] * img.shape[1] > MAX_PIXELS:
         raise ImageReadError(f"{p}: image is {img.shape[1]}x{img.shape[0]} px, above the {MAX_PIXELS // 1_000_000} MP limit")
-    return to_gray_u8(img, str(p)) if gray else to_bgr_u8(img, str(p))
+    return img

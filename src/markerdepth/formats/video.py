@@ -110,11 +110,24 @@ class FrameSource:
         if not cap.isOpened():
             raise InputError(f"{self.path}: cannot open as a video")
         try:
-            i = 0
+            i, pending = 0, []
             while not self._limit(i):
                 ok, img = cap.read()
                 if not ok or img is None:
-                    return  # end of stream, or a truncated file: ended_early tells which
+                    # a frame that does not decode, before the frame count the container gives: held back;
+                    # when a good frame follows, it was one corrupt frame (that frame's error, reading went
+                    # on); when the stream ends first (past the count, or MAX_BAD_RUN in a row: a truncated
+                    # file), they were the missing tail: ended_early tells it
+                    if self.expected is None or i >= self.expected or len(pending) >= MAX_BAD_RUN:
+                        return
+                    pending.append(i)
+                    i += 1
+                    continue
+                for k in pending:
+                    self.n_read += 1
+                    yield Frame(k, f"{self.path.name}#{k:06d}", None,
+                                f"{self.path.name}#{k:06d}: the frame cannot be decoded (corrupt data in the video)")
+                pending = []
                 self.n_read += 1
                 if img.ndim == 2:
                     img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
@@ -122,6 +135,9 @@ class FrameSource:
                 i += 1
         finally:
             cap.release()
+
+
+MAX_BAD_RUN = 25  # undecodable frames in a row after which a video is taken as ended (truncated)
 
 
 def open_frames(path, max_frames: int | None = None) -> FrameSource:

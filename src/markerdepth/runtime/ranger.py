@@ -23,7 +23,7 @@ from ..detect.refine import QuadRefiner, RefineConfig
 from ..errors import InputError, MarkerDepthError
 from ..formats.imageio import MAX_PIXELS, read_image, to_bgr_u8, to_gray_u8
 from ..geometry.camera import Camera, check_hfov, load_camera_file
-from ..geometry.planar import edge_lengths, rigid_shape_residual
+from ..geometry.planar import NEXT_CORNER, edge_lengths, rigid_shape_residual
 from ..geometry.uncertainty import N_PERTURBED, corner_sigmas, perturbed_corners, propagated_variance
 from .model_file import load_model
 from .threads import limit_threads
@@ -131,7 +131,11 @@ class Ranger:
                  check_shape: bool = True):
         import cv2
 
-        self.check_shape = bool(check_shape)
+        if not isinstance(check_shape, bool):
+            raise InputError(f"check_shape: {check_shape!r} is not True or False")
+        if not isinstance(model_path, (str, os.PathLike)):
+            raise InputError(f"model: expected a model file's path, got {type(model_path).__name__}")
+        self.check_shape = check_shape
         self.thread_pools = limit_threads(threads)  # OpenCV and NumPy's BLAS; ONNX Runtime's per session
         if camera is not None and hfov_deg is not None:
             raise InputError("give a camera (file) or an angle of view (--hfov), not both")
@@ -234,6 +238,25 @@ class Ranger:
             return None
         return cam if cam is not None and cam.has_distortion else None
 
+    def _frame(self, image, name: str) -> np.ndarray:
+        """An image array as the detector takes it (BGR uint8 for the learned one, else grey),
+        checked: an array at all, of 2 or 3 dimensions, at most ``MAX_PIXELS`` (as files are),
+        at least ``MIN_LEARNED_SIDE`` px a side for the learned detector; errors name ``name``."""
+        if isinstance(image, (str, bytes, Path)) or image is None:
+            raise InputError(f"{name}: expected an image array, got {type(image).__name__} (range() reads files)")
+        arr = np.asarray(image)
+        if arr.ndim not in (2, 3):
+            raise InputError(f"{name}: expected an (H, W) or (H, W, C) image array, got shape {arr.shape}")
+        if arr.shape[0] * arr.shape[1] > MAX_PIXELS:  # as a file of this size is, before any conversion
+            raise InputError(f"{name}: {arr.shape[1]}x{arr.shape[0]} px is above the {MAX_PIXELS // 1_000_000} MP limit")
+        colour = self.wants_colour
+        ready = arr.dtype == np.uint8 and (arr.ndim == 3 and arr.shape[2] == 3 if colour else arr.ndim == 2)
+        img = arr if ready else (to_bgr_u8 if colour else to_gray_u8)(arr, name)
+        if self.learned is not None and min(img.shape[:2]) < MIN_LEARNED_SIDE:  # named here: the detector knows no name
+            raise InputError(f"{name}: {img.shape[1]}x{img.shape[0]} px is too small for the learned detector "
+                             f"(at least {MIN_LEARNED_SIDE} px a side)")
+        return img
+
     def detect(self, image) -> Detection:
         """Detect the marker in a grey or BGR array (tracking hint first, if set).
         ``Detection.ideal_corners`` holds the corners in the ideal camera's pixels. A quad that is
@@ -241,10 +264,11 @@ class Ranger:
         detector gave it (the learned one applies it itself, among each candidate's gates, on the
         quad its gates judged: before a polish, which must not carry a wrong fit past it)."""
         img = np.asarray(image)
+        if not (img.dtype == np.uint8 and img.ndim in (2, 3) and (img.ndim == 2 or img.shape[2] == 3)
+                and min(img.shape[:2]) >= MIN_LEARNED_SIDE):
+            img = self._frame(image, "image")  # odd arrays checked and converted (a uint8 frame passes as it is)
         size = (img.shape[1], img.shape[0])
         if self.learned is not None:
-            if not (img.dtype == np.uint8 and (img.ndim == 2 or (img.ndim == 3 and img.shape[2] == 3))):
-                img = to_bgr_u8(img)
             return self.learned.detect(np.ascontiguousarray(img), hint=self._hint, lens=self._lens(*size))
         det = self._detect_classical(img)
         if det.found:  # keypoints and ECC on the raw frame; the geometry wants ideal px
@@ -287,9 +311,22 @@ class Ranger:
                 f"(limit {limit:.1f})")
 
     def regress(self, corners, intrinsics) -> dict:
-        """Run the ONNX model. corners: (N, 4, 2) px; intrinsics: (N, 4). Returns (N,...) arrays."""
-        c = np.asarray(corners, np.float32).reshape(-1, 4, 2)
-        k = np.asarray(intrinsics, np.float32).reshape(-1, 4)
+        """Run the ONNX model. corners: (N, 4, 2) (or one (4, 2)) px; intrinsics: (N, 4) (or one
+        (4,)) ``fx, fy, cx, cy``. Returns (N,...) arrays. Refused (``InputError``): other shapes,
+        anything but finite real numbers, a focal length that is not positive, a quad of no area."""
+        c = reals(corners, "regress: corners")
+        k = reals(intrinsics, "regress: intrinsics")
+        if c.shape[-2:] != (4, 2) or c.ndim not in (2, 3):
+            raise InputError(f"regress: corners: expected (N, 4, 2) or (4, 2), got shape {c.shape}")
+        if k.shape[-1:] != (4,) or k.ndim not in (1, 2):
+            raise InputError(f"regress: intrinsics: expected (N, 4) or (4,), got shape {k.shape}")
+        c, k = c.reshape(-1, 4, 2), k.reshape(-1, 4)
+        if np.any(k[:, :2] <= 0):
+            raise InputError("regress: intrinsics: the focal lengths fx, fy must be positive")
+        area = 0.5 * np.abs(np.sum(c[:, :, 0] * c[:, NEXT_CORNER, 1] - c[:, NEXT_CORNER, 0] * c[:, :, 1], axis=1))
+        if np.any(area < 1e-6):
+            raise InputError(f"regress: corners: quad {int(np.flatnonzero(area < 1e-6)[0])} has no area")
+        c, k = c.astype(np.float32), k.astype(np.float32)
         if len(c) != len(k):
             raise InputError(f"regress: {len(c)} corner sets but {len(k)} intrinsics rows")
         if len(c) == 0:  # never fed to the graph: a batch of 0 fails on some runtimes (ORT 1.17, Node)
@@ -307,20 +344,12 @@ class Ranger:
         an ``error`` entry and goes on.
         """
         t0 = time.perf_counter()
-        colour = self.wants_colour
         if isinstance(image, (str, Path)):
             name = name if name is not None else str(image)
-            img = read_image(image, gray=not colour)
+            img = self._frame(read_image(image, gray=not self.wants_colour), name)
         else:
-            arr = np.asarray(image)
-            if arr.ndim >= 2 and arr.shape[0] * arr.shape[1] > MAX_PIXELS:  # as a file of this size is, before work
-                raise InputError(f"{name or 'image'}: {arr.shape[1]}x{arr.shape[0]} px is above the "
-                                 f"{MAX_PIXELS // 1_000_000} MP limit")
-            img = (to_bgr_u8 if colour else to_gray_u8)(arr, name or "image")
+            img = self._frame(image, name or "image")
         h, w = img.shape[:2]
-        if self.learned is not None and min(w, h) < MIN_LEARNED_SIDE:  # named here: the detector knows no name
-            raise InputError(f"{name or 'image'}: {w}x{h} px is too small for the learned detector "
-                             f"(at least {MIN_LEARNED_SIDE} px a side)")
         det = self.detect(img)
         if not det.found:
             return empty_result(name, ms=round((time.perf_counter() - t0) * 1000, 2), reason=det.reason)
