@@ -121,6 +121,16 @@ def check_config(cfg: SceneConfig) -> SceneConfig:
     return cfg
 
 
+def probe_config(template_bgr, width_m: float, height_m: float, config: SceneConfig, seed: int = 0) -> None:
+    """Check ``config`` completely in this process: its settings, and one scene drawn (a marker
+    that cannot be placed at its ranges is refused), without the background photos (read once
+    elsewhere). Called before a pool of workers starts from ``config``: a worker's start that fails
+    is respawned by the pool forever. ``InputError`` naming the problem."""
+    from dataclasses import replace
+
+    SceneRenderer(template_bgr, width_m, height_m, replace(config, background_dir=None), seed).render_index(0)
+
+
 def _as_bgr_template(template) -> np.ndarray:
     if not isinstance(template, np.ndarray) or template.dtype != np.uint8:
         raise InputError("template: expected a uint8 image array (H, W) or (H, W, 3|4)")

@@ -298,7 +298,7 @@ def test_an_8bit_frame_copied_into_16_bits_is_not_darkened():
     ("view_angle_deg", True, "view_angle_deg: True is not a number"),
     ("view_angle_deg", "10", "view_angle_deg: '10' is not a number"),
     ("fx", "532.5", "fx: '532.5' is not a number"), ("fx", -5.0, "fx: -5.0 must be a positive"),
-    ("width", "640", "width '640' is not a positive integer"),
+    ("width", "640", "width .*'640' is not a whole number"),
     ("corners_px", "[[1,2],[3,4],[5,6],[7,8]]", "corners_px"), ("corners_px", [[1, 2], [3, 4], [5, 6]], "4 x 2"),
     ("corners_px", [[1, 2], [3, True], [5, 6], [7, 8]], "corners_px"), ("dist", "0.1", "dist '0.1'"),
     ("dist", [0.1, "0"], "dist")])
@@ -621,9 +621,14 @@ def test_a_corrupt_frame_in_a_video_is_that_frames_error_not_the_end(tmp_path):
     assert src.ended_early and [f.index for f in frames if f.image is None] == [4] and len(frames) < 10
 
 
-def test_synth_refuses_a_folder_holding_a_dataset_or_its_own_inputs(tmp_path, capsys):
+def _no_work(*_a, **_k):
+    raise AssertionError("the work started: the bad argument was not refused up front")
+
+
+def test_synth_refuses_a_folder_holding_a_dataset_or_its_own_inputs(tmp_path, capsys, monkeypatch):
     from markerdepth.cli import main
 
+    monkeypatch.setattr("markerdepth.data_gen.dataset.write_synth_dataset", _no_work)  # a revert fails, not renders
     out = tmp_path / "set"
     out.mkdir()
     (out / "labels.jsonl").write_text('{"image": "scene_00000.jpg", "range_m": 9.3}\n', encoding="utf-8")
@@ -651,8 +656,12 @@ def test_a_template_with_transparent_pixels_is_refused(tmp_path):
     assert read_template(tmp_path / "opaque.png").shape == (40, 50, 3)
     img[:5, :, 3] = 0
     cv2.imwrite(str(tmp_path / "logo.png"), img)
-    with pytest.raises(ImageReadError, match=r"logo.png: 12.5 % of the template is transparent"):
+    with pytest.raises(ImageReadError, match=r"logo.png: 250 of its 2000 pixels \(12 %\) are transparent"):
         read_template(tmp_path / "logo.png")
+    deep = np.zeros((40, 50, 4), np.uint16)  # a 16-bit PNG whose alpha holds 8-bit values: opaque at 255
+    deep[..., :3], deep[..., 3] = 30000, 255
+    cv2.imwrite(str(tmp_path / "deep.png"), deep)
+    assert read_template(tmp_path / "deep.png").shape == (40, 50, 3)
 
 
 def test_evaluate_and_track_refuse_an_output_folder_that_is_an_input_folder(tmp_path, capsys):
@@ -673,18 +682,29 @@ def test_evaluate_and_track_refuse_an_output_folder_that_is_an_input_folder(tmp_
     assert sorted(p.name for p in frames.iterdir()) == ["f0.png"]
 
 
-def test_train_refuses_ranges_it_cannot_render_and_absurd_worker_counts_up_front(tmp_path, capsys):
+def test_train_refuses_ranges_it_cannot_render_and_absurd_worker_counts_up_front(tmp_path, capsys, monkeypatch):
     from markerdepth.cli import main
     from markerdepth.formats.labels import MarkerSpec
+    from markerdepth.training import detector_nets
     from markerdepth.training.pipeline import TrainOptions, run_training
 
     from helpers import default_template
 
+    class NoPool:  # a worker pool started from a bad configuration respawns its workers forever: never start one
+        def Pool(self, *a, **k):
+            _no_work()
+
+    monkeypatch.setattr(detector_nets.mp, "get_context", lambda *_: NoPool())
     for rng, match in (((1.0, math.inf), "range_m"), ((1e6, 1e7), "cannot place")):
         with pytest.raises(InputError, match=match):
             run_training(TrainOptions(template_bgr=default_template(), marker=MarkerSpec("m", 0.4, 0.3),
                                       out_dir=tmp_path / "run", hfov_deg=62.0, range_m=rng))
+    # the proposer's own scenes (hfov spread by 25 %: 0.9 deg from 1.2) are checked before its pool starts too
+    with pytest.raises(InputError, match="hfov_deg"):
+        run_training(TrainOptions(template_bgr=default_template(), marker=MarkerSpec("m", 0.4, 0.3),
+                                  out_dir=tmp_path / "run", hfov_deg=1.2, range_m=(30.0, 60.0)))
     assert not (tmp_path / "run").exists()
+    monkeypatch.setattr("markerdepth.training.pipeline.run_training", _no_work)  # a revert fails, not spawns
     tpl = tmp_path / "t.png"
     cv2.imwrite(str(tpl), default_template())
     assert main(["train", "--template", str(tpl), "--width-m", "0.4", "--height-m", "0.3", "--hfov", "62",

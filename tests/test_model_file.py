@@ -141,7 +141,7 @@ def test_a_model_whose_weights_changed_is_refused(tmp_path):
     ([1, 2, 3], "power_fit is list"), ({"a": "x", "b": -0.5, "c": 0.0}, "power_fit: a: 'x' is not a number"),
     ({"a": 1.0, "b": True, "c": 0.0}, "power_fit: b: True"), ({"a": 1.0, "b": -0.5, "c": 0.0, "unit": "parsec"},
                                                             "power_fit.unit 'parsec'"),
-    ({"a": 1.0, "b": -0.5, "c": 0.0, "n": "x"}, "n 'x' is not a count"),
+    ({"a": 1.0, "b": -0.5, "c": 0.0, "n": "x"}, "n \\(a count\\): 'x' is not a whole number"),
     ({"a": 1.0, "b": -0.5, "c": 0.0, "rmse": "0.5"}, "rmse: '0.5' is not a number"),
     ({"a": 1.0, "b": -0.5, "c": 0.0, "ci95": [1, 2]}, "ci95 is list")])
 def test_a_malformed_power_fit_is_refused_at_load(power_fit, msg):

@@ -110,6 +110,9 @@ def synthetic_detections(template_bgr: np.ndarray, width_m: float, height_m: flo
                          det_cfg: DetectorConfig | str | Path, workers: int = 2, progress=None) -> DetectionSet:
     """Render ``n`` scenes (``SceneRenderer.render_index(i)``), detect (``make_detect``), collect
     the found ones."""
+    from markerdepth.data_gen.render import probe_config
+
+    probe_config(template_bgr, width_m, height_m, config, seed)  # here, not in the workers' start (respawned forever)
     args = (template_bgr, width_m, height_m, config, seed, det_cfg if isinstance(det_cfg, DetectorConfig)
             else str(det_cfg))
     results = []

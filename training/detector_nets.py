@@ -89,6 +89,9 @@ def render_scenes(template_bgr, width_m: float, height_m: float, config, n: int,
     """Render ``n`` scenes of ``config`` (whose ``image_size`` is the working size) into memory;
     with ``store`` (a path), into a ``.npy`` file there, memory-mapped (another process can then
     read the same images: :class:`PatchTraining`)."""
+    from markerdepth.data_gen.render import probe_config
+
+    probe_config(template_bgr, width_m, height_m, config, seed)  # here, not in the workers' start (respawned forever)
     W, H = config.image_size
     images = np.zeros((n, H, W, 3), np.uint8) if store is None else \
         np.lib.format.open_memmap(store, mode="w+", dtype=np.uint8, shape=(n, H, W, 3))

@@ -152,6 +152,11 @@ def _run(opt: TrainOptions, progress_factory, det_cfg, detector, captured_files,
                 max_view_angle_deg=opt.max_view_angle_deg, background_dir=opt.background_dir, camera=cam.lens)
     if opt.proposer and not opt.any_roll:  # the learned detector finds rolls up to max_roll_deg: so is the regressor
         base["max_roll_deg"] = float(opt.proposer_options.max_roll_deg)
+    # the scenes' settings checked now (a range of 1-inf m, a marker that cannot be placed at 1e6 m), before
+    # the detector's networks are trained; each pool checks its own configuration again before it starts
+    from markerdepth.data_gen.render import probe_config
+
+    probe_config(opt.template_bgr, opt.marker.width_m, opt.marker.height_m, SceneConfig(**base), opt.seed)
     det = detector_stage(opt, cam, SceneConfig(**base), det_cfg, detector, captured_files, tmp, progress_factory)
     sets = scene_stage(opt, base, det.detect_with, progress_factory)
     rng = range_stage(opt, sets, det.captured, cam.camera, progress_factory)

@@ -36,13 +36,11 @@ def _typed(v, kind, name: str):
             raise InputError(f"{name}: {v!r} is not true or false")
         return v
     if kind in (int, float):
-        what = "an integer" if kind is int else "a number"
-        if not is_real(v):
-            raise InputError(f"{name}: {_short(v)} is not {what}")
-        f = real(v, name)  # finite (an integer of 400 digits is not)
-        if kind is int and not f.is_integer():
-            raise InputError(f"{name}: {_short(v)} is not {what}")
-        return int(f) if kind is int else f
+        if kind is int:
+            if not is_real(v):
+                raise InputError(f"{name}: {_short(v)} is not an integer")
+            return whole(v, name)
+        return real(v, name)
     if kind is str:
         if not isinstance(v, str):
             raise InputError(f"{name}: {v!r} is not text")
@@ -72,6 +70,22 @@ def real(value, name: str, positive: bool = False) -> float:
     return v
 
 
+def whole(value, name: str, lo: int | None = None, hi: int | None = None) -> int:
+    """``value`` as an int: an integer, or a float with no fraction (640.0), not a bool, a string
+    or 3.7; within ``lo .. hi`` when given. Exact for integers of any size (no float on the way)."""
+    if isinstance(value, numbers.Integral) and not isinstance(value, (bool, np.bool_)):
+        v = int(value)
+    elif is_real(value) and math.isfinite(float(value)) and float(value).is_integer():
+        v = int(float(value))
+    else:
+        raise InputError(f"{name}: {_short(value)} is not a whole number")
+    if (lo is not None and v < lo) or (hi is not None and v > hi):
+        span = f"from {lo} to {hi}" if lo is not None and hi is not None else (f"of at least {lo}" if lo is not None
+                                                                                 else f"of at most {hi}")
+        raise InputError(f"{name}: {_short(value)} is not a whole number {span}")
+    return v
+
+
 def reals(value, name: str, shape: tuple | None = None) -> np.ndarray:
     """Nested lists (JSON) or an array of finite real numbers as a float64 array, of ``shape``
     when given; a bool, a string or any other element is refused (``InputError`` naming ``name``)."""
@@ -83,6 +97,8 @@ def reals(value, name: str, shape: tuple | None = None) -> np.ndarray:
             if isinstance(v, (list, tuple)):
                 for x in v:
                     yield from flat(x)
+            elif isinstance(v, np.ndarray):  # a list of arrays ([quad], list(quad)): their numbers
+                yield from (v.ravel().tolist() if v.dtype.kind in "iuf" else [None])
             else:
                 yield v
 

@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..config import is_real, real, reals
+from ..config import real, reals, whole
 from ..errors import InputError, MarkerDepthError
 from ..geometry.planar import side_lengths
 from .pose_fusion import DEFAULT_DEGREE, DEFAULT_WINDOW, fuse_poses
@@ -75,7 +75,7 @@ class FrameLog:
             cs = np.full(4, np.nan) if corner_sigma is None else reals(corner_sigma, f"{where}: corner sigma").reshape(-1)
             if cs.shape != (4,) or np.any(cs < 0):
                 raise InputError(f"{where}: corner sigma: expected 4 non-negative numbers, got {corner_sigma!r}")
-        self.frames.append(_whole(frame, "frame", 0) if found else int(frame))
+        self.frames.append(whole(frame, "frame", 0) if found else int(frame))
         self.corners.append(corners if found else np.full((4, 2), np.nan))
         self.corner_sigma.append(cs if found else np.full(4, np.nan))
         self.R.append(reals(R, f"{where}: R", shape=(3, 3)) if found and R is not None else np.full((3, 3), np.nan))
@@ -231,20 +231,13 @@ class TrackResult:
         return out
 
 
-def _whole(v, name: str, lo: int, hi: int | None = None) -> int:
-    """``v`` as an integer in ``lo .. hi``: not a bool, a string or 3.7 (which ``int()`` would truncate)."""
-    if not is_real(v) or not float(v).is_integer() or v < lo or (hi is not None and v > hi):
-        raise InputError(f"{name}: {v!r} is not a whole number of at least {lo}" + (f" and at most {hi}" if hi else ""))
-    return int(v)
-
-
 def _check(fusion: str, mode: str, window, degree):
     if fusion not in FUSIONS:
         raise InputError(f"fusion: {fusion!r} is not one of {', '.join(FUSIONS)}")
     if mode not in ("camera", "object"):
         raise InputError(f"mode: {mode!r} is not 'camera' or 'object'")
-    _whole(window, "fusion window (frames)", 3)
-    _whole(degree, "fusion degree", 0, 3)
+    whole(window, "fusion window (frames)", 3)
+    whole(degree, "fusion degree", 0, 3)
 
 
 def _check_path_args(intr, width_m, height_m, gates, max_reject, window, sigma_floor, rotation_window):
@@ -261,12 +254,12 @@ def _check_path_args(intr, width_m, height_m, gates, max_reject, window, sigma_f
         if g.ndim != 1 or g.size == 0 or np.any(g <= 0):
             raise InputError(f"gates: expected positive numbers of sigmas, got {gates!r}")
     mr = real(max_reject, "max_reject")
-    if not 0 <= mr < 1:
-        raise InputError(f"max_reject: {max_reject!r} is not a share in [0, 1)")
-    _whole(window, "window (frames)", 1)
+    if not 0 <= mr <= 1:  # as track --max-reject and adaptive_gate take it
+        raise InputError(f"max_reject: {max_reject!r} is not a share in [0, 1]")
+    whole(window, "window (frames)", 1)
     if real(sigma_floor, "sigma_floor") < 0:
         raise InputError(f"sigma_floor: {sigma_floor!r} must not be negative")
-    _whole(rotation_window, "rotation window (frames)", 0)
+    whole(rotation_window, "rotation window (frames)", 0)
 
 
 def _smooth(f, p, inlier, smooth: str, sigma):

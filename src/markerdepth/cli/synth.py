@@ -138,8 +138,9 @@ def run(args) -> int:
     old = sorted(out.glob("scene_*.jpg"))
     if (out / "labels.jsonl").exists() or old:
         # new scenes over an old dataset's, then an interrupt: the old labels would describe new images
-        raise InputError(f"--out {out}: already holds a dataset ({'labels.jsonl, ' if (out / 'labels.jsonl').exists() else ''}"
-                         f"{len(old)} scene files); choose an empty folder or remove them first")
+        held = ([("labels.jsonl")] if (out / "labels.jsonl").exists() else []) + ([f"{len(old)} scene files"] if old else [])
+        raise InputError(f"--out {out}: already holds a dataset ({', '.join(held)}); choose an empty folder or "
+                         "remove them first")
     template = read_template(path)
     cfg = build_config(args)
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import math
 
-from ..config import is_real, real, reals
+from ..config import real, reals, whole
 from ..errors import InputError
 
 
@@ -27,12 +27,10 @@ def read_fit_record(obj, params, name: str) -> dict:
     if not isinstance(ci, dict):
         raise InputError(f"{name}: ci95 is {type(ci).__name__}, not an object of [low, high] pairs")
     ci = {k: None if ci.get(k) is None else reals(ci[k], f"{name}: ci95.{k}", shape=(2,)).tolist() for k in params}
-    n = obj.get("n", 0)
-    if not is_real(n) or not math.isfinite(float(n)) or not float(n).is_integer() or n < 0:
-        raise InputError(f"{name}: n {n!r} is not a count")
+    n = whole(obj.get("n", 0), f"{name}: n (a count)", lo=0)
     rmse = obj.get("rmse")
     rmse = math.nan if rmse is None else real(rmse, f"{name}: rmse")
     unit = obj.get("unit", "")
     if not isinstance(unit, str):
         raise InputError(f"{name}: unit {unit!r} is not text")
-    return {"params": values, "ci95": ci, "n": int(n), "rmse": rmse, "unit": unit}
+    return {"params": values, "ci95": ci, "n": n, "rmse": rmse, "unit": unit}

@@ -198,12 +198,12 @@ def read_template(path) -> np.ndarray:
     marker (a logo on a transparent background has no known outline). ``ImageReadError``."""
     img = _decode(path)
     if img.ndim == 3 and img.shape[2] == 4:
-        alpha = img[:, :, 3]
-        opaque = {np.dtype(np.uint8): 255, np.dtype(np.uint16): 65535}.get(alpha.dtype, 1.0)
-        share = float(np.mean(alpha < opaque))
-        if share > 0:
-            raise ImageReadError(f"{path}: {100 * share:.1f} % of the template is transparent (alpha); a template "
-                                 "is the marker's whole rectangle as it looks: flatten it onto the real background first")
+        alpha = _as_u8(img[:, :, 3], f"{path} (alpha)")  # on the scale its colour is read at (8-bit in 16, 0-1 floats)
+        n = int(np.count_nonzero(alpha < 255))
+        if n:
+            raise ImageReadError(f"{path}: {n} of its {alpha.size} pixels ({100 * n / alpha.size:.2g} %) are transparent "
+                                 "(alpha); a template is the marker's whole rectangle as it looks: flatten it onto "
+                                 "the real background first")
     return to_bgr_u8(img, str(path))
 
 

@@ -13,7 +13,7 @@ import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from ..config import is_real, loads_json, real, reals
+from ..config import loads_json, real, reals, whole
 from ..errors import InputError
 
 UNIT_TO_M = {"m": 1.0, "cm": 0.01, "ft": 0.3048, "in": 0.0254, "mm": 0.001}
@@ -97,8 +97,7 @@ def check_label_field(key: str, value, where: str) -> None:
     if key in _LABEL_REALS:
         real(value, f"{where}: {key}", positive=key in _LABEL_POSITIVE)
     elif key in _LABEL_INTS:
-        if not is_real(value) or not float(value).is_integer() or value <= 0:
-            raise InputError(f"{where}: {key} {value!r} is not a positive integer")
+        whole(value, f"{where}: {key} (a positive integer)", lo=1)
     elif key == "corners_px":
         reals(value, f"{where}: corners_px (4 [x, y] pairs)", shape=(4, 2))
     elif key == "dist":

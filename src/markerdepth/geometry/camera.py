@@ -164,13 +164,11 @@ class Camera:
         missing = [k for k in ("width", "height", "fx", "fy", "cx", "cy") if k not in d]
         if missing:
             raise InputError(f"{source}: lacks {', '.join(missing)}")
-        from ..config import is_real
+        from ..config import whole
 
-        for k in ("width", "height"):  # 640 or 640.0 (as labels take them), not true or "640"
-            if not is_real(d[k]) or not float(d[k]).is_integer():
-                raise InputError(f"{source}: {k} {d[k]!r} is not an integer")
+        w, h = (whole(d[k], f"{source}: {k}", lo=1) for k in ("width", "height"))  # 640 or 640.0, not true or "640"
         dist = d.get("dist")
-        return cls(int(d["width"]), int(d["height"]), d["fx"], d["fy"], d["cx"], d["cy"], () if dist is None else dist,
+        return cls(w, h, d["fx"], d["fy"], d["cx"], d["cy"], () if dist is None else dist,
                    d.get("model", PINHOLE), source)
 
     def to_dict(self) -> dict:
