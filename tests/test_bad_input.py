@@ -656,12 +656,22 @@ def test_a_template_with_transparent_pixels_is_refused(tmp_path):
     assert read_template(tmp_path / "opaque.png").shape == (40, 50, 3)
     img[:5, :, 3] = 0
     cv2.imwrite(str(tmp_path / "logo.png"), img)
-    with pytest.raises(ImageReadError, match=r"logo.png: 250 of its 2000 pixels \(12 %\) are transparent"):
+    with pytest.raises(ImageReadError, match=r"logo.png: 250 of its 2000 pixels \(12.5 %\) are transparent"):
         read_template(tmp_path / "logo.png")
-    deep = np.zeros((40, 50, 4), np.uint16)  # a 16-bit PNG whose alpha holds 8-bit values: opaque at 255
-    deep[..., :3], deep[..., 3] = 30000, 255
+    deep = np.zeros((40, 50, 4), np.uint16)
+    deep[..., :3], deep[..., 3] = 30000, 65535  # 16-bit, opaque
     cv2.imwrite(str(tmp_path / "deep.png"), deep)
     assert read_template(tmp_path / "deep.png").shape == (40, 50, 3)
+    deep[..., 3] = 4095  # 16-bit colour, alpha 6 %: transparent, whatever the alpha's own maximum
+    cv2.imwrite(str(tmp_path / "faint.png"), deep)
+    with pytest.raises(ImageReadError, match=r"2000 of its 2000 pixels \(100.0 %\)"):
+        read_template(tmp_path / "faint.png")
+    deep[..., :3], deep[..., 3] = 120, 255  # 8-bit values in a 16-bit PNG: opaque at 255, colour kept
+    cv2.imwrite(str(tmp_path / "copy.png"), deep)
+    assert (read_template(tmp_path / "copy.png") == 120).all()
+    deep[..., 3] = 65535  # 8-bit colour, a 16-bit opaque alpha: the colour's scale, not the alpha's (was black)
+    cv2.imwrite(str(tmp_path / "mixed.png"), deep)
+    assert (read_template(tmp_path / "mixed.png") == 120).all()
 
 
 def test_evaluate_and_track_refuse_an_output_folder_that_is_an_input_folder(tmp_path, capsys):
@@ -699,10 +709,15 @@ def test_train_refuses_ranges_it_cannot_render_and_absurd_worker_counts_up_front
         with pytest.raises(InputError, match=match):
             run_training(TrainOptions(template_bgr=default_template(), marker=MarkerSpec("m", 0.4, 0.3),
                                       out_dir=tmp_path / "run", hfov_deg=62.0, range_m=rng))
-    # the proposer's own scenes (hfov spread by 25 %: 0.9 deg from 1.2) are checked before its pool starts too
-    with pytest.raises(InputError, match="hfov_deg"):
-        run_training(TrainOptions(template_bgr=default_template(), marker=MarkerSpec("m", 0.4, 0.3),
-                                  out_dir=tmp_path / "run", hfov_deg=1.2, range_m=(30.0, 60.0)))
+    # each pool checks its own scenes before it starts (the pipeline's check covers only its base scenes)
+    from markerdepth.data_gen.render import SceneConfig
+
+    with pytest.raises(InputError, match="cannot place"):
+        detector_nets.render_scenes(default_template(), 0.4, 0.3, SceneConfig(image_size=(320, 240), range_m=(1e6, 1e7)),
+                                    4, 0, workers=2)
+    cfg = detector_nets.proposer_scene_config(SceneConfig(hfov_deg=(1.2, 1.2)), (320, 240), 1.2,
+                                              detector_nets.ProposerOptions())
+    assert cfg.hfov_deg == (1.0, 1.5)  # a valid --hfov 1.2 spread within the renderer's range, not to 0.9
     assert not (tmp_path / "run").exists()
     monkeypatch.setattr("markerdepth.training.pipeline.run_training", _no_work)  # a revert fails, not spawns
     tpl = tmp_path / "t.png"
@@ -796,3 +811,25 @@ def test_baseline_predict_gives_no_distance_where_the_curve_gives_none(tmp_path,
     co.write_text(json.dumps({"curve": "power", "a": 10.0, "b": -0.5, "c": -1.0, "converged": False}), encoding="utf-8")
     assert main(["baseline", "predict", "--coeffs", str(co), "100"]) == 2
     assert "did not converge" in capsys.readouterr().err
+
+
+def test_valid_forms_the_strict_readers_keep_taking():
+    """What the strict checks must still take: lists of NumPy arrays, NumPy scalars, 640.0 as a
+    size, max_reject 1 (as the CLI); and integers too large for any count are refused by name."""
+    from markerdepth.apps.tracking import FrameLog, track_path
+    from markerdepth.config import reals, whole
+    from markerdepth.geometry.camera import Camera
+
+    quad = np.array([[100.0, 100.0], [200.0, 100.0], [200.0, 180.0], [100.0, 180.0]])
+    np.testing.assert_array_equal(reals([quad], "q"), quad[None])
+    np.testing.assert_array_equal(reals(list(quad.astype(np.float32)), "q"), quad)
+    assert whole(np.int64(640), "w") == 640 and whole(640.0, "w") == 640 and whole(np.float32(8), "w") == 8
+    with pytest.raises(InputError, match="too large"):
+        whole(10 ** 400, "max_features")
+    cam = Camera.from_dict({"width": 640.0, "height": 480, "fx": np.float32(500), "fy": 500, "cx": 320, "cy": 240})
+    assert cam.size == (640, 480)
+    log = FrameLog()
+    for i in range(6):
+        log.add(i, list(quad + i), np.full(4, 0.1, np.float32), np.eye(3), np.array([0.0, 0.0, 1.5]))
+    track_path(log, [500.0, 500.0, 320.0, 240.0], 0.4, 0.3, max_reject=1.0)
+    track_path(log, np.array([500.0, 500.0, 320.0, 240.0]), 0.4, 0.3, fusion="none", max_reject=1)

@@ -125,7 +125,8 @@ def render_scenes(template_bgr, width_m: float, height_m: float, config, n: int,
 def proposer_scene_config(base, work_size: tuple[int, int], hfov_deg: float, opt: ProposerOptions):
     """The training scenes: the pipeline's scene config at the working size, a spread of
     fields of view around the camera's, roll up to ``opt.max_roll_deg``, some absent scenes."""
-    lo, hi = hfov_deg * (1 - opt.hfov_spread), min(150.0, hfov_deg * (1 + opt.hfov_spread))
+    # the spread stays within the renderer's 1-150 degrees (a valid --hfov 1.2 must not become 0.9)
+    lo, hi = max(1.0, hfov_deg * (1 - opt.hfov_spread)), min(150.0, hfov_deg * (1 + opt.hfov_spread))
     scale = work_size[0] / base.image_size[0]
     camera = None
     if base.camera is not None:  # the same lens at the working size (its intrinsics scaled)

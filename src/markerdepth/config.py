@@ -75,6 +75,8 @@ def whole(value, name: str, lo: int | None = None, hi: int | None = None) -> int
     or 3.7; within ``lo .. hi`` when given. Exact for integers of any size (no float on the way)."""
     if isinstance(value, numbers.Integral) and not isinstance(value, (bool, np.bool_)):
         v = int(value)
+        if abs(v) > 2**53:  # no count, size or index is this large; it would overflow the floats downstream
+            raise InputError(f"{name}: {_short(value)} is too large")
     elif is_real(value) and math.isfinite(float(value)) and float(value).is_integer():
         v = int(float(value))
     else:

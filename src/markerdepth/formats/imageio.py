@@ -25,13 +25,16 @@ def _as_u8(img: np.ndarray, name: str) -> np.ndarray:
     h, w = img.shape[:2]
     if min(h, w) < MIN_SIDE:
         raise ImageReadError(f"{name}: image is {w}x{h} px, too small (at least {MIN_SIDE} px a side)")
+    colour = img[:, :, :3] if img.ndim == 3 and img.shape[2] == 4 else img  # the scale is the colour's, not alpha's
     if img.dtype == np.uint16:
-        img = (img >> (sensor_bits(img) - 8)).astype(np.uint8)
+        img = (img >> (sensor_bits(colour) - 8)).astype(np.uint8) if colour is img else \
+            np.clip(img >> (sensor_bits(colour) - 8), 0, 255).astype(np.uint8)
     elif img.dtype in (np.float32, np.float64):
         finite = np.isfinite(img)
         if not finite.any():
             raise ImageReadError(f"{name}: no finite pixel value (all NaN or infinite)")
-        top = float(img[finite].max())
+        cf = np.isfinite(colour)
+        top = float(colour[cf].max()) if cf.any() else float(img[finite].max())
         img = np.where(finite, img, 0.0)  # a NaN or infinite pixel is dark, not the scale of the rest
         img = np.clip(img * float_scale(top, name) + 0.5, 0, 255).astype(np.uint8)
     elif img.dtype != np.uint8:
@@ -198,13 +201,27 @@ def read_template(path) -> np.ndarray:
     marker (a logo on a transparent background has no known outline). ``ImageReadError``."""
     img = _decode(path)
     if img.ndim == 3 and img.shape[2] == 4:
-        alpha = _as_u8(img[:, :, 3], f"{path} (alpha)")  # on the scale its colour is read at (8-bit in 16, 0-1 floats)
-        n = int(np.count_nonzero(alpha < 255))
+        alpha = np.nan_to_num(img[:, :, 3].astype(np.float64))
+        n = int(np.count_nonzero(alpha < _opaque(img) - 1e-6))
         if n:
-            raise ImageReadError(f"{path}: {n} of its {alpha.size} pixels ({100 * n / alpha.size:.2g} %) are transparent "
+            share = 100.0 * n / alpha.size
+            raise ImageReadError(f"{path}: {n} of its {alpha.size} pixels ({share:.1f} %) are transparent "
                                  "(alpha); a template is the marker's whole rectangle as it looks: flatten it onto "
                                  "the real background first")
     return to_bgr_u8(img, str(path))
+
+
+def _opaque(img: np.ndarray) -> float:
+    """The alpha of an opaque pixel of a 4-channel image: its type's full value (255, 65535), but
+    255 for a uint16 image whose colour and alpha hold 8-bit values, and for float colour on a
+    0-255 scale 255 (else 1.0)."""
+    colour, alpha = img[:, :, :3], img[:, :, 3]
+    if img.dtype == np.uint8:
+        return 255.0
+    if img.dtype == np.uint16:
+        return 255.0 if int(colour.max()) < 256 and int(alpha.max()) < 256 else 65535.0
+    finite = colour[np.isfinite(colour)]
+    return 1.0 if finite.size == 0 or float(finite.max()) <= FLOAT_UNIT_TOP else 255.0
 
 
 def _decode(path) -> np.ndarray:
