@@ -8,6 +8,12 @@ import pytest
 from helpers import REPO, default_template
 
 
+def _bench(script: str, *args, timeout: int = 300) -> subprocess.CompletedProcess:
+    """``benchmarks/<script> args...`` run in a fresh interpreter, its output captured as text."""
+    return subprocess.run([sys.executable, str(REPO / "benchmarks" / script), *map(str, args)],
+                          capture_output=True, text=True, timeout=timeout)
+
+
 @pytest.fixture(scope="module")
 def physics_model(tmp_path_factory):
     from markerdepth.export.onnx_export import export_physics_model
@@ -18,9 +24,8 @@ def physics_model(tmp_path_factory):
 @pytest.mark.slow  # several seconds of real work: not in the fast tier
 def test_bench_infer_smoke(physics_model, tmp_path):
     out = tmp_path / "r.json"
-    r = subprocess.run([sys.executable, str(REPO / "benchmarks" / "bench_infer.py"), "--model", str(physics_model),
-                        "--frames", "3", "--calls", "20", "--repeats", "1", "--json", str(out)],
-                       capture_output=True, text=True, timeout=300)
+    r = _bench("bench_infer.py", "--model", str(physics_model), "--frames", "3", "--calls", "20", "--repeats", "1",
+               "--json", str(out))
     assert r.returncode == 0, r.stderr[-2000:]
     assert "| `Ranger.range(frame)`" in r.stdout
     data = json.loads(out.read_text())
@@ -31,10 +36,9 @@ def test_bench_detector_smoke(tiny_learned_model, tmp_path):
     """Both detectors on a few frames, each timed twice; the JSON has every field the README
     quotes."""
     out = tmp_path / "d.json"
-    r = subprocess.run([sys.executable, str(REPO / "benchmarks" / "bench_detector.py"), "--model",
-                        str(tiny_learned_model), "--frames", "4", "--absent", "2", "--repeat", "2", "--json", str(out),
-                        "--proposer", '{"region_level_match": false}', "--refine", '{"fine_iters": 5}'],
-                       capture_output=True, text=True, timeout=600)
+    r = _bench("bench_detector.py", "--model", str(tiny_learned_model), "--frames", "4", "--absent", "2",
+               "--repeat", "2", "--json", str(out), "--proposer", '{"region_level_match": false}', "--refine",
+               '{"fine_iters": 5}', timeout=600)
     assert r.returncode == 0, r.stderr[-2000:]
     data = json.loads(out.read_text())
     assert data["repeat"] == 2 and set(data["detectors"]) == {"learned", "classical"}
@@ -49,9 +53,8 @@ def test_bench_false_alarms_smoke(tiny_learned_model, tmp_path):
     """Hard absent scenes (the marker's own pieces, shuffled tiles, mirrored copies, colour-matched
     photos) and present ones through the runtime; the JSON counts every scene once."""
     out = tmp_path / "fa.json"
-    r = subprocess.run([sys.executable, str(REPO / "benchmarks" / "bench_false_alarms.py"), "--model",
-                        str(tiny_learned_model), "--absent", "12", "--chunk", "5", "--present", "3", "--json", str(out)],
-                       capture_output=True, text=True, timeout=600)
+    r = _bench("bench_false_alarms.py", "--model", str(tiny_learned_model), "--absent", "12", "--chunk", "5",
+               "--present", "3", "--json", str(out), timeout=600)
     assert r.returncode == 0, r.stderr[-2000:]
     data = json.loads(out.read_text())
     assert sum(n for n, _ in data["by_kind"].values()) == 12
@@ -63,9 +66,8 @@ def test_bench_precision_smoke(tiny_learned_model, tmp_path):
     """fp32 / fp16 / int8 rebuilt from the run's checkpoint, on the same frames; the re-exported
     fp32 file ranges exactly as the original."""
     out = tmp_path / "p.json"
-    r = subprocess.run([sys.executable, str(REPO / "benchmarks" / "bench_precision.py"), "--run",
-                        str(tiny_learned_model.parent), "--frames", "3", "--absent", "2", "--json", str(out)],
-                       capture_output=True, text=True, timeout=600)
+    r = _bench("bench_precision.py", "--run", str(tiny_learned_model.parent), "--frames", "3", "--absent", "2",
+               "--json", str(out), timeout=600)
     assert r.returncode == 0, r.stderr[-2000:]
     data = json.loads(out.read_text())
     assert set(data["precisions"]) == {"fp32", "fp16", "int8"} and data["fp32_identical_to_original"] == 3
@@ -74,9 +76,7 @@ def test_bench_precision_smoke(tiny_learned_model, tmp_path):
 def test_bench_polish_smoke(tiny_learned_model, tmp_path):
     """Both variants on a few frames; the JSON has the fields the README quotes."""
     out = tmp_path / "p.json"
-    r = subprocess.run([sys.executable, str(REPO / "benchmarks" / "bench_polish.py"), "--model",
-                        str(tiny_learned_model), "--frames", "3", "--json", str(out)],
-                       capture_output=True, text=True, timeout=300)
+    r = _bench("bench_polish.py", "--model", str(tiny_learned_model), "--frames", "3", "--json", str(out))
     assert r.returncode == 0, r.stderr[-2000:]
     data = json.loads(out.read_text())
     assert set(data["variants"]) == {"polish (default)", "no polish"}
@@ -88,9 +88,8 @@ def test_bench_breakdown_smoke(tiny_learned_model, tmp_path):
     """A few frames with and without the marker: every part is reported, the parts and the rest
     add up to the whole path's mean, and the proposer ran at least once a frame."""
     out = tmp_path / "b.json"
-    r = subprocess.run([sys.executable, str(REPO / "benchmarks" / "bench_breakdown.py"), "--model",
-                        str(tiny_learned_model), "--frames", "3", "--absent", "2", "--json", str(out)],
-                       capture_output=True, text=True, timeout=300)
+    r = _bench("bench_breakdown.py", "--model", str(tiny_learned_model), "--frames", "3", "--absent", "2", "--json",
+               str(out))
     assert r.returncode == 0, r.stderr[-2000:]
     data = json.loads(out.read_text())
     for key in ("present", "absent"):
@@ -106,9 +105,8 @@ def test_bench_keystone_smoke(tmp_path):
     """Two distances, three frames each, the bundled marker and the runtime's refiner settings:
     every row has its keystone means, standard errors and tilts, and the table is printed."""
     out = tmp_path / "k.json"
-    r = subprocess.run([sys.executable, str(REPO / "benchmarks" / "bench_keystone.py"), "--distances", "2.0:2.4:0.4",
-                        "--frames", "3", "--json", str(out), "--refine", '{"level_antialias": 0.5}'],
-                       capture_output=True, text=True, timeout=300)
+    r = _bench("bench_keystone.py", "--distances", "2.0:2.4:0.4", "--frames", "3", "--json", str(out), "--refine",
+               '{"level_antialias": 0.5}')
     assert r.returncode == 0, r.stderr[-2000:]
     assert "| distance m | width px |" in r.stdout
     data = json.loads(out.read_text())
@@ -121,8 +119,7 @@ def test_bench_keystone_smoke(tmp_path):
 
 
 def test_bench_keystone_refuses_bad_distances():
-    r = subprocess.run([sys.executable, str(REPO / "benchmarks" / "bench_keystone.py"), "--distances", "3:2:0.1"],
-                       capture_output=True, text=True, timeout=120)
+    r = _bench("bench_keystone.py", "--distances", "3:2:0.1", timeout=120)
     assert r.returncode == 2 and "--distances" in r.stderr
 
 
@@ -130,8 +127,7 @@ def test_bench_gn_iteration_smoke(tmp_path):
     """One Gauss-Newton iteration's per-pixel work as NumPy + OpenCV and as an ONNX graph: both
     give the same normal equations (to float32 rounding), and the JSON has both times."""
     out = tmp_path / "gn.json"
-    r = subprocess.run([sys.executable, str(REPO / "benchmarks" / "bench_gn_iteration.py"), "--calls", "3",
-                        "--json", str(out)], capture_output=True, text=True, timeout=300)
+    r = _bench("bench_gn_iteration.py", "--calls", "3", "--json", str(out))
     assert r.returncode == 0, r.stderr[-2000:]
     cases = json.loads(out.read_text())["cases"]
     assert [c["pixels"] for c in cases] == [600, 2000]
@@ -145,17 +141,16 @@ def test_ab_code_versions_smoke(tiny_learned_model, tmp_path):
     """Two copies of the runtime code (here: this checkout's own, so they must agree frame by
     frame) alternated on the same frames; the JSON has both versions' times."""
     out = tmp_path / "ab.json"
-    r = subprocess.run([sys.executable, str(REPO / "benchmarks" / "ab_code_versions.py"), "--old-src",
-                        str(REPO / "src" / "markerdepth"), "--model", str(tiny_learned_model), "--frames", "3",
-                        "--absent", "2", "--passes", "1", "--json", str(out)], capture_output=True, text=True, timeout=600)
+    r = _bench("ab_code_versions.py", "--old-src", str(REPO / "src" / "markerdepth"), "--model",
+               str(tiny_learned_model), "--frames", "3", "--absent", "2", "--passes", "1", "--json", str(out),
+               timeout=600)
     assert r.returncode == 0, r.stderr[-2000:]
     data = json.loads(out.read_text())
     for name in ("with the marker", "without it"):
         res = data[name]
         assert res["found_mismatches"] == 0 and res["max_corner_diff_px"] == 0.0
         assert res["old_ms"]["median"] > 0 and res["new_ms"]["median"] > 0
-    bad = subprocess.run([sys.executable, str(REPO / "benchmarks" / "ab_code_versions.py"), "--old-src", str(tmp_path),
-                          "--model", str(tiny_learned_model)], capture_output=True, text=True, timeout=300)
+    bad = _bench("ab_code_versions.py", "--old-src", str(tmp_path), "--model", str(tiny_learned_model))
     assert bad.returncode != 0 and "not a markerdepth source folder" in bad.stderr
 
 
@@ -164,15 +159,13 @@ def test_bench_tracking_smoke(tiny_learned_model, tmp_path):
     """One short sequence, the three hints: every mode ranged every frame, the frame-by-frame
     mode is its own time baseline, and an unknown sequence name is refused by name."""
     out = tmp_path / "t.json"
-    r = subprocess.run([sys.executable, str(REPO / "benchmarks" / "bench_tracking.py"), "--model",
-                        str(tiny_learned_model), "--frames", "4", "--only", "circle 1.5 m", "--json", str(out)],
-                       capture_output=True, text=True, timeout=300)
+    r = _bench("bench_tracking.py", "--model", str(tiny_learned_model), "--frames", "4", "--only", "circle 1.5 m",
+               "--json", str(out))
     assert r.returncode == 0, r.stderr[-2000:]
     data = json.loads(out.read_text())
     seq = data["sequences"]["circle 1.5 m"]
     assert set(seq) == {"frame by frame", "last corners", "constant velocity"}
     assert all(m["frames"] == 4 and 0 <= m["wrong"] <= m["found"] <= 4 for m in seq.values())
     assert seq["frame by frame"]["ratio_to_frame_by_frame"] == pytest.approx(1.0)
-    bad = subprocess.run([sys.executable, str(REPO / "benchmarks" / "bench_tracking.py"), "--model",
-                          str(tiny_learned_model), "--only", "spiral"], capture_output=True, text=True, timeout=120)
+    bad = _bench("bench_tracking.py", "--model", str(tiny_learned_model), "--only", "spiral", timeout=120)
     assert bad.returncode == 2 and "spiral" in bad.stderr

@@ -215,37 +215,48 @@ def test_bad_input_is_refused_with_the_name():
     assert not tr.trajectory.gate.inlier.any() and tr.reasons == ["marker not found"]
 
 
+class _StandInRanger:
+    """What ``tracking.range_sequence`` uses of a ``Ranger``: the camera (hfov 62), the hints it is
+    given (kept in ``hints``), and ``range`` answered by ``result(image, name)``."""
+
+    def __init__(self, result):
+        self.result, self.hints = result, []
+
+    def camera_for(self, w, h):
+        from markerdepth.geometry.camera import Camera
+
+        return Camera.from_hfov(62.0, w, h)
+
+    def set_track_hint(self, corners):
+        self.hints.append(corners)
+
+    def range(self, image, name=None):
+        return self.result(image, name)
+
+
+def _found(name, corners):
+    from markerdepth.runtime.ranger import RangeResult
+
+    return RangeResult(name, True, range_m=1.5, corners_px=[list(map(float, c)) for c in corners],
+                       corner_sigma_px=[0.1] * 4, position_m=[0.0, 0.0, 1.5], rotation=np.eye(3).tolist())
+
+
 def test_range_sequence_logs_every_frame_and_keeps_one_camera():
     """``tracking.range_sequence`` with a stand-in ranger: found frames logged with their ideal
     corners and pose, the next frame hinted with them; an unreadable frame and a frame of another
     size are errors of their own frame (the others ranged), each reported through ``on_frame``."""
-    from markerdepth.geometry.camera import Camera
     from markerdepth.runtime.ranger import RangeResult
     from markerdepth.apps.tracking import range_sequence
     from markerdepth.formats.video import Frame
 
     quad = [[100.0, 100.0], [200.0, 100.0], [200.0, 180.0], [100.0, 180.0]]
 
-    class StandIn:
-        hints = []
-
-        def camera_for(self, w, h):
-            return Camera.from_hfov(62.0, w, h)
-
-        def set_track_hint(self, corners):
-            self.hints.append(corners)
-
-        def range(self, image, name=None):
-            if image.mean() > 100:
-                return RangeResult(name, reason="marker not found")
-            return RangeResult(name, True, range_m=1.5, corners_px=quad, corner_sigma_px=[0.1] * 4,
-                               position_m=[0.0, 0.0, 1.5], rotation=np.eye(3).tolist())
-
     dark, bright = np.zeros((480, 640, 3), np.uint8), np.full((480, 640, 3), 200, np.uint8)
     frames = [Frame(0, "a", dark), Frame(1, "b", None, "b: cannot decode"), Frame(2, "c", bright),
               Frame(3, "d", np.zeros((240, 320, 3), np.uint8)), Frame(4, "e", dark)]
     seen = []
-    r = StandIn()
+    r = _StandInRanger(lambda image, name: RangeResult(name, reason="marker not found") if image.mean() > 100
+                       else _found(name, quad))
     seq = range_sequence(r, frames, on_frame=lambda res, err: seen.append((res["frame"], res["found"], err)))
     assert [s[:2] for s in seen] == [(0, True), (1, False), (2, False), (3, False), (4, True)]
     assert seen[1][2] == "b: cannot decode" and "one camera per sequence" in seen[3][2] and seen[2][2] is None
@@ -264,30 +275,14 @@ def test_range_sequence_hints_where_the_marker_will_be():
     """A marker moving 7 px right and 2 px down per frame: from the second found frame on, the
     hint is the next frame's true quad (constant velocity), not the last one; a jump (a decoy
     found elsewhere) hints its own corners without a step."""
-    from markerdepth.geometry.camera import Camera
-    from markerdepth.runtime.ranger import RangeResult
     from markerdepth.apps.tracking import range_sequence
     from markerdepth.formats.video import Frame
 
     base = np.array([[100.0, 100.0], [200.0, 100.0], [200.0, 180.0], [100.0, 180.0]])
     quads = [base + k * np.array([7.0, 2.0]) for k in range(4)] + [base + [300.0, 150.0]]
 
-    class Moving:
-        hints = []
-
-        def camera_for(self, w, h):
-            return Camera.from_hfov(62.0, w, h)
-
-        def set_track_hint(self, corners):
-            self.hints.append(corners)
-
-        def range(self, image, name=None):
-            k = int(name)
-            return RangeResult(name, True, range_m=1.5, corners_px=quads[k].tolist(), corner_sigma_px=[0.1] * 4,
-                               position_m=[0.0, 0.0, 1.5], rotation=np.eye(3).tolist())
-
     img = np.zeros((480, 640, 3), np.uint8)
-    r = Moving()
+    r = _StandInRanger(lambda image, name: _found(name, quads[int(name)]))
     range_sequence(r, [Frame(k, str(k), img) for k in range(5)])
     np.testing.assert_array_equal(r.hints[0], quads[0])
     for k in (1, 2):
