@@ -72,7 +72,7 @@ def real(value, name: str, positive: bool = False) -> float:
 
 def whole(value, name: str, lo: int | None = None, hi: int | None = None) -> int:
     """``value`` as an int: an integer, or a float with no fraction (640.0), not a bool, a string
-    or 3.7; within ``lo .. hi`` when given. Exact for integers of any size (no float on the way)."""
+    or 3.7, nor an integer beyond 2^53; within ``lo .. hi`` when given. Exact (no float on the way)."""
     if isinstance(value, numbers.Integral) and not isinstance(value, (bool, np.bool_)):
         v = int(value)
         if abs(v) > 2**53:  # no count, size or index is this large; it would overflow the floats downstream
@@ -88,9 +88,10 @@ def whole(value, name: str, lo: int | None = None, hi: int | None = None) -> int
     return v
 
 
-def reals(value, name: str, shape: tuple | None = None) -> np.ndarray:
+def reals(value, name: str, shape: tuple | None = None, finite: bool = True) -> np.ndarray:
     """Nested lists (JSON) or an array of finite real numbers as a float64 array, of ``shape``
-    when given; a bool, a string or any other element is refused (``InputError`` naming ``name``)."""
+    when given; a bool, a string or any other element is refused (``InputError`` naming ``name``).
+    ``finite=False``: NaN and infinities are left to the caller (to refuse in its own words)."""
     if isinstance(value, np.ndarray):
         ok = value.dtype.kind in "iuf"
         arr = value.astype(np.float64) if ok else None
@@ -113,7 +114,7 @@ def reals(value, name: str, shape: tuple | None = None) -> np.ndarray:
         raise InputError(f"{name}: expected numbers, got {_short(value)}")
     if shape is not None and arr.shape != tuple(shape):
         raise InputError(f"{name}: expected {' x '.join(map(str, shape))} numbers, got {_short(value)}")
-    if not np.all(np.isfinite(arr)):
+    if finite and not np.all(np.isfinite(arr)):
         raise InputError(f"{name}: the numbers must be finite, got {_short(value)}")
     return arr
 

@@ -30,7 +30,7 @@ import numpy as np
 from ..formats.fit_record import read_fit_record
 from ..errors import InputError
 from ..geometry.lsq import confidence_intervals, covariance, levenberg_marquardt
-from ..geometry.planar import check_corners, edge_lengths, pose_ippe, shoelace_area, thesis_box_area
+from ..geometry.planar import check_corners, check_intrinsics, edge_lengths, pose_ippe, shoelace_area, thesis_box_area
 
 CURVES = ("power", "quadratic", "rational")
 PARAM_NAMES = {"power": ("a", "b", "c"), "quadratic": ("p1", "p2", "p3"),
@@ -327,15 +327,6 @@ def marker_area(corners, kind: str = "box") -> np.ndarray:
 
 
 # --------------------------------------------------------------------------- classical
-def _check_intr(intr, n: int) -> np.ndarray:
-    k = np.asarray(intr, dtype=np.float64)
-    if k.ndim == 1:
-        k = np.broadcast_to(k, (n, k.shape[0]))
-    if k.shape != (n, 4) or not np.all(np.isfinite(k)) or np.any(k[:, :2] <= 0):
-        raise InputError(f"intrinsics: expected (4,) or ({n}, 4) with positive fx, fy, got {np.shape(intr)}")
-    return k
-
-
 def _safe_div(num: np.ndarray, den: np.ndarray) -> np.ndarray:
     out = np.full(np.broadcast(num, den).shape, np.nan)
     np.divide(num, den, out=out, where=np.abs(den) > 1e-9)
@@ -361,7 +352,7 @@ def formula_range(corners, intr, width_m: float, height_m: float) -> np.ndarray:
     of the thesis' area box. NaN where a side is (near) zero.
     """
     c = check_corners(corners).reshape(-1, 4, 2)
-    k = _check_intr(intr, c.shape[0])
+    k = check_intrinsics(intr, c.shape[0])
     n_cols = np.abs(c[:, 1, 0] - c[:, 0, 0])
     n_rows = np.abs(c[:, 3, 1] - c[:, 0, 1])
     return 0.5 * (_safe_div(width_m * k[:, 0], n_cols) + _safe_div(height_m * k[:, 1], n_rows))
@@ -389,7 +380,7 @@ def thin_lens_range(corners, intr, width_m: float, height_m: float, pixel_pitch_
     if not (pixel_pitch_m > 0 and math.isfinite(pixel_pitch_m)):
         raise InputError(f"pixel pitch: {pixel_pitch_m!r} must be a positive number of metres")
     c = check_corners(corners).reshape(-1, 4, 2)
-    k = _check_intr(intr, c.shape[0])
+    k = check_intrinsics(intr, c.shape[0])
     e = edge_lengths(c)  # TL-TR, TR-BR, BR-BL, BL-TL
 
     def v(sz_px, obj_m, f_px):
@@ -411,7 +402,7 @@ def pnp_range(corners, intr, width_m: float, height_m: float) -> dict:
     from ..geometry.planar import angles_from_pose
 
     c = check_corners(corners).reshape(-1, 4, 2)
-    k = _check_intr(intr, c.shape[0])
+    k = check_intrinsics(intr, c.shape[0])
     out = {key: np.full(c.shape[0], np.nan) for key in ("range_m", "depth_m", "view_angle_deg")}
     for i in range(c.shape[0]):
         try:

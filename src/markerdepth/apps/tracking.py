@@ -26,7 +26,7 @@ import numpy as np
 
 from ..config import real, reals, whole
 from ..errors import InputError, MarkerDepthError
-from ..geometry.planar import side_lengths
+from ..geometry.planar import check_intrinsics, side_lengths
 from .pose_fusion import DEFAULT_DEGREE, DEFAULT_WINDOW, fuse_poses
 from .trajectory import (DEFAULT_GATES, DEFAULT_MAX_REJECT, GateResult, TrajectoryResult, adaptive_gate,
                          camera_in_marker, choose_gate, moving_average, parse_smooth, polynomial_smooth,
@@ -119,21 +119,17 @@ def next_hint(prev, last, max_step_frac: float = HINT_MAX_STEP_FRAC) -> np.ndarr
     exceeds ``max_step_frac`` times ``last``'s shortest side (a jump, not a motion)."""
     if last is None:
         return None
-    cur = np.asarray(last, np.float64)
+    cur = reals(last, "next_hint: last")  # finite real numbers (a copy)
     if cur.shape != (4, 2):
         raise InputError(f"next_hint: last: expected corners of shape (4, 2), got {cur.shape}")
-    if not np.isfinite(cur).all():
-        raise InputError("next_hint: last: the corners are not finite")
     if prev is None:
-        return cur.copy()
-    before = np.asarray(prev, np.float64)
+        return cur
+    before = reals(prev, "next_hint: prev")
     if before.shape != (4, 2):
         raise InputError(f"next_hint: prev: expected corners of shape (4, 2), got {before.shape}")
     step = cur - before
-    if not np.isfinite(step).all():
-        raise InputError("next_hint: prev: the corners are not finite")
     if float(np.linalg.norm(step, axis=1).max()) > max_step_frac * float(side_lengths(cur).min()):
-        return cur.copy()
+        return cur
     return cur + step
 
 
@@ -244,9 +240,7 @@ def _check_path_args(intr, width_m, height_m, gates, max_reject, window, sigma_f
     """``track_path``'s numbers, checked before any work: the marker's size positive, the camera
     four finite numbers with positive focal lengths, the gates positive, the rejected share in
     [0, 1), the per-frame method's window and rotation window whole numbers, its sigma floor >= 0."""
-    k = reals(intr, "intrinsics (fx, fy, cx, cy)", shape=(4,))
-    if k[0] <= 0 or k[1] <= 0:
-        raise InputError("intrinsics: the focal lengths fx, fy must be positive")
+    check_intrinsics(intr, 1, "intrinsics (fx, fy, cx, cy)")
     real(width_m, "width_m", positive=True)
     real(height_m, "height_m", positive=True)
     if gates is not None:

@@ -14,12 +14,15 @@ import numpy as np
 from ..contract import N_OUT, PATCH, PATCH_INNER, STRIDE, WORK_PIXELS
 from ..errors import InputError
 
+MIN_FRAME_SIDE = 32  # the smallest frame side the learned detector takes (its working frame)
+
 
 def working_size(width: int, height: int, stride: int = STRIDE, pixels: int = WORK_PIXELS) -> tuple[int, int, float, float]:
     """``(w, h, sx, sy)``: the working frame for a ``width`` x ``height`` frame, about ``pixels``
     pixels, the aspect kept, each side a multiple of ``stride``; ``sx, sy`` = working / original."""
-    if width < 32 or height < 32:
-        raise InputError(f"frame {width}x{height} is too small for the detector (at least 32 x 32 px)")
+    if width < MIN_FRAME_SIDE or height < MIN_FRAME_SIDE:
+        raise InputError(f"frame {width}x{height} is too small for the detector "
+                         f"(at least {MIN_FRAME_SIDE} x {MIN_FRAME_SIDE} px)")
     s = math.sqrt(pixels / float(width * height))
     w = max(stride * 2, int(round(width * s / stride)) * stride)
     h = max(stride * 2, int(round(height * s / stride)) * stride)

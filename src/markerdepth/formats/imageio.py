@@ -27,8 +27,7 @@ def _as_u8(img: np.ndarray, name: str) -> np.ndarray:
         raise ImageReadError(f"{name}: image is {w}x{h} px, too small (at least {MIN_SIDE} px a side)")
     colour = img[:, :, :3] if img.ndim == 3 and img.shape[2] == 4 else img  # the scale is the colour's, not alpha's
     if img.dtype == np.uint16:
-        img = (img >> (sensor_bits(colour) - 8)).astype(np.uint8) if colour is img else \
-            np.clip(img >> (sensor_bits(colour) - 8), 0, 255).astype(np.uint8)
+        img = np.minimum(img >> (sensor_bits(colour) - 8), 255).astype(np.uint8)  # an alpha above the colour's bits: 255
     elif img.dtype in (np.float32, np.float64):
         finite = np.isfinite(img)
         if not finite.any():

@@ -21,6 +21,7 @@ import math
 import cv2
 import numpy as np
 
+from ..config import reals
 from ..errors import InputError
 
 
@@ -30,13 +31,29 @@ NEXT_CORNER.flags.writeable = False
 
 
 def check_corners(corners, name: str = "corners") -> np.ndarray:
-    """Return ``corners`` as float64 ``(..., 4, 2)`` or raise naming the shape."""
-    c = np.asarray(corners, dtype=np.float64)
+    """Return ``corners`` as float64 ``(..., 4, 2)`` or raise naming the shape (real numbers only:
+    a string or a bool is no coordinate, ``config.reals``)."""
+    c = reals(corners, name, finite=False)
     if c.ndim < 2 or c.shape[-2:] != (4, 2):
-        raise InputError(f"{name}: expected shape (..., 4, 2), got {tuple(c.shape)}")
+        raise InputError(f"{name}: expected shape (..., 4, 2), got shape {tuple(c.shape)}")
     if not np.all(np.isfinite(c)):
         raise InputError(f"{name}: contains NaN or infinite values")
     return c
+
+
+def check_intrinsics(intr, n: int | None = None, name: str = "intrinsics") -> np.ndarray:
+    """``intr`` as float64 ``(n, 4)`` rows ``fx, fy, cx, cy`` (one ``(4,)`` row is repeated for the
+    ``n`` quads; ``n`` None: ``(4,)`` or ``(N, 4)`` kept as given): finite real numbers, positive
+    focal lengths; ``InputError`` naming ``name`` otherwise."""
+    k = reals(intr, name)
+    if k.ndim == 1 and n is not None:
+        k = np.broadcast_to(k, (n, k.shape[0]))
+    if k.shape[-1:] != (4,) or k.ndim not in (1, 2) or (n is not None and k.shape != (n, 4)):
+        want = "(4,) or (N, 4)" if n is None else f"(4,) or ({n}, 4)"
+        raise InputError(f"{name}: expected {want} rows of fx, fy, cx, cy, got shape {np.shape(intr)}")
+    if np.any(k[..., :2] <= 0):
+        raise InputError(f"{name}: the focal lengths fx, fy must be positive")
+    return k
 
 
 def marker_object_points(width_m: float, height_m: float) -> np.ndarray:

@@ -19,16 +19,15 @@ from ..config import reals
 from ..contract import IMAGE_INPUT, PATCH_INPUT, RANGE_INPUTS
 from ..detect import Detection, DetectorConfig, TemplateDetector
 from ..detect.learned import LearnedDetector, ProposerConfig
+from ..detect.proposals import MIN_FRAME_SIDE
 from ..detect.refine import QuadRefiner, RefineConfig
 from ..errors import InputError, MarkerDepthError
 from ..formats.imageio import MAX_PIXELS, read_image, to_bgr_u8, to_gray_u8
 from ..geometry.camera import Camera, check_hfov, load_camera_file
-from ..geometry.planar import NEXT_CORNER, edge_lengths, rigid_shape_residual
+from ..geometry.planar import check_corners, check_intrinsics, edge_lengths, rigid_shape_residual, shoelace_area
 from ..geometry.uncertainty import N_PERTURBED, corner_sigmas, perturbed_corners, propagated_variance
 from .model_file import load_model
 from .threads import limit_threads
-
-MIN_LEARNED_SIDE = 32  # the proposer's working frame needs this (detect.proposals.working_size)
 
 # A found quad must be a view of the marker for this camera: the best rigid pose of the marker's
 # rectangle may miss its corners by at most this share of its shortest side (or SHAPE_MIN_PX,
@@ -241,7 +240,7 @@ class Ranger:
     def _frame(self, image, name: str) -> np.ndarray:
         """An image array as the detector takes it (BGR uint8 for the learned one, else grey),
         checked: an array at all, of 2 or 3 dimensions, at most ``MAX_PIXELS`` (as files are),
-        at least ``MIN_LEARNED_SIDE`` px a side for the learned detector; errors name ``name``."""
+        at least ``MIN_FRAME_SIDE`` px a side for the learned detector; errors name ``name``."""
         if isinstance(image, (str, bytes, Path)) or image is None:
             raise InputError(f"{name}: expected an image array, got {type(image).__name__} (range() reads files)")
         arr = np.asarray(image)
@@ -252,9 +251,9 @@ class Ranger:
         colour = self.wants_colour
         ready = arr.dtype == np.uint8 and (arr.ndim == 3 and arr.shape[2] == 3 if colour else arr.ndim == 2)
         img = arr if ready else (to_bgr_u8 if colour else to_gray_u8)(arr, name)
-        if self.learned is not None and min(img.shape[:2]) < MIN_LEARNED_SIDE:  # named here: the detector knows no name
+        if self.learned is not None and min(img.shape[:2]) < MIN_FRAME_SIDE:  # named here: the detector knows no name
             raise InputError(f"{name}: {img.shape[1]}x{img.shape[0]} px is too small for the learned detector "
-                             f"(at least {MIN_LEARNED_SIDE} px a side)")
+                             f"(at least {MIN_FRAME_SIDE} px a side)")
         return img
 
     def detect(self, image) -> Detection:
@@ -265,7 +264,7 @@ class Ranger:
         quad its gates judged: before a polish, which must not carry a wrong fit past it)."""
         img = np.asarray(image)
         if not (img.dtype == np.uint8 and img.ndim in (2, 3) and (img.ndim == 2 or img.shape[2] == 3)
-                and min(img.shape[:2]) >= MIN_LEARNED_SIDE):
+                and min(img.shape[:2]) >= MIN_FRAME_SIDE):
             img = self._frame(image, "image")  # odd arrays checked and converted (a uint8 frame passes as it is)
         size = (img.shape[1], img.shape[0])
         if self.learned is not None:
@@ -314,16 +313,11 @@ class Ranger:
         """Run the ONNX model. corners: (N, 4, 2) (or one (4, 2)) px; intrinsics: (N, 4) (or one
         (4,)) ``fx, fy, cx, cy``. Returns (N,...) arrays. Refused (``InputError``): other shapes,
         anything but finite real numbers, a focal length that is not positive, a quad of no area."""
-        c = reals(corners, "regress: corners")
-        k = reals(intrinsics, "regress: intrinsics")
-        if c.shape[-2:] != (4, 2) or c.ndim not in (2, 3):
+        c = check_corners(corners, "regress: corners")
+        if c.ndim not in (2, 3):
             raise InputError(f"regress: corners: expected (N, 4, 2) or (4, 2), got shape {c.shape}")
-        if k.shape[-1:] != (4,) or k.ndim not in (1, 2):
-            raise InputError(f"regress: intrinsics: expected (N, 4) or (4,), got shape {k.shape}")
-        c, k = c.reshape(-1, 4, 2), k.reshape(-1, 4)
-        if np.any(k[:, :2] <= 0):
-            raise InputError("regress: intrinsics: the focal lengths fx, fy must be positive")
-        area = 0.5 * np.abs(np.sum(c[:, :, 0] * c[:, NEXT_CORNER, 1] - c[:, NEXT_CORNER, 0] * c[:, :, 1], axis=1))
+        c, k = c.reshape(-1, 4, 2), check_intrinsics(intrinsics, None, "regress: intrinsics").reshape(-1, 4)
+        area = shoelace_area(c)
         if np.any(area < 1e-6):
             raise InputError(f"regress: corners: quad {int(np.flatnonzero(area < 1e-6)[0])} has no area")
         c, k = c.astype(np.float32), k.astype(np.float32)
