@@ -73,7 +73,13 @@ def _to_onnx(module: torch.nn.Module, args: tuple, names: list[str], outputs: li
 
 def random_valid_inputs(n: int, width_m: float, height_m: float, image_size=(640, 480), hfov_deg=62.0,
                         seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
-    """Corners of ``n`` random in-view marker poses and their intrinsics (float32)."""
+    """Corners of ``n`` random in-view marker poses and their intrinsics (float32).
+
+    Ranges are drawn from 0.3-10 m times the marker's diagonal over 0.5 m (at least 1: the
+    default marker's span), so that a large marker (a 1 m poster, a mural) is not seen from
+    inside it; a pose that still brings a corner within 5 % of the range to the camera's plane
+    is drawn again (a point behind the camera had crashed `train` after its networks were
+    trained)."""
     import math
 
     from markerdepth.geometry.camera import intrinsics_from_hfov
@@ -81,16 +87,25 @@ def random_valid_inputs(n: int, width_m: float, height_m: float, image_size=(640
 
     rng = np.random.default_rng(seed)
     K = intrinsics_from_hfov(hfov_deg, *image_size)
+    obj = marker_object_points(width_m, height_m)
+    grow = max(1.0, math.hypot(width_m, height_m) / 0.5)
     cs, ks = [], []
-    while len(cs) < n:
-        r = math.exp(rng.uniform(math.log(0.3), math.log(10)))
+    for _ in range(1000 * (n + 100)):
+        if len(cs) == n:
+            break
+        r = grow * math.exp(rng.uniform(math.log(0.3), math.log(10)))
         R = rotation_from_angles(*rng.uniform(-50, 50, 2), rng.uniform(-180, 180))
         t = np.array([rng.uniform(-0.3, 0.3) * r, rng.uniform(-0.2, 0.2) * r, r])
-        c = project_points(marker_object_points(width_m, height_m), R, t, K)
+        if float((obj @ R.T + t)[:, 2].min()) <= 0.05 * r:
+            continue
+        c = project_points(obj, R, t, K)
         if np.linalg.norm(c[0] - c[1]) < 6:
             continue
         cs.append(c)
         ks.append(K)
+    if len(cs) < n:
+        raise ValueError(f"random_valid_inputs: a {width_m} x {height_m} m marker is never 6 px wide at "
+                         f"{0.3 * grow:.3g}-{10 * grow:.3g} m")
     return np.asarray(cs, np.float32), np.asarray(ks, np.float32)
 
 

@@ -146,6 +146,36 @@ def test_torch_agrees_with_onnx_on_the_trained_model(tiny_model):
     assert np.median(np.abs(out["range_m"] / ref - 1)) < 0.01
 
 
+def test_export_checks_large_markers_from_poses_in_front_of_the_camera(tmp_path):
+    """The export's check inputs (``random_valid_inputs``) for markers of 1-20 m: every corner in
+    front of the camera and in view-like positions, and a 2.6 x 2.0 m mural's range model
+    exports (it had crashed `train` with "a point is behind the camera" after the detector's
+    networks were trained). The default marker's draws are unchanged: their span is its own."""
+    from markerdepth.export.onnx_export import build_metadata, export_onnx, random_valid_inputs
+    from markerdepth.geometry.planar import pose_ippe
+    from markerdepth.models.regressor import RangeRegressor
+
+    for w, h in ((1.0, 0.88), (2.6, 2.0), (20.0, 15.0)):
+        c, k = random_valid_inputs(64, w, h, image_size=(800, 640), hfov_deg=50.0, seed=2)
+        assert c.shape == (64, 4, 2) and np.isfinite(c).all()
+        for ci, ki in zip(c[:8], k[:8]):
+            R, t = pose_ippe(ci.astype(np.float64), ki.astype(np.float64), w, h)
+            assert t[2] > 0
+    c, _ = random_valid_inputs(500, 0.40, 0.30, seed=2)
+    rng = np.linalg.norm(c[:, 0] - c[:, 2], axis=1)  # the default marker's span: near (large) to far (small)
+    assert rng.max() > 300 and rng.min() < 30
+    model = RangeRegressor(2.6, 2.0)
+    from markerdepth.detect.classical import DetectorConfig
+    from markerdepth.geometry.camera import intrinsics_from_hfov
+
+    camera = {"mode": "hfov", "hfov_deg": 50.0, "image_size": [800, 640],
+              "intrinsics": [float(v) for v in intrinsics_from_hfov(50.0, 800, 640)]}
+    meta = build_metadata(default_template(), {"name": "mural", "width_m": 2.6, "height_m": 2.0}, camera,
+                          DetectorConfig().to_dict())
+    report = export_onnx(model, meta, tmp_path / "mural.onnx")
+    assert (tmp_path / "mural.onnx").is_file() and report["max_rel_diff"] < 1e-2
+
+
 def test_threads_bound_opencv_and_blas(tiny_model):
     """``threads=1`` bounds OpenCV's pool and the OpenBLAS NumPy loaded (read back from the
     library itself), not only ONNX Runtime's."""
