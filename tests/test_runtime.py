@@ -215,6 +215,44 @@ def test_rigid_shape_residual_tells_views_from_squashed_fits():
     assert rigid_shape_residual(tilted, K, 0.4, 0.3) < 1e-3
 
 
+def test_focal_from_rectangle_view_recovers_the_camera_of_a_view():
+    """Ground truth: the focal length of 200 exact views (300-3000 px, tilts to 60 deg, non-square
+    pixels) within 1e-9; None for a face-on view (every focal length fits it); shapes refused."""
+    from markerdepth.errors import InputError
+    from markerdepth.geometry.planar import (focal_from_rectangle_view, marker_object_points, project_points,
+                                             rotation_from_angles)
+
+    rng = np.random.default_rng(0)
+    for _ in range(200):
+        f = rng.uniform(300, 3000)
+        R = rotation_from_angles(*rng.uniform(-60, 60, 2), rng.uniform(-180, 180))
+        t = np.array([rng.uniform(-0.3, 0.3), rng.uniform(-0.2, 0.2), 1.0]) * rng.uniform(1, 5)
+        c = project_points(marker_object_points(0.4, 0.3), R, t, (f, 1.01 * f, 320, 240))
+        assert focal_from_rectangle_view(c, 0.4, 0.3, 320, 240, 1.01) == pytest.approx(f, rel=1e-9)
+    face_on = project_points(marker_object_points(0.4, 0.3), np.eye(3), np.array([0.1, 0.0, 2.0]), (500, 500, 320, 240))
+    assert focal_from_rectangle_view(face_on, 0.4, 0.3, 320, 240) is None
+    with pytest.raises(InputError, match=r"got shape \(3, 2\)"):
+        focal_from_rectangle_view(face_on[:3], 0.4, 0.3, 320, 240)
+
+
+def test_a_view_refused_for_a_wrong_angle_of_view_names_the_right_one(tiny_model):
+    """A true view through a 14 deg telephoto, judged with the 62 deg a user guessed, is refused
+    by the shape test, and the reason names the angle of view that would explain it (a real
+    photo's miss: 17-19 deg told 50); with that angle the quad passes. A quad no camera
+    explains (a squashed rectangle) gets no such hint."""
+    from markerdepth.geometry.camera import focal_from_hfov
+    from markerdepth.geometry.planar import marker_object_points, project_points, rotation_from_angles
+
+    f = focal_from_hfov(14.0, 640)
+    quad = project_points(marker_object_points(0.4, 0.3), rotation_from_angles(35, 25, 10), np.array([0.2, 0.1, 6.0]),
+                          (f, f, 319.5, 239.5))
+    why = Ranger(tiny_model, hfov_deg=62).shape_problem(quad, (640, 480))
+    assert "not a view of the marker" in why and "about 14 deg horizontal angle of view, not 62 deg" in why
+    assert Ranger(tiny_model, hfov_deg=14).shape_problem(quad, (640, 480)) == ""
+    squashed = np.array([[220, 200], [420, 200], [420, 265], [220, 265]], np.float64)
+    assert "angle of view" not in Ranger(tiny_model, hfov_deg=62).shape_problem(squashed, (640, 480))
+
+
 def test_a_found_quad_that_is_no_view_of_the_marker_is_refused(tiny_model):
     """The runtime's last gate (``Ranger.detect``, so ``range`` and ``evaluate`` agree): a detection
     whose quad no pose of the marker explains (here a squashed rectangle) is not found, with the

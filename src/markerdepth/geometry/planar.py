@@ -239,6 +239,36 @@ def rigid_shape_residual(corners, intr, width_m: float, height_m: float) -> floa
     return float(cands[0][2]) if cands and math.isfinite(cands[0][2]) else math.inf
 
 
+def focal_from_rectangle_view(corners, width_m: float, height_m: float, cx: float, cy: float,
+                              aspect: float = 1.0) -> float | None:
+    """The focal length ``fx`` (px) under which the quad ``corners`` ``(4, 2)`` (ideal px) is a
+    perspective view of a ``width_m`` x ``height_m`` rectangle, for a camera with its principal
+    point at ``(cx, cy)`` and ``fy = aspect * fx``; None where no finite one is told by the quad
+    (a face-on or nearly affine view fits every focal length; a quad of no rectangle fits none).
+
+    The homography ``H`` from the rectangle to the quad is ``K [r1 r2 t]`` up to scale: with
+    ``u = 1 / fx^2`` the columns' orthogonality and equal norms are two equations linear in
+    ``u`` (Zhang's calibration constraints for one view), solved in least squares."""
+    c = check_corners(corners)
+    if c.shape != (4, 2):
+        raise InputError(f"corners: expected shape (4, 2), got shape {c.shape}")
+    scale = float(np.abs(c - [cx, cy]).max()) or 1.0  # px in units of the quad's spread: conditioning
+    q = np.stack([(c[:, 0] - cx) / scale, (c[:, 1] - cy) / (scale * aspect)], axis=1)
+    src = marker_object_points(width_m, height_m)[:, :2] / max(width_m, height_m)
+    try:
+        H = homography_4pt(src, q)
+    except np.linalg.LinAlgError:  # three corners in a line
+        return None
+    h1, h2 = H[:, 0], H[:, 1]
+    a = np.array([h1[0] * h2[0] + h1[1] * h2[1], h1[0] ** 2 + h1[1] ** 2 - h2[0] ** 2 - h2[1] ** 2])
+    b = np.array([h1[2] * h2[2], h1[2] ** 2 - h2[2] ** 2])
+    den = float(a @ a)
+    u = -float(a @ b) / den if den > 0 else 0.0
+    if not (u > 1e-12) or not math.isfinite(u):
+        return None
+    return scale / math.sqrt(u)
+
+
 def choose_consistent_rotation(candidates, previous_R: np.ndarray | None, max_err_ratio: float = 2.0,
                                slack_px: float = 0.2):
     """Of ``pose_ippe_candidates``, the rotation closest to ``previous_R`` among those whose

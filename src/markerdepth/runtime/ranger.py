@@ -23,8 +23,9 @@ from ..detect.proposals import MIN_FRAME_SIDE
 from ..detect.refine import QuadRefiner, RefineConfig
 from ..errors import InputError, MarkerDepthError
 from ..formats.imageio import MAX_PIXELS, read_image, to_bgr_u8, to_gray_u8
-from ..geometry.camera import Camera, check_hfov, load_camera_file
-from ..geometry.planar import check_corners, check_intrinsics, edge_lengths, rigid_shape_residual, shoelace_area
+from ..geometry.camera import Camera, check_hfov, hfov_from_focal, load_camera_file
+from ..geometry.planar import (check_corners, check_intrinsics, edge_lengths, focal_from_rectangle_view,
+                              rigid_shape_residual, shoelace_area)
 from ..geometry.uncertainty import N_PERTURBED, corner_sigmas, perturbed_corners, propagated_variance
 from .model_file import load_model
 from .threads import limit_threads
@@ -307,7 +308,20 @@ class Ranger:
         if miss <= limit:
             return ""
         return (f"not a view of the marker for this camera: its best pose misses the corners by {miss:.1f} px RMS "
-                f"(limit {limit:.1f})")
+                f"(limit {limit:.1f}){self._other_camera(ideal, cam, limit)}")
+
+    def _other_camera(self, ideal: np.ndarray, cam: Camera, limit: float) -> str:
+        """For a quad refused by the shape test: the angle of view under which it would pass, when
+        there is one (a wrong ``--hfov`` or camera file refuses true views: a 17 deg telephoto
+        told 50 deg missed by 20 px, measured on a real photo); '' otherwise."""
+        fx, fy, cx, cy = (float(v) for v in cam.intrinsics)
+        f = focal_from_rectangle_view(ideal, self.marker.width_m, self.marker.height_m, cx, cy, fy / fx)
+        if f is None or not 0.5 <= hfov_from_focal(f, cam.width) <= 179.0:
+            return ""
+        if rigid_shape_residual(ideal, (f, f * fy / fx, cx, cy), self.marker.width_m, self.marker.height_m) > limit:
+            return ""
+        return (f"; it is one for a camera of about {hfov_from_focal(f, cam.width):.0f} deg horizontal angle of view, "
+                f"not {hfov_from_focal(fx, cam.width):.0f} deg: if the marker is there, check --hfov or the camera file")
 
     def regress(self, corners, intrinsics) -> dict:
         """Run the ONNX model. corners: (N, 4, 2) (or one (4, 2)) px; intrinsics: (N, 4) (or one
