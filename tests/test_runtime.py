@@ -247,7 +247,7 @@ def test_a_view_refused_for_a_wrong_angle_of_view_names_the_right_one(tiny_model
     quad = project_points(marker_object_points(0.4, 0.3), rotation_from_angles(35, 25, 10), np.array([0.2, 0.1, 6.0]),
                           (f, f, 319.5, 239.5))
     why = Ranger(tiny_model, hfov_deg=62).shape_problem(quad, (640, 480))
-    assert "not a view of the marker" in why and "about 14 deg horizontal angle of view, not 62 deg" in why
+    assert "not a view of the marker" in why and "about 14 deg horizontal angle of view would explain it, not this 62" in why
     assert Ranger(tiny_model, hfov_deg=14).shape_problem(quad, (640, 480)) == ""
     squashed = np.array([[220, 200], [420, 200], [420, 265], [220, 265]], np.float64)
     assert "angle of view" not in Ranger(tiny_model, hfov_deg=62).shape_problem(squashed, (640, 480))

@@ -416,7 +416,9 @@ class LearnedDetector:
                     return self._found(gray, lens, fit, det.score, [], t0, "classical")
             reasons.append(f"classical: {det.reason or 'refused'}")
         if not accepted:
-            reasons = reasons or ["no proposal above the score threshold"]
+            # the two reasons shown: refined candidates' first (why a fit was refused tells more than a
+            # quick screen's low correlation), in the order tried
+            reasons = sorted(reasons, key=lambda why: why.startswith("screen")) or ["no proposal above the score threshold"]
             return Detection(False, reason="; ".join(reasons[:2]), ecc=None, ms=(time.perf_counter() - t0) * 1000)
         accepted.sort(key=lambda a: -a[0])
         _, fit, score, how = accepted[0]

@@ -312,16 +312,20 @@ class Ranger:
 
     def _other_camera(self, ideal: np.ndarray, cam: Camera, limit: float) -> str:
         """For a quad refused by the shape test: the angle of view under which it would pass, when
-        there is one (a wrong ``--hfov`` or camera file refuses true views: a 17 deg telephoto
-        told 50 deg missed by 20 px, measured on a real photo); '' otherwise."""
+        there is one; '' otherwise. A wrong ``--hfov`` or camera file refuses true views (a 19 deg
+        telephoto told 50 deg missed by 20 px, on a real photo), and frame after frame of the
+        marker then names about the same angle. One frame cannot tell: a wrong fit is often some
+        camera's view of the marker too (on rendered chessboard frames with the right camera,
+        refused fits named 65-100 deg against 62), so the hint says so."""
         fx, fy, cx, cy = (float(v) for v in cam.intrinsics)
         f = focal_from_rectangle_view(ideal, self.marker.width_m, self.marker.height_m, cx, cy, fy / fx)
         if f is None or not 0.5 <= hfov_from_focal(f, cam.width) <= 179.0:
             return ""
         if rigid_shape_residual(ideal, (f, f * fy / fx, cx, cy), self.marker.width_m, self.marker.height_m) > limit:
             return ""
-        return (f"; it is one for a camera of about {hfov_from_focal(f, cam.width):.0f} deg horizontal angle of view, "
-                f"not {hfov_from_focal(fx, cam.width):.0f} deg: if the marker is there, check --hfov or the camera file")
+        return (f" (a camera of about {hfov_from_focal(f, cam.width):.0f} deg horizontal angle of view would explain "
+                f"it, not this {hfov_from_focal(fx, cam.width):.0f} deg one; so can a wrong fit: if the marker's frames "
+                f"keep naming one angle, check --hfov or the camera file)")
 
     def regress(self, corners, intrinsics) -> dict:
         """Run the ONNX model. corners: (N, 4, 2) (or one (4, 2)) px; intrinsics: (N, 4) (or one
