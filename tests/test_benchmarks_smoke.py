@@ -169,3 +169,27 @@ def test_bench_tracking_smoke(tiny_learned_model, tmp_path):
     assert seq["frame by frame"]["ratio_to_frame_by_frame"] == pytest.approx(1.0)
     bad = _bench("bench_tracking.py", "--model", str(tiny_learned_model), "--only", "spiral", timeout=120)
     assert bad.returncode == 2 and "spiral" in bad.stderr
+
+
+def test_real_photo_markers_maps_its_truth_along_with_each_variant():
+    """``real_photo_markers.variants``: the truth corners follow the photo when it is scaled and
+    turned to portrait (a dot drawn at each corner lands where the mapped corner says, within
+    the scaling's half pixel); the grey and JPEG copies keep them."""
+    import numpy as np
+
+    sys.path.insert(0, str(REPO / "benchmarks"))
+    import real_photo_markers as rpm
+
+    img = np.zeros((64, 80, 3), np.uint8)
+    truth = np.array([[10.0, 8.0], [70.0, 12.0], [60.0, 50.0], [14.0, 44.0]])
+    for x, y in truth.astype(int):
+        img[y - 1:y + 2, x - 1:x + 2] = 255  # 3 x 3 dots: they survive the 0.35 scaling
+    seen = set()
+    for name, im, t in rpm.variants(img, truth):
+        seen.add(name)
+        g = im if im.ndim == 2 else im[..., 0]
+        for x, y in t:
+            xi, yi = int(round(x)), int(round(y))
+            assert g[max(yi - 1, 0):yi + 2, max(xi - 1, 0):xi + 2].max() > 40, (name, x, y)
+    assert seen == {"as shot", "x0.7", "x0.5", "x0.35", "portrait", "grey", "jpeg40"}
+    assert rpm.outline(4, 3).tolist() == [[-0.5, -0.5], [3.5, -0.5], [3.5, 2.5], [-0.5, 2.5]]
