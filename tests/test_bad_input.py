@@ -833,3 +833,31 @@ def test_valid_forms_the_strict_readers_keep_taking():
         log.add(i, list(quad + i), np.full(4, 0.1, np.float32), np.eye(3), np.array([0.0, 0.0, 1.5]))
     track_path(log, [500.0, 500.0, 320.0, 240.0], 0.4, 0.3, max_reject=1.0)
     track_path(log, np.array([500.0, 500.0, 320.0, 240.0]), 0.4, 0.3, fusion="none", max_reject=1)
+
+
+def test_train_exports_a_probe_of_its_model_file_before_any_training(tmp_path, monkeypatch):
+    """What the last stage's export needs of the marker and the camera is tried first: an
+    export that would fail (here its check inputs raise) fails before the detector's networks
+    are trained (a 1 m poster's export had crashed after 6 minutes of training); a 2.6 x 2.0 m
+    mural's probe exports, and the run goes on to the networks."""
+    from markerdepth.export import onnx_export
+    from markerdepth.formats.labels import MarkerSpec
+    from markerdepth.training import pipeline
+    from markerdepth.training.pipeline import TrainOptions, run_training
+
+    from helpers import default_template
+
+    monkeypatch.setattr(pipeline, "detector_stage", _no_work)  # the networks' training: never reached here
+    real = onnx_export.random_valid_inputs
+
+    def broken(*_a, **_k):
+        raise ValueError("the export's check inputs failed")
+
+    monkeypatch.setattr(onnx_export, "random_valid_inputs", broken)
+    opts = dict(template_bgr=default_template(), out_dir=tmp_path / "run", hfov_deg=50.0, image_size=(800, 640))
+    with pytest.raises(ValueError, match="check inputs failed"):
+        run_training(TrainOptions(marker=MarkerSpec("m", 0.4, 0.3), **opts))
+    monkeypatch.setattr(onnx_export, "random_valid_inputs", real)
+    with pytest.raises(AssertionError, match="the work started"):  # the probe passed: on to the networks
+        run_training(TrainOptions(marker=MarkerSpec("mural", 2.6, 2.0), **opts))
+    assert not (tmp_path / "run").exists()

@@ -157,6 +157,7 @@ def _run(opt: TrainOptions, progress_factory, det_cfg, detector, captured_files,
     from markerdepth.data_gen.render import probe_config
 
     probe_config(opt.template_bgr, opt.marker.width_m, opt.marker.height_m, SceneConfig(**base), opt.seed)
+    probe_export(opt, cam, det_cfg, detector, tmp)
     det = detector_stage(opt, cam, SceneConfig(**base), det_cfg, detector, captured_files, tmp, progress_factory)
     sets = scene_stage(opt, base, det.detect_with, progress_factory)
     rng = range_stage(opt, sets, det.captured, cam.camera, progress_factory)
@@ -228,16 +229,14 @@ def detector_stage(opt: TrainOptions, cam: CameraStage, scenes, det_cfg, detecto
     exported to a temporary model file in ``tmp``, which then detects everything the range
     model learns from (the captured photos again, with it). Without ``opt.proposer``: the
     keypoint detector's settings."""
-    from markerdepth.export.onnx_export import build_metadata, export_onnx
+    from markerdepth.export.onnx_export import export_onnx
     from markerdepth.models.regressor import RangeRegressor
 
     pcfg = ProposerConfig(any_roll=bool(opt.proposer) and opt.any_roll, grey_networks=bool(opt.proposer_options.grey))
     if not opt.proposer:
         return DetectorStage(None, None, None, pcfg, det_cfg, cam.captured)
     proposer, patch_net, report = train_proposer_stage(opt, scenes, cam.hfov, progress_factory, tmp)
-    meta = build_metadata(_template_for_file(opt.template_bgr, detector), opt.marker.to_json(), cam.camera,
-                          det_cfg.to_dict(), proposer_config=pcfg.to_dict(), training={"stage": "proposer"},
-                          refine_config=RefineConfig().to_dict())
+    meta = _metadata(opt, cam, det_cfg, detector, pcfg.to_dict(), {"stage": "proposer"})
     detect_with = tmp / "proposer.onnx"
     export_onnx(RangeRegressor(opt.marker.width_m, opt.marker.height_m), meta, detect_with, proposer=proposer,
                 patch_net=patch_net)
@@ -318,13 +317,11 @@ def write_stage(opt: TrainOptions, report: dict, cam: CameraStage, det: Detector
     from them), then the model file (exported and verified against torch), then the reports;
     each written atomically. Returns the report."""
     from markerdepth.export.checkpoint import FILE_NAME as CHECKPOINT_NAME, save_checkpoint
-    from markerdepth.export.onnx_export import build_metadata, export_onnx
+    from markerdepth.export.onnx_export import export_onnx
 
-    metadata = build_metadata(_template_for_file(opt.template_bgr, detector), opt.marker.to_json(), cam.camera,
-                              det_cfg.to_dict(), power_fit=power if power and "failed" not in power else None,
-                              training={k: report[k] for k in ("data", "validation", "seconds", "seed")},
-                              proposer_config=det.config.to_dict() if det.proposer is not None else None,
-                              refine_config=RefineConfig().to_dict())
+    metadata = _metadata(opt, cam, det_cfg, detector, det.config.to_dict() if det.proposer is not None else None,
+                         {k: report[k] for k in ("data", "validation", "seconds", "seed")},
+                         power_fit=power if power and "failed" not in power else None)
     out = Path(opt.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     save_checkpoint(out / CHECKPOINT_NAME, model, metadata, proposer=det.proposer, patch_net=det.patch_net)
@@ -334,6 +331,34 @@ def write_stage(opt: TrainOptions, report: dict, cam: CameraStage, det: Detector
     atomic_write_text(out / "report.json", json.dumps(report, indent=2, allow_nan=False))
     atomic_write_text(out / "report.md", render_report_md(report))
     return report
+
+
+def _metadata(opt: TrainOptions, cam: CameraStage, det_cfg, detector, proposer_config: dict | None, training: dict,
+              power_fit: dict | None = None) -> dict:
+    """The model file's metadata for this run (``build_metadata``): the temporary detector file's,
+    the export probe's and the final file's."""
+    from markerdepth.export.onnx_export import build_metadata
+
+    return build_metadata(_template_for_file(opt.template_bgr, detector), opt.marker.to_json(), cam.camera,
+                          det_cfg.to_dict(), power_fit=power_fit, training=training, proposer_config=proposer_config,
+                          refine_config=RefineConfig().to_dict())
+
+
+def probe_export(opt: TrainOptions, cam: CameraStage, det_cfg, detector, tmp: Path) -> None:
+    """Export an untrained range model of this marker into ``tmp`` (about 2 s), before any
+    training: what the last stage's export needs of the marker (its size, through the check
+    inputs, which are drawn for a 640x480 62 deg camera) and of the run's metadata (the camera,
+    the template) then fails now, not after the networks are trained (a 1 m poster's export had
+    crashed after 6 minutes of training). The detector networks' part of the export is not
+    probed: it does not depend on the marker."""
+    import torch
+
+    from markerdepth.export.onnx_export import export_onnx
+    from markerdepth.models.regressor import RangeRegressor
+
+    with torch.random.fork_rng(devices=[]):  # the probe's random weights leave the run's random stream as it was
+        export_onnx(RangeRegressor(opt.marker.width_m, opt.marker.height_m),
+                    _metadata(opt, cam, det_cfg, detector, None, {"stage": "probe"}), tmp / "probe.onnx")
 
 
 def _template_for_file(template_bgr: np.ndarray, detector: TemplateDetector) -> np.ndarray:
