@@ -167,14 +167,14 @@ def cmd_evaluate(a) -> int:
         det = r.detect(cv2.imread(str(files / n), cv2.IMREAD_UNCHANGED))
         if det.found:
             alarms.append({"image": n, "ecc": float(det.ecc), "corners_px": np.round(det.corners, 2).tolist()})
-    print(f"| photo | variant | found | corner errors px (TL TR BR BL) | RMS px | ecc |")
+    print("| photo | variant | found | corner errors px (TL TR BR BL) | RMS px | ecc |")
     print("| --- | --- | --- | --- | --- | --- |")
     for row in rows:
         if row["found"]:
             print(f"| {row['image']} | {row['variant']} | yes | {' '.join(f'{v:.2f}' for v in row['corner_err_px'])} "
                   f"| {row['rms_px']:.2f} | {row['ecc']:.3f} |")
         else:
-            print(f"| {row['image']} | {row['variant']} | **no** | {row['reason'][:120]} | | |")
+            print(f"| {row['image']} | {row['variant']} | **no** | {row['reason'][:400]} | | |")
     print(f"\nfalse alarms: {len(alarms)} / {len(absent)} real photos without the marker")
     out = {"marker": a.marker, "model": str(a.model), "hfov_override": a.hfov, "truth": truth, "rows": rows,
            "found": sum(x["found"] for x in rows), "of": len(rows), "absent": len(absent), "false_alarms": alarms}

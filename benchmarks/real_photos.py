@@ -6,7 +6,7 @@ Debian package ``opencv-doc`` 4.6.0+dfsg-12 (Debian 12 "bookworm"; upstream Open
 ``/usr/share/doc/opencv-doc/examples/data/`` (upstream ``samples/data/``). Licence
 **Apache-2.0 AND BSD-3-Clause** (the package's ``debian/copyright``, stanza ``Files: *``;
 ``samples/data`` is not listed apart). Fetched with Debian's ordinary client
-(``apt-get download opencv-doc``, 96 MB), of which only 59 files are kept in the
+(``apt-get download opencv-doc``, 96 MB), of which only 58 files are kept in the
 cache; the photos are never committed.
 
 * 26 photos with the marker: ``left01..09, 11..14.jpg`` and ``right...`` (upstream has no

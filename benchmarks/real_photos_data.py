@@ -52,9 +52,9 @@ ABSENT = ("aero1.jpg", "aero3.jpg", "aloeL.jpg", "apple.jpg", "baboon.jpg", "bas
           "stuff.jpg", "text_defocus.jpg", "text_motion.jpg")
 # OpenCV's own calibration of the left camera, shipped beside the photos (a cross-check).
 EXTRA = ("left_intrinsics.yml", "stereo_calib.xml")
-# Two photo markers' templates and ground truth, for ``real_photo_markers.py`` (their scenes,
-# graf3.png and box_in_scene.png, are among ABSENT: neither holds the chessboard).
-PHOTO_MARKERS = ("graf1.png", "H1to3p.xml", "box.png")
+# Two photo markers' templates and ground truth, for ``real_photo_markers.py`` (their photos,
+# graf1.png, graf3.png and box_in_scene.png, are among ABSENT: none holds the chessboard).
+PHOTO_MARKERS = ("H1to3p.xml", "box.png")
 ALL_FILES = tuple(PHOTOS["left"]) + tuple(PHOTOS["right"]) + ABSENT + EXTRA + PHOTO_MARKERS
 
 # --------------------------------------------------------------------------- the marker

@@ -161,9 +161,22 @@ def test_export_checks_large_markers_from_poses_in_front_of_the_camera(tmp_path)
         for ci, ki in zip(c[:8], k[:8]):
             R, t = pose_ippe(ci.astype(np.float64), ki.astype(np.float64), w, h)
             assert t[2] > 0
-    c, _ = random_valid_inputs(500, 0.40, 0.30, seed=2)
-    rng = np.linalg.norm(c[:, 0] - c[:, 2], axis=1)  # the default marker's span: near (large) to far (small)
-    assert rng.max() > 300 and rng.min() < 30
+    # the default marker's draws are the former sampler's, bit for bit (its span is the default's own)
+    import math
+
+    from markerdepth.geometry.camera import intrinsics_from_hfov
+    from markerdepth.geometry.planar import marker_object_points, project_points, rotation_from_angles
+
+    old_rng, K, old = np.random.default_rng(2), intrinsics_from_hfov(62.0, 640, 480), []
+    while len(old) < 64:  # the sampler as it was before round 28
+        r = math.exp(old_rng.uniform(math.log(0.3), math.log(10)))
+        R = rotation_from_angles(*old_rng.uniform(-50, 50, 2), old_rng.uniform(-180, 180))
+        t = np.array([old_rng.uniform(-0.3, 0.3) * r, old_rng.uniform(-0.2, 0.2) * r, r])
+        q = project_points(marker_object_points(0.40, 0.30), R, t, K)
+        if np.linalg.norm(q[0] - q[1]) >= 6:
+            old.append(q)
+    c, _ = random_valid_inputs(64, 0.40, 0.30, seed=2)
+    assert np.array_equal(c, np.asarray(old, np.float32))
     model = RangeRegressor(2.6, 2.0)
     from markerdepth.detect.classical import DetectorConfig
     from markerdepth.geometry.camera import intrinsics_from_hfov
@@ -251,6 +264,9 @@ def test_a_view_refused_for_a_wrong_angle_of_view_names_the_right_one(tiny_model
     assert Ranger(tiny_model, hfov_deg=14).shape_problem(quad, (640, 480)) == ""
     squashed = np.array([[220, 200], [420, 200], [420, 265], [220, 265]], np.float64)
     assert "angle of view" not in Ranger(tiny_model, hfov_deg=62).shape_problem(squashed, (640, 480))
+    nan_quad = quad.copy()
+    nan_quad[2] = np.nan  # no pose at all: refused, without a hint (and without an error)
+    assert "not a view of the marker" in Ranger(tiny_model, hfov_deg=62).shape_problem(nan_quad, (640, 480))
 
 
 def test_a_found_quad_that_is_no_view_of_the_marker_is_refused(tiny_model):

@@ -416,9 +416,9 @@ class LearnedDetector:
                     return self._found(gray, lens, fit, det.score, [], t0, "classical")
             reasons.append(f"classical: {det.reason or 'refused'}")
         if not accepted:
-            # the two reasons shown: refined candidates' first (why a fit was refused tells more than a
-            # quick screen's low correlation), in the order tried
-            reasons = sorted(reasons, key=lambda why: why.startswith("screen")) or ["no proposal above the score threshold"]
+            # the two reasons shown: refined candidates' (and the keypoint search's) first, quick screens'
+            # last (why a fit was refused tells more than a screen's low correlation), each in the order tried
+            reasons = sorted(reasons, key=lambda why: why.startswith(_SCREENED)) or ["no proposal above the score threshold"]
             return Detection(False, reason="; ".join(reasons[:2]), ecc=None, ms=(time.perf_counter() - t0) * 1000)
         accepted.sort(key=lambda a: -a[0])
         _, fit, score, how = accepted[0]
@@ -445,7 +445,7 @@ class LearnedDetector:
             if (not first or score < cfg.screen_first_below) and cfg.screen_min > 0 and not self.moves:
                 sc = self._screen(gray, corners, lens)
                 if sc < cfg.screen_min:
-                    reasons.append(f"screen {max(sc, 0.0):.2f} < {cfg.screen_min:.2f}")
+                    reasons.append(f"{_SCREENED} {max(sc, 0.0):.2f} < {cfg.screen_min:.2f}")
                     continue
             fit, how = self._confirm(gray, corners, keypoints=first, lens=lens)
             if fit.corners is None:
@@ -476,6 +476,9 @@ class LearnedDetector:
                          ms=(time.perf_counter() - t0) * 1000, model=f"learned/{mode}", ideal_corners=fit.ideal,
                          corner_cov=fit.cov, ideal_corner_cov=fit.ideal_cov if fit.cov is not None else None,
                          copies=1 + len(others), others=[np.round(o, 3).tolist() for o in others])
+
+
+_SCREENED = "screen"  # how a reason of a candidate refused by the quick screen begins (shown after the others)
 
 
 def grey_view(bgr: np.ndarray) -> np.ndarray:

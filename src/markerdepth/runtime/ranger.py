@@ -307,21 +307,26 @@ class Ranger:
         limit = max(SHAPE_MAX_FRAC * float(edge_lengths(ideal).min()), SHAPE_MIN_PX) if np.isfinite(miss) else 0.0
         if miss <= limit:
             return ""
+        hint = self._other_camera(ideal, cam, miss, limit) if np.isfinite(miss) else ""
         return (f"not a view of the marker for this camera: its best pose misses the corners by {miss:.1f} px RMS "
-                f"(limit {limit:.1f}){self._other_camera(ideal, cam, limit)}")
+                f"(limit {limit:.1f}){hint}")
 
-    def _other_camera(self, ideal: np.ndarray, cam: Camera, limit: float) -> str:
-        """For a quad refused by the shape test: the angle of view under which it would pass, when
-        there is one; '' otherwise. A wrong ``--hfov`` or camera file refuses true views (a 19 deg
-        telephoto told 50 deg missed by 20 px, on a real photo), and frame after frame of the
-        marker then names about the same angle. One frame cannot tell: a wrong fit is often some
-        camera's view of the marker too (on rendered chessboard frames with the right camera,
-        refused fits named 65-100 deg against 62), so the hint says so."""
+    def _other_camera(self, ideal: np.ndarray, cam: Camera, miss: float, limit: float) -> str:
+        """For a quad the shape test refused by ``miss`` px (``limit`` allowed): the angle of view
+        under which it is a view of the marker (its best pose then misses by at most half the
+        limit and a third of ``miss``), when there is one within 1-179 deg; '' otherwise. A wrong
+        ``--hfov`` or camera file refuses true views (a 19 deg telephoto told 50 deg missed by
+        20 px, on a real photo), and frame after frame of the marker then names about the same
+        angle. One frame cannot tell: a wrong fit is often some camera's view of the marker too
+        (on 250 rendered chessboard results with the right 62 deg camera, 18 refused fits named
+        74-100 deg), so the hint says so. With a lens the corners were undistorted by the told
+        camera, so the angle named is only approximate."""
         fx, fy, cx, cy = (float(v) for v in cam.intrinsics)
         f = focal_from_rectangle_view(ideal, self.marker.width_m, self.marker.height_m, cx, cy, fy / fx)
-        if f is None or not 0.5 <= hfov_from_focal(f, cam.width) <= 179.0:
+        if f is None or not 1.0 <= hfov_from_focal(f, cam.width) <= 179.0:
             return ""
-        if rigid_shape_residual(ideal, (f, f * fy / fx, cx, cy), self.marker.width_m, self.marker.height_m) > limit:
+        fits = rigid_shape_residual(ideal, (f, f * fy / fx, cx, cy), self.marker.width_m, self.marker.height_m)
+        if not fits <= min(0.5 * limit, miss / 3.0):
             return ""
         return (f" (a camera of about {hfov_from_focal(f, cam.width):.0f} deg horizontal angle of view would explain "
                 f"it, not this {hfov_from_focal(fx, cam.width):.0f} deg one; so can a wrong fit: if the marker's frames "
