@@ -861,3 +861,46 @@ def test_train_exports_a_probe_of_its_model_file_before_any_training(tmp_path, m
     with pytest.raises(AssertionError, match="the work started"):  # the probe passed: on to the networks
         run_training(TrainOptions(marker=MarkerSpec("mural", 2.6, 2.0), **opts))
     assert not (tmp_path / "run").exists()
+
+
+_POOL_SCRIPT = r"""
+import sys, tempfile, pathlib
+sys.path.insert(0, sys.argv[1])
+from helpers import default_template
+from markerdepth.data_gen.render import SceneConfig
+from markerdepth.training.data import synthetic_detections
+from markerdepth.training.detector_nets import render_scenes
+
+if __name__ == "__main__":
+    d = pathlib.Path(tempfile.mkdtemp())
+    (d / "notes.txt").write_text("no photos here")
+    calls = {"render_scenes": lambda: render_scenes(default_template(), 0.4, 0.3, SceneConfig(
+                 image_size=(320, 240), background_dir=str(d)), 8, 0, workers=2),
+             "synthetic_detections": lambda: synthetic_detections(default_template(), 0.4, 0.3, SceneConfig(), 8, 0,
+                                                                  str(d / "missing.onnx"), workers=2)}
+    for name, call in calls.items():
+        try:
+            call()
+            print(name, "no error")
+        except Exception as exc:
+            print(name, type(exc).__name__, exc)
+"""
+
+
+@pytest.mark.slow  # two worker pools started for real (about 15 s)
+def test_a_worker_pool_whose_start_fails_raises_in_the_caller(tmp_path):
+    """A pool worker whose start fails (a background folder without photos, a detector file that
+    is not there) hands its error to the caller of ``render_scenes`` / ``synthetic_detections``
+    (``training/workers.py``). Before, the pool respawned the failing workers forever and the call
+    never returned; run in a process of its own, so that a revert fails by its timeout."""
+    import subprocess
+    import sys
+
+    from helpers import REPO
+
+    script = tmp_path / "pools.py"
+    script.write_text(_POOL_SCRIPT)
+    r = subprocess.run([sys.executable, str(script), str(REPO / "tests")], capture_output=True, text=True, timeout=240)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "render_scenes InputError --backgrounds: no readable" in r.stdout
+    assert "synthetic_detections ModelFileError" in r.stdout and "model file not found" in r.stdout

@@ -15,6 +15,7 @@ from markerdepth.detect import DetectorConfig, TemplateDetector
 from markerdepth.errors import InputError, MarkerDepthError
 from markerdepth.formats.imageio import read_image
 from markerdepth.formats.labels import read_labels
+from .workers import raise_init_error, run_guarded
 
 
 @dataclass
@@ -96,8 +97,13 @@ def _init_worker(template_bgr, width_m, height_m, config, seed, det_cfg):
     _STATE["detect"] = make_detect(template_bgr, det_cfg, config.camera)
 
 
+def _init_guarded(*args):
+    run_guarded(_STATE, _init_worker, *args)
+
+
 def _render_detect(index: int) -> tuple[dict, np.ndarray | None, np.ndarray | None]:
     """``(label, ideal-camera corners or None, their covariance or None)``: what the range model learns from."""
+    raise_init_error(_STATE)
     img, label = _STATE["renderer"].render_index(index)
     det = _STATE["detect"](img)
     if not det.found:
@@ -124,7 +130,7 @@ def synthetic_detections(template_bgr: np.ndarray, width_m: float, height_m: flo
                 progress(1)
     else:
         ctx = mp.get_context("spawn")
-        with ctx.Pool(workers, initializer=_init_worker, initargs=args) as pool:
+        with ctx.Pool(workers, initializer=_init_guarded, initargs=args) as pool:  # its exit terminates it
             for r in pool.imap(_render_detect, range(n), chunksize=8):
                 results.append(r)
                 if progress:

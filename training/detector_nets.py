@@ -19,6 +19,7 @@ from markerdepth.errors import InputError
 from markerdepth.geometry.planar import shoelace_area, side_lengths
 
 from .prefetch import prefetched
+from .workers import raise_init_error, run_guarded
 
 _STATE: dict = {}
 
@@ -78,7 +79,12 @@ def _init(template_bgr, width_m, height_m, config, seed):
     _STATE["renderer"] = SceneRenderer(template_bgr, width_m, height_m, config, seed)
 
 
+def _init_guarded(*args):
+    run_guarded(_STATE, _init, *args)
+
+
 def _render(index: int):
+    raise_init_error(_STATE)
     img, label = _STATE["renderer"].render_index(index)
     c = None if label.get("absent") else np.asarray(label["corners_px"], np.float32)
     return img, c
@@ -102,7 +108,7 @@ def render_scenes(template_bgr, width_m: float, height_m: float, config, n: int,
         it = map(_render, range(n))
         pool = None
     else:
-        pool = mp.get_context("spawn").Pool(workers, initializer=_init, initargs=args)
+        pool = mp.get_context("spawn").Pool(workers, initializer=_init_guarded, initargs=args)
         it = pool.imap(_render, range(n), chunksize=16)
     try:
         for i, (img, c) in enumerate(it):
@@ -111,6 +117,10 @@ def render_scenes(template_bgr, width_m: float, height_m: float, config, n: int,
                 corners[i] = c
             if progress:
                 progress(1)
+    except BaseException:
+        if pool is not None:
+            pool.terminate()  # not the rest of the scenes first
+        raise
     finally:
         if pool is not None:
             pool.close()
