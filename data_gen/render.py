@@ -31,13 +31,33 @@ from .compose import (Patch, blend, drop_shadow, jitter_quad, polygon_patch, sca
 from .photometric import NoiseBank, apply_photometric, sample_photometric, to_u8
 
 
+# The default marker's range span (its shorter side 0.3 m, a 62 deg camera 640 px wide): from where
+# it fills the frame's width to where its shorter side is 16 px. Other markers and cameras get the
+# span that gives the same image sizes (default_range_m).
+DEFAULT_RANGE_M = (0.3, 10.0)
+_DEFAULT_SCALE_M_PX = 0.3 * focal_from_hfov(62.0, 640)  # shorter side x focal length
+
+
+def default_range_m(width_m: float, height_m: float, fx: float) -> tuple[float, float]:
+    """The synthetic scenes' range span when none is given: :data:`DEFAULT_RANGE_M` scaled by the
+    marker's shorter side times the camera's focal length ``fx`` (px), over the default marker's
+    at 62 deg and 640 px, so that every marker is trained on the image sizes the default marker
+    is (0.3-10 m for it: exactly that span). A 1 m poster seen through a 19 deg telephoto (fx
+    2391 px at 800 px) gets 3.9-132 m, where 0.3-10 m had left its networks blind to it under
+    about 240 px (a real photo's marker, 120 px wide, was missed); a 0.2 x 0.14 m box at 55 deg
+    and 512 px, 0.13-4.2 m."""
+    s = min(float(width_m), float(height_m)) * float(fx) / _DEFAULT_SCALE_M_PX
+    return DEFAULT_RANGE_M[0] * s, DEFAULT_RANGE_M[1] * s
+
+
+
 @dataclass
 class SceneConfig:
     """What scenes to draw. Ranges ``(lo, hi)`` are sampled uniformly unless said otherwise."""
 
     image_size: tuple[int, int] = (640, 480)        # (W, H)
     hfov_deg: tuple[float, float] = (62.0, 62.0)    # per scene; equal bounds = a fixed camera
-    range_m: tuple[float, float] = (0.3, 10.0)      # log-uniform (over ranges where the marker fits)
+    range_m: tuple[float, float] = DEFAULT_RANGE_M   # log-uniform (over ranges where the marker fits)
     max_view_angle_deg: float = 60.0                # angle normal / line of sight, uniform in angle
     max_roll_deg: float = 180.0                     # |roll| <= this
     min_side_px: float = 10.0                       # resample poses whose shortest edge is below this

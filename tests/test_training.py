@@ -8,7 +8,7 @@ from markerdepth.geometry.planar import marker_object_points, project_points, ro
 from markerdepth.training.data import CapturedSet, DetectionSet, calibrate_focal
 from markerdepth.training.trainer import keep_correction_if_better, predict
 
-from helpers import camera
+from helpers import camera, default_template
 
 
 def _face_on(n, f, noise=0.0, seed=0, size=(640, 480)):
@@ -99,3 +99,35 @@ def test_pipeline_refuses_unknown_camera(tmp_path):
     with pytest.raises(InputError, match="--hfov"):
         run_training(TrainOptions(default_template(), MarkerSpec("m", 0.4, 0.3), tmp_path))
     assert not (tmp_path / "marker.onnx").exists()
+
+
+def test_the_default_range_span_gives_every_marker_the_default_markers_image_sizes(monkeypatch, tmp_path):
+    """``data_gen.render.default_range_m``: exactly 0.3-10 m for the default marker (0.3 m shorter side) at 62 deg
+    and 640 px; scaled by the shorter side times the focal length otherwise (a 1 m poster through a
+    19 deg telephoto at 800 px: its 16 px far end is 132 m); ``train`` without ``--range-m`` renders
+    that span, with it the span given."""
+    from markerdepth.formats.labels import MarkerSpec
+    from markerdepth.geometry.camera import intrinsics_from_hfov
+    from markerdepth.training import pipeline
+
+    from markerdepth.data_gen.render import default_range_m
+
+    fx = float(intrinsics_from_hfov(62.0, 640, 480)[0])
+    assert default_range_m(0.4, 0.3, fx) == (0.3, 10.0)
+    assert default_range_m(0.3, 0.8, 2 * fx) == pytest.approx((0.6, 20.0))
+    f19 = float(intrinsics_from_hfov(19.0, 800, 640)[0])
+    near, far = default_range_m(1.0, 0.88, f19)
+    assert 0.88 * f19 / far == pytest.approx(16.0, rel=0.02) and 1.0 * f19 / near == pytest.approx(620, rel=0.05)
+    seen = []
+
+    def stop(template, w, h, config, seed):
+        seen.append(config.range_m)
+        raise RuntimeError("stop: the scenes' span is known")
+
+    monkeypatch.setattr("markerdepth.data_gen.render.probe_config", stop)
+    for span, want in ((None, default_range_m(1.0, 0.88, f19)), ((2.0, 30.0), (2.0, 30.0))):
+        with pytest.raises(RuntimeError, match="stop"):
+            pipeline.run_training(pipeline.TrainOptions(
+                template_bgr=default_template(), marker=MarkerSpec("poster", 1.0, 0.88), out_dir=tmp_path / "run",
+                hfov_deg=19.0, image_size=(800, 640), range_m=span))
+        assert seen[-1] == pytest.approx(want)

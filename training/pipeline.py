@@ -43,7 +43,7 @@ class TrainOptions:
     n_train: int = 2000
     n_val: int = 400
     n_captures: int = 40  # synthetic face-on "captures" the power-fit baseline is fitted on
-    range_m: tuple[float, float] = (0.3, 10.0)
+    range_m: tuple[float, float] | None = None  # None: data_gen.render.default_range_m(marker, camera)
     max_view_angle_deg: float = 60.0
     background_dir: str | None = None
     workers: int = 2
@@ -148,7 +148,11 @@ def _run(opt: TrainOptions, progress_factory, det_cfg, detector, captured_files,
     from markerdepth.data_gen.render import SceneConfig
 
     cam = camera_stage(opt, det_cfg, captured_files, progress_factory)
-    base = dict(image_size=cam.size, hfov_deg=(cam.hfov, cam.hfov), range_m=tuple(opt.range_m),
+    from markerdepth.data_gen.render import default_range_m
+
+    span = tuple(opt.range_m) if opt.range_m is not None else \
+        default_range_m(opt.marker.width_m, opt.marker.height_m, float(cam.camera["intrinsics"][0]))
+    base = dict(image_size=cam.size, hfov_deg=(cam.hfov, cam.hfov), range_m=span,
                 max_view_angle_deg=opt.max_view_angle_deg, background_dir=opt.background_dir, camera=cam.lens)
     if opt.proposer and not opt.any_roll:  # the learned detector finds rolls up to max_roll_deg: so is the regressor
         base["max_roll_deg"] = float(opt.proposer_options.max_roll_deg)
@@ -166,6 +170,7 @@ def _run(opt: TrainOptions, progress_factory, det_cfg, detector, captured_files,
     final = rel_errors(predict(rng.model, val.corners, val.intrinsics)["range_m"], val.range_m)
     report = {
         "marker": opt.marker.to_json(),
+        "range_m": list(span),
         "camera": cam.camera,
         "data": {"train_scenes": opt.n_train, "train_detected": sets["train"].n, "val_scenes": opt.n_val,
                  "val_detected": val.n, "val_detect_rate": val.n / max(opt.n_val, 1),
@@ -458,7 +463,8 @@ def render_report_md(r: dict) -> str:
         "",
         f"Marker {r['marker']['width_m']} m x {r['marker']['height_m']} m; camera {r['camera']['mode']} "
         f"({'hfov %.2f deg' % r['camera']['hfov_deg'] if r['camera'].get('hfov_deg') else 'f = %.1f px' % r['camera']['intrinsics'][0]}), "
-        f"image {r['camera']['image_size'][0]}x{r['camera']['image_size'][1]}. Trained in {r['seconds']} s.",
+        f"image {r['camera']['image_size'][0]}x{r['camera']['image_size'][1]}; scenes at "
+        f"{r['range_m'][0]:.3g}-{r['range_m'][1]:.3g} m. Trained in {r['seconds']} s.",
         "",
         "## Data",
         "",

@@ -48,8 +48,9 @@ def register(subparsers) -> None:
                         "size and its lens; scenes are seen through the lens (labels: raw corners, fx fy cx cy dist)")
     p.add_argument("--image-size", default=None, metavar="WxH", help="image size (default 640x480, or the camera's)")
     p.add_argument("--seed", type=_args.seed, default=0, help="random seed, 0 or more (default 0)")
-    p.add_argument("--range-m", type=float, nargs=2, default=(0.3, 10.0), metavar=("MIN", "MAX"),
-                   help="camera-to-marker range, metres, sampled log-uniformly (default 0.3 10)")
+    p.add_argument("--range-m", type=float, nargs=2, default=None, metavar=("MIN", "MAX"),
+                   help="camera-to-marker range, metres, sampled log-uniformly (default: train's, 0.3 10 for a "
+                        "0.3 m shorter side at 62 deg and 640 px, scaled by the shorter side times the focal length)")
     p.add_argument("--max-view-angle", type=float, default=60.0, metavar="DEG",
                    help="largest angle between the marker's normal and the line of sight (default 60)")
     p.add_argument("--max-roll", type=float, default=180.0, metavar="DEG",
@@ -83,9 +84,10 @@ def _marker_inputs(args):
     return path, make_marker_spec(name, width, height)
 
 
-def build_config(args):
-    """A ``SceneConfig`` from the parsed arguments (raises ``InputError`` on bad values)."""
-    from markerdepth.data_gen.render import SceneConfig, check_config
+def build_config(args, marker):
+    """A ``SceneConfig`` from the parsed arguments for ``marker`` (a ``MarkerSpec``; raises ``InputError``
+    on bad values)."""
+    from markerdepth.data_gen.render import SceneConfig, check_config, default_range_m
 
     camera = None
     if args.camera is not None:
@@ -100,7 +102,13 @@ def build_config(args):
     else:
         hfov = check_hfov(62.0 if args.hfov is None else args.hfov)
     size = camera.size if camera is not None else parse_image_size(args.image_size or "640x480")
-    lo, hi = (float(v) for v in args.range_m)
+    if args.range_m is None:  # train's default span
+        from ..geometry.camera import focal_from_hfov
+
+        fx = camera.fx if camera is not None else focal_from_hfov(hfov, size[0])
+        lo, hi = default_range_m(marker.width_m, marker.height_m, fx)
+    else:
+        lo, hi = (float(v) for v in args.range_m)
     if not (math.isfinite(lo) and math.isfinite(hi)) or lo <= 0 or hi < lo:
         raise InputError(f"--range-m: {lo} {hi} must be positive with MIN <= MAX")
     if not 0 <= args.max_view_angle < 90:
@@ -142,7 +150,7 @@ def run(args) -> int:
         raise InputError(f"--out {out}: already holds a dataset ({', '.join(held)}); choose an empty folder or "
                          "remove them first")
     template = read_template(path)
-    cfg = build_config(args)
+    cfg = build_config(args, marker)
 
     from ..progress import Progress
 

@@ -47,8 +47,11 @@ def register(sub) -> None:
     p.add_argument("--seed", type=_args.seed, default=0, help="random seed, 0 or more (default 0)")
     p.add_argument("--n-train", type=int, default=2000, help="synthetic training scenes (default 2000)")
     p.add_argument("--n-val", type=int, default=400, help="synthetic validation scenes (default 400)")
-    p.add_argument("--range-m", type=float, nargs=2, default=(0.3, 10.0), metavar=("MIN", "MAX"),
-                   help="range span of the synthetic scenes, metres (default 0.3 10)")
+    p.add_argument("--range-m", type=float, nargs=2, default=None, metavar=("MIN", "MAX"),
+                   help="range span of the synthetic scenes, metres (default: 0.3 10 for a marker whose shorter "
+                        "side is 0.3 m and a 62 deg camera 640 px wide, scaled by the shorter side times the "
+                        "camera's focal length: the same image sizes for every marker and camera, from filling "
+                        "the frame's width to a 16 px shorter side)")
     p.add_argument("--max-view-angle", type=float, default=60.0, help="largest view angle rendered, degrees (default 60)")
     p.add_argument("--backgrounds", help="folder of background photos to use besides procedural ones")
     p.add_argument("--epochs", type=int, default=300, help="training epochs (early stopping; default 300)")
@@ -114,9 +117,8 @@ def run(args) -> int:
         raise InputError(f"--max-view-angle {args.max_view_angle}: must be in [0, 90) degrees")
     if not 0 <= args.max_roll <= 180:
         raise InputError(f"--max-roll {args.max_roll}: must be between 0 and 180 degrees")
-    lo, hi = args.range_m
-    if not (0 < lo < hi):
-        raise InputError(f"--range-m: need 0 < MIN < MAX, got {lo} {hi}")
+    if args.range_m is not None and not (0 < args.range_m[0] < args.range_m[1]):
+        raise InputError(f"--range-m: need 0 < MIN < MAX, got {args.range_m[0]} {args.range_m[1]}")
     try:
         from markerdepth.training.detector_nets import ProposerOptions
         from markerdepth.training.pipeline import TrainOptions, run_training
@@ -125,7 +127,8 @@ def run(args) -> int:
     opt = TrainOptions(template_bgr=template, marker=marker, out_dir=Path(args.out), hfov_deg=args.hfov,
                        camera=camera_from_args(args),
                        image_size=size, captured=args.captured, seed=args.seed, n_train=args.n_train,
-                       n_val=args.n_val, range_m=(lo, hi), max_view_angle_deg=args.max_view_angle,
+                       n_val=args.n_val, range_m=None if args.range_m is None else tuple(args.range_m),
+                       max_view_angle_deg=args.max_view_angle,
                        background_dir=args.backgrounds, workers=max(1, args.workers), epochs=args.epochs,
                        proposer=not args.no_proposer, any_roll=not args.fixed_roll, precision=args.precision,
                        proposer_options=ProposerOptions(n_train=args.proposer_scenes, epochs=args.proposer_epochs,
