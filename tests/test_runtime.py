@@ -332,3 +332,26 @@ def test_range_result_is_typed_and_its_dict_is_the_results_line(tiny_model):
     assert list(miss.to_dict())[:9] == ["image", "found", *NUMERIC_FIELDS, "corners_px"]
     bad = empty_result("x.jpg", error="cannot read").to_dict()
     assert bad["error"] == "cannot read" and "reason" not in bad and "ms" not in bad
+
+
+def test_polished_corners_that_are_not_pinned_down_are_refused(tiny_learned_model):
+    """The corners returned meet the fit's own sigma gate: a polish whose covariance grew past it
+    (false alarms on small quads at 4-12 px sigma) refuses the detection, naming it; the same frame
+    with the polish as it is is found."""
+    from dataclasses import replace
+
+    from markerdepth.geometry.planar import rotation_from_angles
+
+    r = Ranger(tiny_learned_model, hfov_deg=62)
+    img, _ = warp_scene(default_template(), rotation_from_angles(15, 10, 5), np.array([0.05, 0.0, 1.2]),
+                        r.intrinsics(640, 480), seed=4)
+    assert r.detect(img).found
+    polish = r.learned.refiner.polish
+
+    def loose(gray, res, lens=None):
+        out = polish(gray, res, lens)
+        return replace(out, corner_cov=out.corner_cov * 1e4) if out.corner_cov is not None else out
+
+    r.learned.refiner.polish = loose
+    det = r.detect(img)
+    assert not det.found and "polished: corners not pinned down" in det.reason

@@ -246,11 +246,7 @@ class LearnedDetector:
                 why = f"marker mostly outside the frame ({100 * vis:.0f} % inside)"
         cov = _cov_to_raw(res.corner_cov, res.corners, lens)
         if not why and cov is not None:
-            sig = float(np.sqrt(np.max(np.diag(cov))))
-            side = float(edge_lengths(raw).min())
-            limit = max(self.config.max_corner_sigma_px, self.config.max_corner_sigma_frac * side)
-            if sig > limit:
-                why = f"corners not pinned down (sigma {sig:.1f} px > {limit:.1f})"
+            why = self._unpinned(raw, cov)
         if not why and self.shape_check is not None:
             why = self.shape_check(res.corners, size)
         if why:
@@ -314,6 +310,14 @@ class LearnedDetector:
             if sc is not None and sc > best:
                 best, alt = sc, c
         return own, best, alt
+
+    def _unpinned(self, corners: np.ndarray, cov: np.ndarray) -> str:
+        """Why ``corners`` (4, 2) raw px with covariance ``cov`` (8, 8) are not pinned down: their
+        largest 1-sigma above ``max_corner_sigma_px`` or ``max_corner_sigma_frac`` of the shortest
+        side, whichever is larger; '' when they are."""
+        sig = float(np.sqrt(np.max(np.diag(cov))))
+        limit = max(self.config.max_corner_sigma_px, self.config.max_corner_sigma_frac * float(edge_lengths(corners).min()))
+        return f"corners not pinned down (sigma {sig:.1f} px > {limit:.1f})" if sig > limit else ""
 
     def _small_quad_ecc(self, corners: np.ndarray) -> float:
         """The correlation a quad this small needs: ``small_min_ecc`` at ``min_side_px``,
@@ -459,8 +463,9 @@ class LearnedDetector:
 
     def _found(self, gray: np.ndarray, lens, fit: Fit, score, others, t0, mode) -> Detection:
         """The detection of the fit kept, its corners polished (``QuadRefiner.polish``; the
-        correlation and every gate are the fit's own). A keypoint quad kept unrefined meets the
-        ``shape_check`` here (the refined ones met it among their gates)."""
+        correlation and every gate are the fit's own, and the polished corners must meet its
+        sigma gate too, ``_unpinned``). A keypoint quad kept unrefined meets the ``shape_check``
+        here (the refined ones met it among their gates)."""
         if fit.refined is None and self.shape_check is not None:
             why = self.shape_check(fit.ideal, (gray.shape[1], gray.shape[0]))
             if why:
@@ -470,6 +475,11 @@ class LearnedDetector:
             if res is not fit.refined:
                 cov = _cov_to_raw(res.corner_cov, res.corners, lens)
                 fit = Fit(_to_raw(res.corners, lens), fit.ecc, "", cov, res.corners, res.corner_cov, res)
+                # the corners returned meet the fit's own sigma gate (a polish gone loose on a small quad
+                # had left false alarms at 4-12 px sigma; never seen on a true detection: 0 of 513 held out)
+                why = "" if cov is None else self._unpinned(fit.corners, cov)
+                if why:
+                    return Detection(False, reason=f"polished: {why}", ecc=fit.ecc, ms=(time.perf_counter() - t0) * 1000)
         ecc = float(fit.ecc)
         conf = float(score) * float(np.clip((ecc - 0.3) / 0.6, 0.0, 1.0))
         return Detection(True, corners=np.asarray(fit.corners, np.float64), score=conf, ecc=ecc,
