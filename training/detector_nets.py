@@ -117,13 +117,9 @@ def render_scenes(template_bgr, width_m: float, height_m: float, config, n: int,
                 corners[i] = c
             if progress:
                 progress(1)
-    except BaseException:
-        if pool is not None:
-            pool.terminate()  # not the rest of the scenes first
-        raise
     finally:
-        if pool is not None:
-            pool.close()
+        if pool is not None:  # every scene read, or an error: nothing left worth waiting for (as Pool.__exit__)
+            pool.terminate()
             pool.join()
     if store is not None:
         images.flush()  # on disk before another process maps the file

@@ -323,12 +323,13 @@ class Ranger:
         camera, so the angle named is only approximate."""
         fx, fy, cx, cy = (float(v) for v in cam.intrinsics)
         f = focal_from_rectangle_view(ideal, self.marker.width_m, self.marker.height_m, cx, cy, fy / fx)
-        if f is None or not 1.0 <= hfov_from_focal(f, cam.width) <= 179.0:
+        hfov = None if f is None else hfov_from_focal(f, cam.width)
+        if hfov is None or not 1.0 <= hfov <= 179.0:
             return ""
         fits = rigid_shape_residual(ideal, (f, f * fy / fx, cx, cy), self.marker.width_m, self.marker.height_m)
         if not fits <= min(0.5 * limit, miss / 3.0):
             return ""
-        return (f" (a camera of about {hfov_from_focal(f, cam.width):.0f} deg horizontal angle of view would explain "
+        return (f" (a camera of about {hfov:.0f} deg horizontal angle of view would explain "
                 f"it, not this {hfov_from_focal(fx, cam.width):.0f} deg one; so can a wrong fit: if the marker's frames "
                 f"keep naming one angle, check --hfov or the camera file)")
 
